@@ -1,0 +1,3 @@
+from aracmm.cli import main
+
+main()

@@ -1,0 +1,17 @@
+"""The ``aracmm`` command line: a thin click layer over the library.
+
+Each command parses its arguments, calls one library function and prints the result (``--json``
+for machines). Errors a user can cause are :class:`~aracmm.errors.AracmmError`; they are turned
+into one line on stderr and exit code 2 here, in one place (:class:`AracmmGroup`).
+"""
+
+from __future__ import annotations
+
+from aracmm.cli import kin as _kin  # noqa: F401  (registers its commands)
+from aracmm.cli._common import AracmmGroup, main_group
+
+__all__ = ["AracmmGroup", "main", "main_group"]
+
+
+def main() -> None:
+    main_group(prog_name="aracmm")

@@ -1,0 +1,306 @@
+"""The arm model: frozen dataclasses loaded from TOML and validated eagerly with bounds.
+
+A config file describes one arm (see ``configs/ar3.toml``): six ``[[joint]]`` tables (standard
+DH parameters, joint limits, steps over the range, homing direction, rest angle, speed and
+acceleration limits) and a ``[probe]`` table (stylus length, tip ball, offset). Every key is
+required unless marked optional below; an unknown key, a wrong type or a value out of bounds is a
+:class:`~aracmm.errors.ConfigError` whose message names the file, the key and the problem, e.g.
+``configs/bad.toml: joint[3].max_deg: must be greater than min_deg (1.0), got -5.0``.
+Joints are numbered from 1, as J1..J6.
+
+Units: lengths in mm, angles in degrees, speeds in deg/s, accelerations in deg/s^2.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from aracmm.errors import ConfigError
+
+N_JOINTS = 6
+HOME_DIRECTIONS = ("min", "max")
+#: Where the default model is looked for, after ``--config`` and ``$ARACMM_CONFIG``.
+DEFAULT_CONFIG_NAME = "ar3.toml"
+
+
+@dataclass(frozen=True)
+class Joint:
+    """One revolute joint: standard DH link ``Rz(theta_offset + q) Tz(d) Tx(a) Rx(alpha)``."""
+
+    name: str
+    theta_offset_deg: float
+    alpha_deg: float
+    d_mm: float
+    a_mm: float
+    min_deg: float
+    max_deg: float
+    steps_over_range: int
+    home: str
+    rest_deg: float
+    max_speed_deg_s: float
+    max_accel_deg_s2: float
+
+    @property
+    def range_deg(self) -> float:
+        return self.max_deg - self.min_deg
+
+    @property
+    def steps_per_deg(self) -> float:
+        """Steps per degree, from ``steps_over_range / (max - min)`` (AR3 convention)."""
+        return self.steps_over_range / self.range_deg
+
+    @property
+    def deg_per_step(self) -> float:
+        return self.range_deg / self.steps_over_range
+
+
+@dataclass(frozen=True)
+class Probe:
+    """A touch-trigger probe along the flange axis.
+
+    The tool frame (``flange_T_tool``) has its origin at the centre of the tip ball and its z axis
+    pointing out of the probe, along the direction of approach. ``length_mm`` is the distance from
+    the flange face to the ball centre; ``offset_mm`` is an extra translation of the ball centre in
+    the flange frame (zero nominally, written by probe qualification).
+    """
+
+    length_mm: float
+    tip_diameter_mm: float
+    offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def tip_radius_mm(self) -> float:
+        return self.tip_diameter_mm / 2.0
+
+    def flange_T_tool(self) -> np.ndarray:
+        """The ``(4, 4)`` tool frame in the flange frame.
+
+        The AR3 flange frame's z axis points back into the flange, so the ball centre sits at
+        ``z = -length``, and the tool frame is turned half a revolution about x so that its z axis
+        points away from the flange.
+        """
+        t = np.diag([1.0, -1.0, -1.0, 1.0])
+        t[:3, 3] = np.array(self.offset_mm) + np.array([0.0, 0.0, -self.length_mm])
+        return t
+
+
+@dataclass(frozen=True)
+class ArmModel:
+    """The whole arm: joints J1..J6, the probe, and where it was loaded from."""
+
+    name: str
+    joints: tuple[Joint, ...]
+    probe: Probe
+    source: str = field(default="<memory>", compare=False)
+
+    @property
+    def rest_deg(self) -> np.ndarray:
+        return np.array([j.rest_deg for j in self.joints])
+
+    @property
+    def limits_deg(self) -> np.ndarray:
+        """``(6, 2)`` joint limits (deg): column 0 min, column 1 max."""
+        return np.array([[j.min_deg, j.max_deg] for j in self.joints])
+
+    @property
+    def steps_per_deg(self) -> np.ndarray:
+        return np.array([j.steps_per_deg for j in self.joints])
+
+    @cached_property
+    def kinematics(self) -> Any:  # -> aracmm.kinematics.Kinematics (import kept lazy)
+        from aracmm.kinematics import Kinematics
+
+        return Kinematics.from_model(self)
+
+
+# --------------------------------------------------------------------------------------------
+# loading and validation
+
+
+class _Table:
+    """A TOML table being validated: takes keys one by one, then refuses what is left."""
+
+    def __init__(self, data: dict[str, Any], path: str, where: str) -> None:
+        self.data = dict(data)
+        self.path = path
+        self.where = where
+
+    def key(self, name: str) -> str:
+        return f"{self.where}.{name}" if self.where else name
+
+    def fail(self, name: str, problem: str) -> ConfigError:
+        return ConfigError(f"{self.path}: {self.key(name)}: {problem}")
+
+    def _raw(self, name: str, default: Any) -> Any:
+        if name not in self.data:
+            if default is _REQUIRED:
+                raise self.fail(name, "missing (required)")
+            return default
+        return self.data.pop(name)
+
+    def number(
+        self,
+        name: str,
+        lo: float = -math.inf,
+        hi: float = math.inf,
+        *,
+        lo_open: bool = False,
+        default: Any = None,
+    ) -> float:
+        v = self._raw(name, _REQUIRED if default is None else default)
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise self.fail(name, f"must be a number, got {type(v).__name__} {v!r}")
+        v = float(v)
+        if not math.isfinite(v):
+            raise self.fail(name, f"must be finite, got {v}")
+        if v < lo or v > hi or (lo_open and v == lo):
+            low = f"> {lo:g}" if lo_open else f">= {lo:g}"
+            raise self.fail(name, f"must be {low} and <= {hi:g}, got {v:g}")
+        return v
+
+    def integer(self, name: str, lo: int, hi: int) -> int:
+        v = self._raw(name, _REQUIRED)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.fail(name, f"must be an integer, got {type(v).__name__} {v!r}")
+        if v < lo or v > hi:
+            raise self.fail(name, f"must be between {lo} and {hi}, got {v}")
+        return v
+
+    def string(self, name: str, choices: tuple[str, ...] | None = None) -> str:
+        v = self._raw(name, _REQUIRED)
+        if not isinstance(v, str) or not v:
+            raise self.fail(name, f"must be a non-empty string, got {v!r}")
+        if choices is not None and v not in choices:
+            raise self.fail(name, f"must be one of {', '.join(choices)}, got {v!r}")
+        return v
+
+    def vector3(self, name: str, bound: float, default: tuple[float, float, float]) -> tuple:
+        v = self._raw(name, default)
+        if (
+            not isinstance(v, list | tuple)
+            or len(v) != 3
+            or any(isinstance(x, bool) or not isinstance(x, int | float) for x in v)
+        ):
+            raise self.fail(name, f"must be a list of 3 numbers, got {v!r}")
+        if any(not math.isfinite(x) or abs(x) > bound for x in v):
+            raise self.fail(name, f"each component must be finite and within +-{bound:g}")
+        return tuple(float(x) for x in v)
+
+    def subtable(self, name: str) -> dict[str, Any]:
+        v = self._raw(name, _REQUIRED)
+        if not isinstance(v, dict):
+            raise self.fail(name, f"must be a table, got {type(v).__name__}")
+        return v
+
+    def finish(self) -> None:
+        if self.data:
+            name = sorted(self.data)[0]
+            raise self.fail(name, "unknown key (check the spelling; see configs/ar3.toml)")
+
+
+_REQUIRED = object()
+
+
+def _parse_joint(data: Any, path: str, index: int) -> Joint:
+    where = f"joint[{index}]"
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: {where}: must be a table")
+    t = _Table(data, path, where)
+    name = t.string("name")
+    theta = t.number("theta_offset_deg", -360.0, 360.0)
+    alpha = t.number("alpha_deg", -360.0, 360.0)
+    d = t.number("d_mm", -5000.0, 5000.0)
+    a = t.number("a_mm", -5000.0, 5000.0)
+    lo = t.number("min_deg", -360.0, 360.0)
+    hi = t.number("max_deg", -360.0, 360.0)
+    if hi <= lo:
+        raise t.fail("max_deg", f"must be greater than min_deg ({lo:g}), got {hi:g}")
+    if hi - lo > 360.0:
+        raise t.fail("max_deg", f"the range max_deg - min_deg must be <= 360, got {hi - lo:g}")
+    steps = t.integer("steps_over_range", 1, 100_000_000)
+    home = t.string("home", HOME_DIRECTIONS)
+    rest = t.number("rest_deg", -360.0, 360.0)
+    if not lo <= rest <= hi:
+        raise t.fail("rest_deg", f"must lie within [{lo:g}, {hi:g}], got {rest:g}")
+    speed = t.number("max_speed_deg_s", 0.0, 3600.0, lo_open=True)
+    accel = t.number("max_accel_deg_s2", 0.0, 36000.0, lo_open=True)
+    if speed * steps / (hi - lo) > 100_000:
+        raise t.fail(
+            "max_speed_deg_s",
+            f"{speed:g} deg/s is {speed * steps / (hi - lo):.0f} steps/s; the limit is 100000",
+        )
+    t.finish()
+    return Joint(name, theta, alpha, d, a, lo, hi, steps, home, rest, speed, accel)
+
+
+def _parse_probe(data: dict[str, Any], path: str) -> Probe:
+    t = _Table(data, path, "probe")
+    length = t.number("length_mm", 0.0, 1000.0)
+    tip = t.number("tip_diameter_mm", 0.0, 50.0, lo_open=True)
+    offset = t.vector3("offset_mm", 100.0, (0.0, 0.0, 0.0))
+    t.finish()
+    return Probe(length, tip, offset)
+
+
+def parse_model(data: dict[str, Any], path: str = "<memory>") -> ArmModel:
+    """Validate a parsed TOML document and build the :class:`ArmModel`."""
+    top = _Table(data, path, "")
+    name = top.string("name")
+    raw_joints = top._raw("joint", _REQUIRED)
+    if not isinstance(raw_joints, list) or len(raw_joints) != N_JOINTS:
+        n = len(raw_joints) if isinstance(raw_joints, list) else "not a list"
+        raise ConfigError(f"{path}: joint: need exactly {N_JOINTS} [[joint]] tables, got {n}")
+    joints = tuple(_parse_joint(j, path, i + 1) for i, j in enumerate(raw_joints))
+    probe = _parse_probe(top.subtable("probe"), path)
+    top.finish()
+    model = ArmModel(name, joints, probe, source=path)
+    _check_structure(model, path)
+    return model
+
+
+def _check_structure(model: ArmModel, path: str) -> None:
+    """The closed-form IK needs the AR3's structure; say which parameter breaks it."""
+    from aracmm.kinematics import structure_problems
+
+    problems = structure_problems(model.joints)
+    if problems:
+        key, problem = problems[0]
+        raise ConfigError(f"{path}: {key}: {problem}")
+
+
+def default_config_path() -> Path:
+    """``$ARACMM_CONFIG``, else ``./configs/ar3.toml``, else the one in the source checkout."""
+    env = os.environ.get("ARACMM_CONFIG")
+    if env:
+        return Path(env)
+    here = Path.cwd() / "configs" / DEFAULT_CONFIG_NAME
+    if here.is_file():
+        return here
+    return Path(__file__).resolve().parent.parent / "configs" / DEFAULT_CONFIG_NAME
+
+
+def load_model(path: str | os.PathLike[str] | None = None) -> ArmModel:
+    """Load and validate an arm model from a TOML file (default: :func:`default_config_path`)."""
+    p = Path(path) if path is not None else default_config_path()
+    shown = str(p)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"{shown}: no such config file (pass --config FILE)") from None
+    except OSError as exc:
+        raise ConfigError(f"{shown}: cannot read: {exc.strerror or exc}") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(f"{shown}: not a text file (expected TOML)") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{shown}: TOML syntax error: {exc}") from None
+    return parse_model(data, shown)
