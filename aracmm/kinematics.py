@@ -122,6 +122,7 @@ class Kinematics:
     q_max: F64  # (6,)
     q_rest: F64  # (6,)
     flange_T_tool: F64  # (4, 4)
+    steps_per_rad: F64  # (6,) motor steps per radian of joint angle
 
     @classmethod
     def from_model(cls, model: Any) -> Kinematics:
@@ -135,6 +136,7 @@ class Kinematics:
             q_max=np.radians([j.max_deg for j in js]),
             q_rest=np.radians([j.rest_deg for j in js]),
             flange_T_tool=np.asarray(model.probe.flange_T_tool(), dtype=float),
+            steps_per_rad=np.array([j.steps_per_deg for j in js]) * (180.0 / math.pi),
         )
 
     @property
@@ -166,7 +168,26 @@ class Kinematics:
             self.q_max,
             self.q_rest,
             np.asarray(flange_T_tool, dtype=float),
+            self.steps_per_rad,
         )
+
+
+# --------------------------------------------------------------------------------------------
+# joint angles <-> motor step counts
+
+
+def angles_to_steps(kin: Kinematics, q: ArrayLike) -> NDArray[np.int64]:
+    """``(N, 6)`` joint angles (rad) to absolute step counts (int64), rounded to nearest.
+
+    AR3 convention: step 0 is the joint's negative limit, ``angle = min + steps / steps_per_rad``.
+    """
+    qa = np.asarray(q, dtype=float)
+    return np.rint((qa - kin.q_min) * kin.steps_per_rad).astype(np.int64)
+
+
+def steps_to_angles(kin: Kinematics, steps: ArrayLike) -> F64:
+    """``(N, 6)`` absolute step counts to joint angles (rad); exact inverse of the grid."""
+    return kin.q_min + np.asarray(steps, dtype=float) / kin.steps_per_rad
 
 
 # --------------------------------------------------------------------------------------------
