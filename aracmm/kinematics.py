@@ -368,6 +368,11 @@ def ik(
     the pick is the valid branch nearest to it (least sum of squared joint differences), and it
     resolves the free angles at the shoulder and wrist singularities. ``branch`` (index or name)
     picks that branch instead, where it is valid. ``tool=False`` takes flange poses.
+
+    Large batches are solved in chunks of ``chunk`` poses (sized to stay in cache) on
+    :func:`_threads` threads. ``solutions``, ``reachable`` and ``within_limits`` are
+    transposed views of branch-major arrays (``(8, 6, N)`` underneath), which is what makes the
+    solver fast; index them as usual, or ``np.ascontiguousarray`` them if that matters.
     """
     t = _as_poses(poses)
     n = t.shape[0]
@@ -380,28 +385,33 @@ def ik(
         b_fixed = -1
     if not np.all(np.isfinite(t)):
         raise ValueError("poses contain NaN or infinite values")
-    sol = np.empty((n, N_BRANCHES, 6))
-    reach = np.empty((n, N_BRANCHES), dtype=bool)
-    lim = np.empty((n, N_BRANCHES), dtype=bool)
+    sol = np.empty((N_BRANCHES, 6, n))
+    reach = np.empty((N_BRANCHES, n), dtype=bool)
+    lim = np.empty((N_BRANCHES, n), dtype=bool)
     pick = np.empty((n, 6))
     ok = np.empty(n, dtype=bool)
     br = np.empty(n, dtype=np.int8)
     if tool:
-        tool_T_flange = kin.tool_T_flange
-        rot_tf = tool_T_flange[:3, :3]
-        p_tf = tool_T_flange[:3, 3]
+        tf_ = kin.tool_T_flange
+    else:
+        tf_ = np.eye(4)
+    consts = _Consts.of(kin)
 
     def work(s: int) -> None:
         e = min(n, s + chunk)
-        tc = t[s:e]
-        if tool:
-            rot = tc[:, :3, :3] @ rot_tf
-            pos = tc[:, :3, 3] + tc[:, :3, :3] @ p_tf
-        else:
-            rot = tc[:, :3, :3]
-            pos = tc[:, :3, 3]
-        _solve_chunk(kin, rot, pos, ref[s:e], sol[s:e], reach[s:e], lim[s:e])
-        _pick_chunk(sol[s:e], reach[s:e] & lim[s:e], ref[s:e], b_fixed, pick[s:e], ok[s:e], br[s:e])
+        _solve_chunk(
+            consts,
+            t[s:e],
+            tf_,
+            ref[s:e],
+            b_fixed,
+            sol[:, :, s:e],
+            reach[:, s:e],
+            lim[:, s:e],
+            pick[s:e],
+            ok[s:e],
+            br[s:e],
+        )
 
     starts = range(0, n, chunk)
     workers = min(_threads(), len(starts))
@@ -412,152 +422,200 @@ def ik(
     else:
         for s in starts:
             work(s)
-    return IKResult(sol, reach, lim, pick, ok, br)
+    return IKResult(sol.transpose(2, 0, 1), reach.T, lim.T, pick, ok, br)
 
 
-def _pick_chunk(
-    sol: F64,
-    valid: NDArray[np.bool_],
+@dataclass(frozen=True)
+class _Consts:
+    """Per-arm constants of the batched solver, as Python floats."""
+
+    off: tuple[float, ...]
+    d1: float
+    a1: float
+    a2: float
+    el: float
+    d6: float
+    lo_theta: tuple[float, ...]  # wrap window start in DH-angle space
+    wrap_low: tuple[float, ...]
+    q_min: tuple[float, ...]
+    q_max: tuple[float, ...]
+
+    @classmethod
+    def of(cls, kin: Kinematics) -> _Consts:
+        return cls(
+            off=tuple(kin.theta_offset.tolist()),
+            d1=float(kin.d[0]),
+            a1=float(kin.a[0]),
+            a2=float(kin.a[1]),
+            el=float(-kin.d[3]),
+            d6=float(kin.d[5]),
+            lo_theta=tuple((kin.wrap_low + kin.theta_offset).tolist()),
+            wrap_low=tuple(kin.wrap_low.tolist()),
+            q_min=tuple((kin.q_min - LIMIT_EPS_RAD).tolist()),
+            q_max=tuple((kin.q_max + LIMIT_EPS_RAD).tolist()),
+        )
+
+
+def _solve_chunk(
+    c: _Consts,
+    t: F64,
+    tool_T_flange: F64,
     ref: F64,
     b_fixed: int,
+    sol: F64,
+    reach_out: NDArray[np.bool_],
+    lim_out: NDArray[np.bool_],
     pick: F64,
     ok: NDArray[np.bool_],
     br: NDArray[np.int8],
 ) -> None:
-    if b_fixed >= 0:
-        good = valid[:, b_fixed]
-        pick[:] = np.where(good[:, None], sol[:, b_fixed], ref)
-        ok[:] = good
-        br[:] = np.where(good, b_fixed, -1)
-        return
-    diff = sol - ref[:, None, :]
-    cost = np.einsum("nbj,nbj->nb", diff, diff)
-    cost[~valid] = np.inf
-    best = np.argmin(cost, axis=1)
-    rows = np.arange(sol.shape[0])
-    good = valid[rows, best]
-    pick[:] = np.where(good[:, None], sol[rows, best], ref)
-    ok[:] = good
-    br[:] = np.where(good, best, -1)
+    """Closed-form IK of one chunk of tool poses, written into ``(8, 6, n)`` outputs."""
+    n = t.shape[0]
+    pi = math.pi
+    # flange frame: only its x (n) and z (a) axes and its origin are needed; one matmul gives
+    # them, transposed to contiguous rows so that every later operation streams
+    m = np.zeros((4, 3))
+    m[:3, 0] = tool_T_flange[:3, 0]
+    m[:3, 1] = tool_T_flange[:3, 2]
+    m[:, 2] = tool_T_flange[:, 3]
+    rows_ = np.ascontiguousarray((t @ m).reshape(n, 12).T)  # row 3*i + k: component i of col k
+    nx, ny, nz = rows_[0], rows_[3], rows_[6]
+    ax, ay, az = rows_[1], rows_[4], rows_[7]
+    px, py, pz = rows_[2], rows_[5], rows_[8]
+    cx = px - c.d6 * ax
+    cy = py - c.d6 * ay
+    cz = pz - c.d6 * az
 
-
-def _solve_chunk(
-    kin: Kinematics,
-    rot: F64,
-    pos: F64,
-    ref: F64,
-    out: F64,
-    reach_out: NDArray[np.bool_],
-    lim_out: NDArray[np.bool_],
-) -> None:
-    """Closed-form IK of one chunk of flange poses into preallocated outputs."""
-    off = kin.theta_offset
-    d1, a1, a2 = kin.d[0], kin.a[0], kin.a[1]
-    el = -kin.d[3]  # forearm length along the elbow's z axis (positive for the AR3)
-    d6 = kin.d[5]
-    nx, ny, nz = rot[:, 0, 0], rot[:, 1, 0], rot[:, 2, 0]
-    ox, oy, oz = rot[:, 0, 1], rot[:, 1, 1], rot[:, 2, 1]
-    ax, ay, az = rot[:, 0, 2], rot[:, 1, 2], rot[:, 2, 2]
-    cx = pos[:, 0] - d6 * ax
-    cy = pos[:, 1] - d6 * ay
-    cz = pos[:, 2] - d6 * az
-
-    # J1 (front); on the J1 axis keep the reference
-    rho = np.hypot(cx, cy)
+    # J1: azimuth of the wrist centre (front); on the J1 axis keep the reference
+    rho = np.sqrt(cx * cx + cy * cy)
     th1 = np.arctan2(cy, cx)
     on_axis = rho < SHOULDER_EPS_MM
     if on_axis.any():
-        th1 = np.where(on_axis, ref[:, 0] + off[0], th1)
-    c1, s1 = np.cos(th1), np.sin(th1)
+        th1 = np.where(on_axis, ref[:, 0] + c.off[0], th1)
+        c1, s1 = np.cos(th1), np.sin(th1)
+    else:
+        c1, s1 = cx / rho, cy / rho
     radial = cx * c1 + cy * s1
-    v = d1 - cz  # down the arm plane's second axis (frame 1's y axis is world -z)
+    v = c.d1 - cz  # frame 1's y axis is world -z
 
-    # the planar two-link problem for shoulder front (sign +1) and back (-1)
-    n = pos.shape[0]
+    # planar two-link problem, shoulder front (row 0) and back (row 1)
     u = np.empty((2, n))
-    u[0] = radial - a1
-    u[1] = -radial - a1
+    np.subtract(radial, c.a1, out=u[0])
+    np.subtract(-radial, c.a1, out=u[1])
     r2 = u * u + v * v
-    cphi = (r2 - (a2 * a2 + el * el)) / (2.0 * a2 * el)
+    cphi = (r2 - (c.a2 * c.a2 + c.el * c.el)) * (1.0 / (2.0 * c.a2 * c.el))
     reach2 = np.abs(cphi) <= 1.0 + REACH_EPS
     np.clip(cphi, -1.0, 1.0, out=cphi)
     sphi = np.sqrt(1.0 - cphi * cphi)
-    sgn = 1.0 if a2 * el > 0 else -1.0
-    # elbow up: +sphi for the front shoulder, -sphi for the back one (see module docstring)
-    sphi4 = np.empty((4, n))  # order: front-up, front-down, back-up, back-down
-    sphi4[0] = sgn * sphi[0]
-    sphi4[1] = -sgn * sphi[0]
-    sphi4[2] = -sgn * sphi[1]
-    sphi4[3] = sgn * sphi[1]
-    cphi4 = cphi[[0, 0, 1, 1]]
-    u4 = u[[0, 0, 1, 1]]
-    th2 = np.arctan2(v, u4) - np.arctan2(el * sphi4, a2 + el * cphi4)
-    phi3 = np.arctan2(sphi4, cphi4)
-    th3 = phi3 - 0.5 * math.pi
-    psi = th2 + th3
-    cpsi, spsi = np.cos(psi), np.sin(psi)
+    phi = np.arctan2(sphi, cphi)
+    sg = 1.0 if c.a2 * c.el > 0 else -1.0
+    # arm solutions a = 2*shoulder + elbow: front-up, front-down, back-up, back-down;
+    # elbow up is +phi for the front shoulder and -phi for the back one
+    sgn4 = np.array([sg, -sg, -sg, sg])[:, None]
+    rows = [0, 0, 1, 1]
+    sphi4 = sgn4 * sphi[rows]
+    cphi4 = cphi[rows]
+    phi3 = sgn4 * phi[rows]
+    u4 = u[rows]
+    r24 = np.maximum(r2[rows], 1e-300)
+    k1 = c.a2 + c.el * cphi4
+    k2 = c.el * sphi4
+    th2 = np.arctan2(v, u4) - np.arctan2(k2, k1)
+    th3 = phi3 - 0.5 * pi
+    # cos/sin of psi = th2 + th3 without trig: the forearm direction is (u - a2 c2, v - a2 s2)/L
+    inv = 1.0 / r24
+    c2 = (u4 * k1 + v * k2) * inv
+    s2 = (v * k1 - u4 * k2) * inv
+    cpsi = (v - c.a2 * s2) * (1.0 / c.el)
+    spsi = (c.a2 * c2 - u4) * (1.0 / c.el)
 
-    # entries of R3_6 = R0_3^T R0_6 that the wrist needs; back shoulder negates the J1 terms
-    k1 = c1 * ax + s1 * ay
-    b1 = c1 * ay - s1 * ax
-    m1 = c1 * nx + s1 * ny
-    nb = c1 * ny - s1 * nx
-    p1 = c1 * ox + s1 * oy
-    sh_sign = np.array([1.0, 1.0, -1.0, -1.0])[:, None]
-    k4 = sh_sign * k1
-    r23 = sh_sign * b1
-    m4 = sh_sign * m1
-    r21 = sh_sign * nb
-    p4 = sh_sign * p1
-    r13 = cpsi * k4 - spsi * az
-    r33 = spsi * k4 + cpsi * az
-    r31 = spsi * m4 + cpsi * nz
-    r32 = spsi * p4 + cpsi * oz
-    r11 = cpsi * m4 - spsi * nz
-    del r32  # theta6 comes from the consistent formula below, which needs r11, r21, r31
-    s5 = np.hypot(r13, r23)
+    # entries of R3_6 = R0_3^T R0_6 (Z-Y-Z Euler angles of the wrist); back negates J1 terms
+    sh = np.array([1.0, 1.0, -1.0, -1.0])[:, None]
+    ka = sh * (c1 * ax + s1 * ay)
+    r23 = sh * (c1 * ay - s1 * ax)
+    kn = sh * (c1 * nx + s1 * ny)
+    r21 = sh * (c1 * ny - s1 * nx)
+    r13 = cpsi * ka - spsi * az
+    r33 = spsi * ka + cpsi * az
+    r31 = spsi * kn + cpsi * nz
+    r11 = cpsi * kn - spsi * nz
+    s5sq = r13 * r13 + r23 * r23
+    s5 = np.sqrt(s5sq)
     th5 = np.arctan2(s5, r33)
     th4 = np.arctan2(r23, r13)
-    th6 = np.arctan2(
-        r13 * r21 - r23 * r11,
-        r33 * (r13 * r11 + r23 * r21) - s5 * s5 * r31,
-    )
+    # theta6 from the rest of the rotation given theta4, theta5 (absorbs rounding in theta4)
+    th6 = np.arctan2(r13 * r21 - r23 * r11, r33 * (r13 * r11 + r23 * r21) - s5sq * r31)
     sing = s5 < WRIST_EPS
     if sing.any():
         idx = np.nonzero(sing)
-        t4 = (ref[:, 3] + off[3])[idx[1]]
+        t4 = ref[idx[1], 3] + c.off[3]
         c4, s4 = np.cos(t4), np.sin(t4)
         c5, s5s = np.cos(th5[idx]), np.sin(th5[idx])
         a11, a21, a31 = r11[idx], r21[idx], r31[idx]
         th4[idx] = t4
         th6[idx] = np.arctan2(c4 * a21 - s4 * a11, c5 * (c4 * a11 + s4 * a21) - s5s * a31)
 
-    # assemble theta (4 arm solutions x 2 wrists, 6 joints, n) then joint angles
-    theta = np.empty((4, 2, 6, n))
-    theta[:, :, 0, :] = th1
-    theta[2:, :, 0, :] += math.pi
-    theta[:, :, 1, :] = th2[:, None, :]
-    theta[:, :, 2, :] = th3[:, None, :]
-    theta[:, 0, 3, :] = th4
-    theta[:, 1, 3, :] = th4 + math.pi
-    theta[:, 0, 4, :] = th5
-    theta[:, 1, 4, :] = -th5
-    theta[:, 0, 5, :] = th6
-    theta[:, 1, 5, :] = th6 + math.pi
-    # wrap into [min, min + 2 pi): floor is several times cheaper than np.mod here
-    lo = (kin.wrap_low + kin.theta_offset)[None, None, :, None]
-    theta -= lo
-    turns = np.floor(theta * (1.0 / TWO_PI))
-    theta -= turns * TWO_PI
-    theta += lo - kin.theta_offset[None, None, :, None]
-    inside = np.all(
-        (theta <= (kin.q_max + LIMIT_EPS_RAD)[None, None, :, None])
-        & (theta >= (kin.q_min - LIMIT_EPS_RAD)[None, None, :, None]),
-        axis=2,
+    # joint angles: wrap each distinct value once into its window, check limits, select
+    def wrap(theta: F64, j: int) -> F64:
+        x = theta - c.lo_theta[j]
+        x -= np.floor(x * (1.0 / TWO_PI)) * TWO_PI
+        x += c.wrap_low[j]
+        return x
+
+    def inside(q: F64, j: int) -> NDArray[np.bool_]:
+        return (q >= c.q_min[j]) & (q <= c.q_max[j])
+
+    q1 = wrap(np.stack([th1, th1 + pi]), 0)  # (2, n) by shoulder
+    q2, q3 = wrap(th2, 1), wrap(th3, 2)  # (4, n) by arm solution
+    q4 = wrap(np.stack([th4, th4 + pi]), 3)  # (2, 4, n) by wrist, arm solution
+    q5 = wrap(np.stack([th5, -th5]), 4)
+    q6 = wrap(np.stack([th6, th6 + pi]), 5)
+    in1 = inside(q1, 0)
+    in23 = inside(q2, 1) & inside(q3, 2)
+    in456 = inside(q4, 3) & inside(q5, 4) & inside(q6, 5)
+    rf = ref.T
+    d1 = (q1 - rf[0]) ** 2
+    d23 = (q2 - rf[1]) ** 2 + (q3 - rf[2]) ** 2
+    d456 = (q4 - rf[3]) ** 2 + (q5 - rf[4]) ** 2 + (q6 - rf[5]) ** 2
+    cost = np.empty((N_BRANCHES, n))
+    for a in range(4):
+        s_ = a // 2
+        for w in range(2):
+            b = 2 * a + w
+            sol[b, 0] = q1[s_]
+            sol[b, 1] = q2[a]
+            sol[b, 2] = q3[a]
+            sol[b, 3] = q4[w, a]
+            sol[b, 4] = q5[w, a]
+            sol[b, 5] = q6[w, a]
+            reach_out[b] = reach2[s_]
+            lim_out[b] = in1[s_] & in23[a] & in456[w, a]
+            np.add(d1[s_], d23[a], out=cost[b])
+            cost[b] += d456[w, a]
+    valid = reach_out & lim_out
+    if b_fixed >= 0:
+        good = valid[b_fixed]
+        best = np.full(n, b_fixed, dtype=np.intp)
+    else:
+        cost[~valid] = np.inf
+        best = np.argmin(cost, axis=0)
+        good = valid.any(axis=0)
+    # gather the picked branch from the distinct values (flat indices are the cheapest gather)
+    ar = np.arange(n)
+    i_sh, i_arm, i_wa = (
+        (best // 4) * n + ar,
+        (best // 2) * n + ar,
+        ((best % 2) * 4 + best // 2) * n + ar,
     )
-    out[:] = theta.reshape(8, 6, n).transpose(2, 0, 1)
-    lim_out[:] = inside.reshape(8, n).T
-    reach_out[:] = np.repeat(reach2, 4, axis=0).T
+    pick[:, 0] = np.take(q1.reshape(-1), i_sh)
+    pick[:, 1] = np.take(q2.reshape(-1), i_arm)
+    pick[:, 2] = np.take(q3.reshape(-1), i_arm)
+    pick[:, 3] = np.take(q4.reshape(-1), i_wa)
+    pick[:, 4] = np.take(q5.reshape(-1), i_wa)
+    pick[:, 5] = np.take(q6.reshape(-1), i_wa)
+    pick[~good] = ref[~good]
+    ok[:] = good
+    br[:] = np.where(good, best, -1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -580,19 +638,27 @@ def ik_one(
     m = base_T_tool.tolist() if isinstance(base_T_tool, np.ndarray) else base_T_tool
     cache = _scalar_cache(kin)
     ref = list(near) if near is not None else cache["rest"]
+    (m0, m1, m2) = m[0], m[1], m[2]
     if tool:
-        rtf, ptf = cache["rot_tf"], cache["p_tf"]
-        r = [[sum(m[i][k] * rtf[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
-        p = [m[i][3] + sum(m[i][k] * ptf[k] for k in range(3)) for i in range(3)]
+        # flange x axis (n), z axis (a) and origin (p) from the tool pose: m @ tool_T_flange
+        (t00, t10, t20), (t02, t12, t22), (t03, t13, t23) = cache["tf_cols"]
+        nx = m0[0] * t00 + m0[1] * t10 + m0[2] * t20
+        ny = m1[0] * t00 + m1[1] * t10 + m1[2] * t20
+        nz = m2[0] * t00 + m2[1] * t10 + m2[2] * t20
+        ax = m0[0] * t02 + m0[1] * t12 + m0[2] * t22
+        ay = m1[0] * t02 + m1[1] * t12 + m1[2] * t22
+        az = m2[0] * t02 + m2[1] * t12 + m2[2] * t22
+        px = m0[0] * t03 + m0[1] * t13 + m0[2] * t23 + m0[3]
+        py = m1[0] * t03 + m1[1] * t13 + m1[2] * t23 + m1[3]
+        pz = m2[0] * t03 + m2[1] * t13 + m2[2] * t23 + m2[3]
     else:
-        r = [[m[i][j] for j in range(3)] for i in range(3)]
-        p = [m[i][3] for i in range(3)]
+        nx, ny, nz = m0[0], m1[0], m2[0]
+        ax, ay, az = m0[2], m1[2], m2[2]
+        px, py, pz = m0[3], m1[3], m2[3]
     off = cache["off"]
     d1, a1, a2, el, d6 = cache["d1"], cache["a1"], cache["a2"], cache["el"], cache["d6"]
-    qmin, qmax, wlo = cache["qmin"], cache["qmax"], cache["wlo"]
-    nx, ny, nz = r[0][0], r[1][0], r[2][0]
-    ax, ay, az = r[0][2], r[1][2], r[2][2]
-    cx, cy, cz = p[0] - d6 * ax, p[1] - d6 * ay, p[2] - d6 * az
+    qmin, qmax, wlo, lot = cache["qmin"], cache["qmax"], cache["wlo"], cache["lot"]
+    cx, cy, cz = px - d6 * ax, py - d6 * ay, pz - d6 * az
     if math.hypot(cx, cy) < SHOULDER_EPS_MM:
         th1f = ref[0] + off[0]
     else:
@@ -642,16 +708,10 @@ def ik_one(
                     th = (th1, th2, th3, th4, th5, th6)
                 else:
                     th = (th1, th2, th3, th4 + math.pi, -th5, th6 + math.pi)
-                q = []
-                inside = True
-                for j in range(6):
-                    lo = wlo[j]
-                    x = lo + (th[j] - off[j] - lo) % TWO_PI
-                    inside = inside and qmin[j] - LIMIT_EPS_RAD <= x <= qmax[j] + LIMIT_EPS_RAD
-                    q.append(x)
+                q = [wlo[j] + (th[j] - lot[j]) % TWO_PI for j in range(6)]
                 sols.append(q)
                 reach.append(ok_reach)
-                lims.append(inside)
+                lims.append(all(qmin[j] <= q[j] <= qmax[j] for j in range(6)))
     best, best_cost = -1, math.inf
     for b in range(N_BRANCHES):
         if reach[b] and lims[b]:
@@ -671,8 +731,7 @@ def _scalar_cache(kin: Kinematics) -> dict[str, Any]:
         tf = kin.tool_T_flange
         c = {
             "kin": kin,
-            "rot_tf": tf[:3, :3].tolist(),
-            "p_tf": tf[:3, 3].tolist(),
+            "tf_cols": (tf[:3, 0].tolist(), tf[:3, 2].tolist(), tf[:3, 3].tolist()),
             "off": kin.theta_offset.tolist(),
             "d1": float(kin.d[0]),
             "a1": float(kin.a[0]),
@@ -680,8 +739,9 @@ def _scalar_cache(kin: Kinematics) -> dict[str, Any]:
             "el": float(-kin.d[3]),
             "d6": float(kin.d[5]),
             "wlo": kin.wrap_low.tolist(),
-            "qmin": kin.q_min.tolist(),
-            "qmax": kin.q_max.tolist(),
+            "lot": (kin.wrap_low + kin.theta_offset).tolist(),
+            "qmin": (kin.q_min - LIMIT_EPS_RAD).tolist(),
+            "qmax": (kin.q_max + LIMIT_EPS_RAD).tolist(),
             "rest": kin.q_rest.tolist(),
         }
         _SCALAR_CACHE[key] = c
