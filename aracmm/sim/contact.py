@@ -1,0 +1,263 @@
+"""Exact first contact of a moving ball with triangles and planes (continuous collision).
+
+Pure math for the simulator: the probe's tip ball (radius r, mm) moves through a polyline of
+centre positions (one per step event of the stepped motion); :meth:`ContactWorld.first_contact`
+returns the first place where the ball touches a triangle or a plane of the world, exactly:
+for each piece ``c(t) = a + t d``, ``t`` in [0, 1], the earliest ``t`` at which the distance from
+``c(t)`` to a triangle equals r, solved in closed form against the triangle's face (a plane
+offset by r), its three edges (cylinders of radius r) and its three vertices (spheres of radius
+r). A ball that already touches at the start is reported with ``piece = 0, t = 0``.
+
+Candidates are pruned with axis-aligned boxes (the path's box, then each piece's box against each
+triangle's box, both grown by r), which is exact: a triangle outside a piece's grown box cannot
+be touched during that piece.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+F64 = NDArray[np.float64]
+
+#: Pieces examined per vectorised batch (bounds memory for long paths).
+_BATCH_PIECES = 256
+
+
+@dataclass(frozen=True)
+class Contact:
+    """The first touch along a path.
+
+    ``piece``: index i of the piece from ``centers[i]`` to ``centers[i + 1]`` during which the
+    ball first touches; ``t``: fraction of that piece; ``center``: the ball centre at the touch;
+    ``point``: the touched point of the surface; ``normal``: unit surface normal there, pointing
+    from the surface towards the ball centre; ``source``: index of the triangle (>= 0) or
+    ``-1 - k`` for plane k.
+    """
+
+    piece: int
+    t: float
+    center: F64
+    point: F64
+    normal: F64
+    source: int
+
+    @property
+    def already_touching(self) -> bool:
+        return self.piece == 0 and self.t == 0.0
+
+
+class ContactWorld:
+    """Triangles ``(M, 3, 3)`` (mm, world frame) and planes given as (point, unit normal); a
+    plane is solid on the side opposite its normal (e.g. the table top, normal +z)."""
+
+    def __init__(
+        self,
+        triangles: ArrayLike,
+        planes: list[tuple[ArrayLike, ArrayLike]] | None = None,
+    ) -> None:
+        tri = np.asarray(triangles, dtype=float).reshape(-1, 3, 3)
+        if not np.all(np.isfinite(tri)):
+            raise ValueError("triangles contain NaN or infinite values")
+        e1 = tri[:, 1] - tri[:, 0]
+        e2 = tri[:, 2] - tri[:, 0]
+        n = np.cross(e1, e2)
+        area2 = np.linalg.norm(n, axis=1)
+        keep = area2 > 1e-12  # drop degenerate triangles: their edges are other triangles' too
+        self.triangles = tri[keep]
+        self.index = np.nonzero(keep)[0]
+        self.normals = n[keep] / area2[keep, None]
+        self.lo = self.triangles.min(axis=1)
+        self.hi = self.triangles.max(axis=1)
+        self.planes = [
+            (np.asarray(p, dtype=float), np.asarray(nn, dtype=float) / np.linalg.norm(nn))
+            for p, nn in (planes or [])
+        ]
+
+    def first_contact(self, centers: ArrayLike, radius: float) -> Contact | None:
+        """The first touch of a ball of ``radius`` moving through ``(K, 3)`` centres, or None."""
+        c = np.asarray(centers, dtype=float).reshape(-1, 3)
+        if c.shape[0] == 1:
+            c = np.vstack([c, c])
+        best: Contact | None = None
+        best_key = np.inf
+        for k, (p, nn) in enumerate(self.planes):
+            hit = _plane_first(c, radius, p, nn)
+            if hit is not None:
+                i, t = hit
+                if i + t < best_key:
+                    ctr = c[i] + t * (c[i + 1] - c[i])
+                    best_key = i + t
+                    best = Contact(i, t, ctr, ctr - radius * nn, nn.copy(), -1 - k)
+        if len(self.triangles):
+            # only pieces that can still beat the best plane contact
+            last = len(c) - 1 if best is None else min(len(c) - 1, best.piece + 1)
+            hit_t = self._triangles_first(c[: last + 1], radius)
+            if hit_t is not None and hit_t[0] + hit_t[1] < best_key:
+                best = self._contact_at(c, radius, *hit_t)
+        return best
+
+    def _triangles_first(self, c: F64, r: float) -> tuple[int, float, int] | None:
+        lo_path = c.min(axis=0) - r
+        hi_path = c.max(axis=0) + r
+        cand = np.nonzero(np.all((self.hi >= lo_path) & (self.lo <= hi_path), axis=1))[0]
+        if cand.size == 0:
+            return None
+        lo_t, hi_t = self.lo[cand], self.hi[cand]
+        n_pieces = len(c) - 1
+        for s in range(0, n_pieces, _BATCH_PIECES):
+            e = min(n_pieces, s + _BATCH_PIECES)
+            a, b = c[s:e], c[s + 1 : e + 1]
+            plo = np.minimum(a, b) - r
+            phi = np.maximum(a, b) + r
+            overlap = np.all(
+                (hi_t[None] >= plo[:, None]) & (lo_t[None] <= phi[:, None]), axis=2
+            )  # (pieces, candidates)
+            pi, ti = np.nonzero(overlap)
+            if pi.size == 0:
+                continue
+            tri = self.triangles[cand[ti]]
+            t = _sweep_sphere_triangles(a[pi], b[pi] - a[pi], r, tri, self.normals[cand[ti]])
+            ok = np.isfinite(t)
+            if ok.any():
+                key = np.where(ok, pi + t, np.inf)
+                j = int(np.argmin(key))
+                return s + int(pi[j]), float(t[j]), int(cand[ti[j]])
+        return None
+
+    def _contact_at(self, c: F64, r: float, piece: int, t: float, tri_i: int) -> Contact:
+        ctr = c[piece] + t * (c[piece + 1] - c[piece])
+        q = closest_point_on_triangle(ctr, self.triangles[tri_i])
+        d = ctr - q
+        dist = float(np.linalg.norm(d))
+        normal = d / dist if dist > 1e-12 else self.normals[tri_i].copy()
+        return Contact(piece, t, ctr, q, normal, int(self.index[tri_i]))
+
+
+def _plane_first(c: F64, r: float, p: F64, n: F64) -> tuple[int, float] | None:
+    """First (piece, t) where the ball reaches the plane's solid side (signed height <= r)."""
+    h = (c - p) @ n - r
+    inside = np.nonzero(h <= 0.0)[0]
+    if inside.size == 0:
+        return None
+    k = int(inside[0])
+    if k == 0:
+        return 0, 0.0
+    h0, h1 = h[k - 1], h[k]
+    return k - 1, float(h0 / (h0 - h1))
+
+
+def _earliest_root(a: F64, b: F64, cc: F64) -> F64:
+    """Smallest root in [0, 1] of ``a t^2 + 2 b t + cc = 0`` where the value decreases through
+    zero (entering), or 0 where ``cc <= 0`` (already inside); inf where none."""
+    out = np.full(a.shape, np.inf)
+    inside = cc <= 0.0
+    out[inside] = 0.0
+    disc = b * b - a * cc
+    ok = (~inside) & (a > 1e-300) & (disc >= 0.0)
+    t = np.full(a.shape, np.inf)
+    t[ok] = (-b[ok] - np.sqrt(disc[ok])) / a[ok]
+    good = ok & (t >= 0.0) & (t <= 1.0)
+    out[good] = t[good]
+    return out
+
+
+def _sweep_sphere_triangles(a: F64, d: F64, r: float, tri: F64, n: F64) -> F64:
+    """Earliest ``t`` in [0, 1] at which a ball ``a + t d`` of radius r touches each triangle
+    (rows pair up), or inf."""
+    p0, p1, p2 = tri[:, 0], tri[:, 1], tri[:, 2]
+    best = np.full(len(a), np.inf)
+
+    # already touching at t = 0?
+    q0 = _closest_points(a, tri)
+    touching = np.sum((a - q0) ** 2, axis=1) <= r * r
+    best[touching] = 0.0
+
+    # the face: the centre crosses the plane offset by r, with the foot inside the triangle
+    s0 = np.sum((a - p0) * n, axis=1)
+    sd = np.sum(d * n, axis=1)
+    for side in (1.0, -1.0):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (side * r - s0) / sd
+        ok = (np.abs(sd) > 1e-300) & (t >= 0.0) & (t <= 1.0) & (side * s0 >= r)
+        if ok.any():
+            foot = a + t[:, None] * d - (side * r) * n
+            ok &= _inside_triangle(foot, p0, p1, p2, n)
+            best = np.where(ok & (t < best), t, best)
+
+    # the edges: infinite cylinders of radius r, foot parameter within the edge
+    for q, e in ((p0, p1 - p0), (p1, p2 - p1), (p2, p0 - p2)):
+        ee = np.sum(e * e, axis=1)
+        m = a - q
+        md = np.sum(m * e, axis=1)
+        nd = np.sum(d * e, axis=1)
+        aq = ee * np.sum(d * d, axis=1) - nd * nd
+        bq = ee * np.sum(m * d, axis=1) - md * nd
+        cq = ee * (np.sum(m * m, axis=1) - r * r) - md * md
+        t = _earliest_root(aq, bq, np.where(cq <= 0.0, np.inf, cq))
+        foot = (md + t * nd) / np.where(ee > 0, ee, 1.0)
+        ok = np.isfinite(t) & (foot >= 0.0) & (foot <= 1.0)
+        best = np.where(ok & (t < best), t, best)
+
+    # the vertices: spheres of radius r
+    dd = np.sum(d * d, axis=1)
+    for v in (p0, p1, p2):
+        m = a - v
+        cq = np.sum(m * m, axis=1) - r * r
+        t = _earliest_root(dd, np.sum(m * d, axis=1), np.where(cq <= 0.0, np.inf, cq))
+        best = np.where(t < best, t, best)
+    return best
+
+
+def _inside_triangle(x: F64, p0: F64, p1: F64, p2: F64, n: F64) -> NDArray[np.bool_]:
+    """Whether points x (in each triangle's plane) lie inside it, edges included."""
+    tol = -1e-12
+    c0 = np.sum(np.cross(p1 - p0, x - p0) * n, axis=1)
+    c1 = np.sum(np.cross(p2 - p1, x - p1) * n, axis=1)
+    c2 = np.sum(np.cross(p0 - p2, x - p2) * n, axis=1)
+    scale = np.sum(np.cross(p1 - p0, p2 - p0) * n, axis=1)
+    return (c0 >= tol * scale) & (c1 >= tol * scale) & (c2 >= tol * scale)
+
+
+def _closest_points(x: F64, tri: F64) -> F64:
+    """Closest point of each triangle to each point (rows pair up), after Ericson (2005)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    ab, ac, ap = b - a, c - a, x - a
+    d1 = np.sum(ab * ap, axis=1)
+    d2 = np.sum(ac * ap, axis=1)
+    bp = x - b
+    d3 = np.sum(ab * bp, axis=1)
+    d4 = np.sum(ac * bp, axis=1)
+    cp = x - c
+    d5 = np.sum(ab * cp, axis=1)
+    d6 = np.sum(ac * cp, axis=1)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    denom = va + vb + vc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = vb / denom
+        w = vc / denom
+        out = a + v[:, None] * ab + w[:, None] * ac  # interior
+        # edge regions
+        t_ab = d1 / (d1 - d3)
+        t_ac = d2 / (d2 - d6)
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+    m_bc = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+    out = np.where(m_bc[:, None], b + t_bc[:, None] * (c - b), out)
+    m_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    out = np.where(m_ac[:, None], a + t_ac[:, None] * ac, out)
+    m_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    out = np.where(m_ab[:, None], a + t_ab[:, None] * ab, out)
+    # vertex regions last (they win)
+    out = np.where(((d6 >= 0) & (d5 <= d6))[:, None], c, out)
+    out = np.where(((d3 >= 0) & (d4 <= d3))[:, None], b, out)
+    out = np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, out)
+    return out
+
+
+def closest_point_on_triangle(x: ArrayLike, tri: ArrayLike) -> F64:
+    """Closest point of one triangle ``(3, 3)`` to one point ``(3,)``."""
+    return _closest_points(np.asarray(x, dtype=float)[None], np.asarray(tri, dtype=float)[None])[0]
