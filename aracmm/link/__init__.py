@@ -1,0 +1,60 @@
+"""The link between the host and the board: the protocol codec (pure) and its errors.
+
+``protocol`` encodes and decodes frames and messages (docs/protocol.md); ``errors`` holds the
+exceptions, one per board error code plus the link's own (timeout, link lost, board reset,
+protocol or configuration mismatch).
+"""
+
+from aracmm.link.protocol import (
+    PROTOCOL_VERSION,
+    STOP,
+    STOP_BYTE,
+    BoardConfig,
+    Code,
+    CodeKind,
+    DecodeError,
+    Decoder,
+    Frame,
+    GlobalConfig,
+    JointConfig,
+    Message,
+    MsgType,
+    SegFlags,
+    Segments,
+    State,
+    Status,
+    StatusFlags,
+    config_hash,
+    decode_message,
+    encode,
+    encode_frame,
+    pack_segments,
+    segment_records,
+)
+
+__all__ = [
+    "PROTOCOL_VERSION",
+    "STOP",
+    "STOP_BYTE",
+    "BoardConfig",
+    "Code",
+    "CodeKind",
+    "DecodeError",
+    "Decoder",
+    "Frame",
+    "GlobalConfig",
+    "JointConfig",
+    "Message",
+    "MsgType",
+    "SegFlags",
+    "Segments",
+    "State",
+    "Status",
+    "StatusFlags",
+    "config_hash",
+    "decode_message",
+    "encode",
+    "encode_frame",
+    "pack_segments",
+    "segment_records",
+]
