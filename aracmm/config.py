@@ -2,13 +2,16 @@
 
 A config file describes one arm (see ``configs/ar3.toml``): six ``[[joint]]`` tables (standard
 DH parameters, joint limits, steps over the range, homing direction, rest angle, speed and
-acceleration limits) and a ``[probe]`` table (stylus length, tip ball, offset). Every key is
+acceleration limits), a ``[probe]`` table (stylus length, tip ball, offset) and an optional
+``[motion]`` table (tool speed and acceleration limits, straight-line tolerance, pre-send check
+thresholds; every key of it has a default, see :class:`MotionLimits`). Every other key is
 required unless marked optional below; an unknown key, a wrong type or a value out of bounds is a
 :class:`~aracmm.errors.ConfigError` whose message names the file, the key and the problem, e.g.
 ``configs/bad.toml: joint[3].max_deg: must be greater than min_deg (1.0), got -5.0``.
 Joints are numbered from 1, as J1..J6.
 
-Units: lengths in mm, angles in degrees, speeds in deg/s, accelerations in deg/s^2.
+Units: lengths in mm, angles in degrees, speeds in deg/s (mm/s for the tool), accelerations in
+deg/s^2 (mm/s^2), segment durations in ms.
 """
 
 from __future__ import annotations
@@ -93,13 +96,48 @@ class Probe:
 
 
 @dataclass(frozen=True)
+class MotionLimits:
+    """The ``[motion]`` table: limits and tolerances of planned moves (see docs/motion.md).
+
+    Tool limits bind straight lines (joint-interpolated moves obey only the joint limits);
+    every joint's own ``max_speed_deg_s`` / ``max_accel_deg_s2`` always applies as well.
+    """
+
+    #: Largest speed of the probe tip along a straight line (mm/s).
+    tool_max_speed_mm_s: float = 100.0
+    #: Largest acceleration of the probe tip along a straight line (mm/s^2).
+    tool_max_accel_mm_s2: float = 300.0
+    #: Largest angular speed of the tool's orientation along a line (deg/s).
+    tool_max_rot_speed_deg_s: float = 45.0
+    #: Largest angular acceleration of the tool's orientation along a line (deg/s^2).
+    tool_max_rot_accel_deg_s2: float = 180.0
+    #: Largest planned distance of the tip from the line between segment ends (mm).
+    line_tolerance_mm: float = 0.02
+    #: Smallest allowed conditioning of the arm (kinematics.arm_conditioning) along a line.
+    min_conditioning: float = 0.01
+    #: Largest change of any joint within one segment, and between neighbouring check
+    #: samples (a bigger jump there is a branch switch or a flip) (deg).
+    max_joint_step_deg: float = 2.0
+    #: Spacing of the pre-send check samples along a line (mm) ...
+    check_spacing_mm: float = 1.0
+    #: ... and along its rotation (deg).
+    check_spacing_deg: float = 1.0
+    #: Shortest segment (ms): bounds the segment rate the link and the board must sustain.
+    min_segment_ms: float = 10.0
+    #: Longest segment while the speed ramps up or down (ms): the firmware runs each segment
+    #: at a constant rate, so a ramp is a staircase with steps this long.
+    accel_segment_ms: float = 20.0
+
+
+@dataclass(frozen=True)
 class ArmModel:
-    """The whole arm: joints J1..J6, the probe, and where it was loaded from."""
+    """The whole arm: joints J1..J6, the probe, motion limits, and where it was loaded from."""
 
     name: str
     joints: tuple[Joint, ...]
     probe: Probe
     source: str = field(default="<memory>", compare=False)
+    motion: MotionLimits = field(default_factory=MotionLimits)
 
     @property
     def rest_deg(self) -> np.ndarray:
@@ -250,6 +288,49 @@ def _parse_probe(data: dict[str, Any], path: str) -> Probe:
     return Probe(length, tip, offset)
 
 
+def _parse_motion(data: Any, path: str) -> MotionLimits:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: motion: must be a table, got {type(data).__name__}")
+    t = _Table(data, path, "motion")
+    d = MotionLimits()
+    out = MotionLimits(
+        tool_max_speed_mm_s=t.number(
+            "tool_max_speed_mm_s", 0.0, 2000.0, lo_open=True, default=d.tool_max_speed_mm_s
+        ),
+        tool_max_accel_mm_s2=t.number(
+            "tool_max_accel_mm_s2", 0.0, 50_000.0, lo_open=True, default=d.tool_max_accel_mm_s2
+        ),
+        tool_max_rot_speed_deg_s=t.number(
+            "tool_max_rot_speed_deg_s",
+            0.0,
+            3600.0,
+            lo_open=True,
+            default=d.tool_max_rot_speed_deg_s,
+        ),
+        tool_max_rot_accel_deg_s2=t.number(
+            "tool_max_rot_accel_deg_s2",
+            0.0,
+            36_000.0,
+            lo_open=True,
+            default=d.tool_max_rot_accel_deg_s2,
+        ),
+        line_tolerance_mm=t.number("line_tolerance_mm", 1e-4, 10.0, default=d.line_tolerance_mm),
+        min_conditioning=t.number("min_conditioning", 0.0, 0.5, default=d.min_conditioning),
+        max_joint_step_deg=t.number("max_joint_step_deg", 0.01, 30.0, default=d.max_joint_step_deg),
+        check_spacing_mm=t.number("check_spacing_mm", 0.01, 50.0, default=d.check_spacing_mm),
+        check_spacing_deg=t.number("check_spacing_deg", 0.01, 30.0, default=d.check_spacing_deg),
+        min_segment_ms=t.number("min_segment_ms", 1.0, 65.0, default=d.min_segment_ms),
+        accel_segment_ms=t.number("accel_segment_ms", 1.0, 65.0, default=d.accel_segment_ms),
+    )
+    if out.accel_segment_ms < out.min_segment_ms:
+        raise t.fail(
+            "accel_segment_ms",
+            f"must be >= min_segment_ms ({out.min_segment_ms:g}), got {out.accel_segment_ms:g}",
+        )
+    t.finish()
+    return out
+
+
 def parse_model(data: dict[str, Any], path: str = "<memory>") -> ArmModel:
     """Validate a parsed TOML document and build the :class:`ArmModel`."""
     top = _Table(data, path, "")
@@ -260,8 +341,9 @@ def parse_model(data: dict[str, Any], path: str = "<memory>") -> ArmModel:
         raise ConfigError(f"{path}: joint: need exactly {N_JOINTS} [[joint]] tables, got {n}")
     joints = tuple(_parse_joint(j, path, i + 1) for i, j in enumerate(raw_joints))
     probe = _parse_probe(top.subtable("probe"), path)
+    motion = _parse_motion(top._raw("motion", {}), path)
     top.finish()
-    model = ArmModel(name, joints, probe, source=path)
+    model = ArmModel(name, joints, probe, source=path, motion=motion)
     _check_structure(model, path)
     return model
 

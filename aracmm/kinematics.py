@@ -270,6 +270,26 @@ def inverse_condition(kin: Kinematics, q: ArrayLike, *, tool: bool = True) -> F6
     return s[:, -1] / s[:, 0]
 
 
+def arm_conditioning(kin: Kinematics, q: ArrayLike) -> F64:
+    """Conditioning in [0, 1] of the positioning arm alone: ``sigma_min / sigma_max`` of the
+    ``3 x 3`` Jacobian of the wrist centre with respect to J1..J3 (all columns in mm/rad).
+
+    0 at the shoulder singularity (wrist centre on the J1 axis) and the elbow singularity (arm
+    stretched or folded), which no choice of wrist angles avoids. Unlike
+    :func:`inverse_condition` it ignores the wrist singularity (J5 = 0), which a straight line
+    may cross smoothly when its orientation needs no turn about the aligned axes (J4 and J6 then
+    keep their angles and J5 changes sign); a line that does need such a turn shows up as J4/J6
+    rates, which the planner checks separately.
+    """
+    fr = fk_frames(kin, q)
+    wc = fr[:, 6, :3, 3] - kin.d[5] * fr[:, 6, :3, 2]
+    z = fr[:, :3, :3, 2]
+    o = fr[:, :3, :3, 3]
+    j = np.swapaxes(np.cross(z, wc[:, None, :] - o), 1, 2)
+    s = np.linalg.svd(j, compute_uv=False)
+    return s[:, -1] / s[:, 0]
+
+
 @dataclass(frozen=True)
 class Singularity:
     """Distances from the three singularities of a Pieper arm, each ``(N,)``.
@@ -425,6 +445,23 @@ def ik(
     return IKResult(sol.transpose(2, 0, 1), reach.T, lim.T, pick, ok, br)
 
 
+def _singular_split(sum46: F64, ref4: F64, q_min: Sequence[float], q_max: Sequence[float]) -> F64:
+    """At the wrist singularity only q4 + q6 (``sum46``) is defined: the q4 nearest to the
+    reference's such that q4 and ``q6 = sum46 - q4`` (mod 2 pi) are both inside their limits;
+    the reference's q4 where no split fits."""
+    best = np.array(ref4, dtype=float, copy=True)
+    best_d = np.full(best.shape, np.inf)
+    for m in range(-2, 3):
+        lo = np.maximum(q_min[3], sum46 + TWO_PI * m - q_max[5])
+        hi = np.minimum(q_max[3], sum46 + TWO_PI * m - q_min[5])
+        cand = np.clip(ref4, lo, np.maximum(lo, hi))
+        d = np.abs(cand - ref4)
+        better = (lo <= hi) & (d < best_d)
+        best = np.where(better, cand, best)
+        best_d = np.where(better, d, best_d)
+    return best
+
+
 @dataclass(frozen=True)
 class _Consts:
     """Per-arm constants of the batched solver, as Python floats."""
@@ -548,10 +585,14 @@ def _solve_chunk(
     sing = s5 < WRIST_EPS
     if sing.any():
         idx = np.nonzero(sing)
-        t4 = ref[idx[1], 3] + c.off[3]
+        a11, a21 = r11[idx], r21[idx]
+        q4 = _singular_split(
+            np.arctan2(a21, a11) - c.off[3] - c.off[5], ref[idx[1], 3], c.q_min, c.q_max
+        )
+        t4 = np.where(r33[idx] > 0.0, q4, ref[idx[1], 3]) + c.off[3]
         c4, s4 = np.cos(t4), np.sin(t4)
         c5, s5s = np.cos(th5[idx]), np.sin(th5[idx])
-        a11, a21, a31 = r11[idx], r21[idx], r31[idx]
+        a31 = r31[idx]
         th4[idx] = t4
         th6[idx] = np.arctan2(c4 * a21 - s4 * a11, c5 * (c4 * a11 + s4 * a21) - s5s * a31)
 
@@ -694,7 +735,17 @@ def ik_one(
             s5 = math.hypot(r13, r23)
             th5 = math.atan2(s5, r33)
             if s5 < WRIST_EPS:
-                th4 = ref[3] + off[3]
+                q4 = ref[3]
+                if r33 > 0.0:
+                    q4 = float(
+                        _singular_split(
+                            np.array([math.atan2(r21, r11) - off[3] - off[5]]),
+                            np.array([ref[3]]),
+                            cache["qmin"],
+                            cache["qmax"],
+                        )[0]
+                    )
+                th4 = q4 + off[3]
                 c4, s4 = math.cos(th4), math.sin(th4)
                 c5, s5_ = math.cos(th5), math.sin(th5)
                 th6 = math.atan2(c4 * r21 - s4 * r11, c5 * (c4 * r11 + s4 * r21) - s5_ * r31)

@@ -430,3 +430,34 @@ def test_approach_poses_point_the_probe_and_keep_wrist_centred():
     d = np.array([[1.0, 0.0, 0.0], [0.0, 0.6, -0.8], [0.0, 0.0, 1.0]])
     p2 = tf.approach_poses(pts, d)
     assert np.allclose(p2[:, :3, 2], d / np.linalg.norm(d, axis=1, keepdims=True))
+
+
+def test_arm_conditioning_ignores_the_wrist_and_sees_elbow_and_shoulder():
+    base = np.radians([10.0, -60.0, 90.0, 20.0, 40.0, 0.0])
+    wrist0 = base.copy()
+    wrist0[4] = 0.0
+    ac = K.arm_conditioning(KIN, np.vstack([base, wrist0]))
+    assert ac[0] == pytest.approx(ac[1], rel=1e-12)  # J5 does not enter
+    assert K.inverse_condition(KIN, wrist0[None])[0] < 1e-9 < ac[1]
+    stretched = base.copy()
+    stretched[2] = 0.0  # phi3 = 0: upper arm and forearm aligned
+    assert K.arm_conditioning(KIN, stretched[None])[0] < 1e-12
+    # wrist centre on the J1 axis (as in test_wrist_centre_on_j1_axis_keeps_reference_j1)
+    a1, a2, fa = KIN.a[0], KIN.a[1], -KIN.d[3]
+    q2 = math.radians(-110.0)
+    q3 = -math.acos(-(a1 + a2 * math.cos(q2)) / fa) - q2
+    on_axis = np.array([0.3, q2, q3, 0.2, 0.5, -0.4])
+    assert K.arm_conditioning(KIN, on_axis[None])[0] < 1e-9
+
+
+def test_wrist_singularity_split_respects_the_limits():
+    """J4 + J6 = -164.5 deg at J5 = 0: keeping the reference's J4 = 0 would need J6 = -164.5,
+    outside its +-148.1 limits; the solver moves J4 just enough instead."""
+    q = np.radians([-30.0, -60.0, 100.0, -164.5, 0.0, 0.0])
+    res = K.ik(KIN, K.fk(KIN, q[None]))  # reference: the rest pose, J4 = 0
+    assert res.ok[0]
+    j = np.degrees(res.joints[0])
+    assert j[5] == pytest.approx(-148.1, abs=1e-6)  # J6 at its limit, J4 as near 0 as allowed
+    assert j[3] + j[5] == pytest.approx(-164.5, abs=1e-6)
+    sols, _, _, best = K.ik_one(KIN, K.fk(KIN, q[None])[0])
+    assert best >= 0 and np.allclose(sols[best], res.joints[0], atol=1e-9)
