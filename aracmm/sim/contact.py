@@ -15,6 +15,7 @@ be touched during that piece.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,7 +57,7 @@ class ContactWorld:
     def __init__(
         self,
         triangles: ArrayLike,
-        planes: list[tuple[ArrayLike, ArrayLike]] | None = None,
+        planes: Sequence[tuple[ArrayLike, ArrayLike]] | None = None,
     ) -> None:
         tri = np.asarray(triangles, dtype=float).reshape(-1, 3, 3)
         if not np.all(np.isfinite(tri)):
@@ -197,7 +198,7 @@ def _sweep_sphere_triangles(a: F64, d: F64, r: float, tri: F64, n: F64) -> F64:
         bq = ee * np.sum(m * d, axis=1) - md * nd
         cq = ee * (np.sum(m * m, axis=1) - r * r) - md * md
         t = _earliest_root(aq, bq, np.where(cq <= 0.0, np.inf, cq))
-        foot = (md + t * nd) / np.where(ee > 0, ee, 1.0)
+        foot = (md + np.where(np.isfinite(t), t, 0.0) * nd) / np.where(ee > 0, ee, 1.0)
         ok = np.isfinite(t) & (foot >= 0.0) & (foot <= 1.0)
         best = np.where(ok & (t < best), t, best)
 
