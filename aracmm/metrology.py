@@ -1,0 +1,206 @@
+"""Performance tests after ASME B89.4.22 / ISO 10360-12, applied to a motorised arm by agreement.
+
+Pure math: probing patterns (where to touch an artefact, from which direction) and the
+evaluation of what was measured. B89.4.22 itself covers manually operated articulated arms; the
+same artefacts and statistics are applied here to an automated one, which every report states.
+
+Sphere test (effective diameter, B89.4.22 test A / ISO 10360-5 style): the ball centres of the
+touches lie on a sphere of radius R + r (R the artefact's, r the probe's effective tip radius), so
+the fitted sphere of the centres gives ``D = D_fit - 2 r``; ``P_Size = D - D_cal`` and
+``P_Form`` is the range of the radial residuals. Per point, the paper's Table 2 "diameter
+difference" is read as ``2 (|c_i - centre| - (R_cal + r))``: twice the point's radial deviation
+from the calibrated sphere placed at the fitted centre.
+
+Single-point articulation test (B89.4.22 test B): the same point measured from several arm
+configurations. A touch probe cannot sit in a cone, so each measurement is the centre of a small
+sphere (5 touches). Reported: L_Dia (diameter of the smallest sphere enclosing the centres),
+``2 sigma`` (twice the sample standard deviation of the distances from the mean centre), the
+largest deviation from the mean, and per-axis half ranges ``(max - min) / 2``. The paper's "+-"
+figures are taken to be the largest deviation from the mean (a radius), see docs/metrology.md.
+
+Volumetric test (B89.4.22 test C): a ball bar measured in many positions; length errors
+``e = L_meas - L_cal``; reported: max |e|, range, ``2 RMS``; pass when max |e| <= MPE.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from aracmm.errors import AracmmError
+from aracmm.fitting import fit_sphere, min_enclosing_sphere
+
+F64 = NDArray[np.float64]
+
+METHOD_NOTE = (
+    "ASME B89.4.22 covers manually operated articulated arm CMMs; its artefacts and statistics "
+    "are applied here to an automated arm by agreement"
+)
+
+#: The paper's 9-point sphere pattern (Table 2), (latitude, longitude) in degrees. The table
+#: prints the fourth 45-degree longitude as 90 again; -90 is meant (four points 90 deg apart).
+PAPER_9: tuple[tuple[float, float], ...] = (
+    (0, 0), (0, 90), (0, 180), (0, -90),
+    (45, 0), (45, 90), (45, 180), (45, -90),
+    (90, 0),
+)  # fmt: skip
+
+#: 25 points after ISO 10360-5: the pole, 4 at 67.5 deg, 8 at 45 deg, 4 at 22.5 deg, 8 on the
+#: equator, each ring turned against the one above.
+ISO_25: tuple[tuple[float, float], ...] = (
+    ((90.0, 0.0),)
+    + tuple((67.5, 45.0 + 90.0 * i) for i in range(4))
+    + tuple((45.0, 22.5 + 45.0 * i) for i in range(8))
+    + tuple((22.5, 90.0 * i) for i in range(4))
+    + tuple((0.0, 22.5 + 45.0 * i) for i in range(8))
+)
+
+PATTERNS = {"9": PAPER_9, "25": ISO_25}
+
+
+class MetrologyError(AracmmError):
+    """Bad artefact parameters or too few measurements for a test."""
+
+
+@dataclass(frozen=True)
+class ProbePoint:
+    """One touch of a pattern: the surface point, the unit outward normal there, the ball centre
+    where the approach starts and where the search ends (mm)."""
+
+    lat_deg: float
+    lon_deg: float
+    surface: F64
+    normal: F64
+    start: F64
+    end: F64
+
+    @property
+    def approach(self) -> F64:
+        return -self.normal
+
+
+def sphere_pattern(
+    center: ArrayLike,
+    diameter: float,
+    tip_radius: float,
+    pattern: str = "9",
+    *,
+    azimuth_deg: float = 0.0,
+    standoff: float = 5.0,
+    overtravel: float = 3.0,
+) -> list[ProbePoint]:
+    """Touches on a sphere, each approached along the surface normal towards the centre.
+
+    Latitude 90 is the top (+z); longitude 0 points along ``azimuth_deg`` from the base +x axis.
+    The approach starts with the ball ``standoff`` mm off the surface and searches ``overtravel``
+    mm past it.
+    """
+    if not math.isfinite(diameter) or diameter <= 0:
+        raise MetrologyError(f"--diameter must be a positive length in mm, got {diameter:g}")
+    if pattern not in PATTERNS:
+        raise MetrologyError(f"--pattern must be one of {', '.join(PATTERNS)}, got {pattern!r}")
+    if standoff <= 0 or overtravel <= 0:
+        raise MetrologyError("standoff and overtravel must be positive (mm)")
+    c = np.asarray(center, dtype=float).reshape(3)
+    if not np.all(np.isfinite(c)):
+        raise MetrologyError("--center must be three finite numbers (mm)")
+    r_sph = diameter / 2.0
+    out = []
+    for lat, lon in PATTERNS[pattern]:
+        la, lo = math.radians(lat), math.radians(lon + azimuth_deg)
+        n = np.array([math.cos(la) * math.cos(lo), math.cos(la) * math.sin(lo), math.sin(la)])
+        surf = c + r_sph * n
+        start = surf + (tip_radius + standoff) * n
+        end = surf + (tip_radius - overtravel) * n
+        out.append(ProbePoint(lat, lon, surf, n, start, end))
+    return out
+
+
+@dataclass(frozen=True)
+class SphereTestResult:
+    center: F64
+    diameter: float  # tip-compensated, mm
+    p_size: float  # D - D_cal
+    p_form: float  # range of radial residuals
+    rms: float
+    point_diameter_diff: F64  # per touch: 2 * radial deviation from the calibrated sphere
+    n_points: int
+    tip_radius: float
+    calibrated_diameter: float
+
+
+def evaluate_sphere(
+    centres: ArrayLike, calibrated_diameter: float, tip_radius: float
+) -> SphereTestResult:
+    """The sphere test from the ball centres of the touches ``(n, 3)`` (n >= 4)."""
+    c = np.asarray(centres, dtype=float)
+    if c.ndim != 2 or c.shape[0] < 4:
+        raise MetrologyError(f"the sphere test needs at least 4 touches, got {len(c)}")
+    fit = fit_sphere(c)
+    d = fit.diameter - 2.0 * tip_radius
+    radial = np.linalg.norm(c - fit.center, axis=1) - (calibrated_diameter / 2.0 + tip_radius)
+    return SphereTestResult(
+        fit.center,
+        d,
+        d - calibrated_diameter,
+        fit.form,
+        fit.rms,
+        2.0 * radial,
+        len(c),
+        tip_radius,
+        calibrated_diameter,
+    )
+
+
+@dataclass(frozen=True)
+class PointTestResult:
+    mean: F64
+    l_dia: float
+    two_sigma: float
+    max_dev: float
+    half_range_xyz: F64
+    n: int
+
+
+def evaluate_point(centres: ArrayLike) -> PointTestResult:
+    """The single-point articulation test from ``(n, 3)`` measured centres (n >= 2)."""
+    c = np.asarray(centres, dtype=float)
+    if c.ndim != 2 or c.shape[0] < 2:
+        raise MetrologyError(f"the single-point test needs at least 2 measurements, got {len(c)}")
+    mean = c.mean(axis=0)
+    dev = np.linalg.norm(c - mean, axis=1)
+    _, r_enc = min_enclosing_sphere(c)
+    two_sigma = 2.0 * math.sqrt(float(np.sum(dev**2)) / (len(c) - 1))
+    return PointTestResult(
+        mean, 2.0 * r_enc, two_sigma, float(dev.max()), 0.5 * np.ptp(c, axis=0), len(c)
+    )
+
+
+@dataclass(frozen=True)
+class VolumetricResult:
+    errors: F64  # L_meas - L_cal per position, mm
+    max_abs: float
+    range: float
+    two_rms: float
+    mpe: float
+    passed: bool
+
+
+def evaluate_ballbar(
+    centres_a: ArrayLike, centres_b: ArrayLike, calibrated_length: float, mpe: float
+) -> VolumetricResult:
+    """Length errors of a ball bar from the two spheres' centres ``(m, 3)`` each."""
+    a = np.asarray(centres_a, dtype=float)
+    b = np.asarray(centres_b, dtype=float)
+    if a.shape != b.shape or a.ndim != 2 or len(a) < 1:
+        raise MetrologyError("the ball bar test needs matching pairs of sphere centres")
+    if not calibrated_length > 0 or not mpe > 0:
+        raise MetrologyError("the calibrated length and the MPE must be positive (mm)")
+    e = np.linalg.norm(b - a, axis=1) - calibrated_length
+    max_abs = float(np.max(np.abs(e)))
+    return VolumetricResult(
+        e, max_abs, float(np.ptp(e)), 2.0 * math.sqrt(float(np.mean(e**2))), mpe, max_abs <= mpe
+    )
