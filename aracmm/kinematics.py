@@ -381,6 +381,7 @@ def ik(
     branch: int | str | None = None,
     tool: bool = True,
     chunk: int = 4096,
+    small: int = 8,
 ) -> IKResult:
     """Every IK branch of ``(N, 4, 4)`` poses, the validity masks, and a pick per pose.
 
@@ -389,7 +390,9 @@ def ik(
     resolves the free angles at the shoulder and wrist singularities. ``branch`` (index or name)
     picks that branch instead, where it is valid. ``tool=False`` takes flange poses.
 
-    Large batches are solved in chunks of ``chunk`` poses (sized to stay in cache) on
+    Batches of at most ``small`` poses take the scalar path (:func:`ik_one`, no numpy
+    overhead: the planners call IK on a handful of poses very often); larger ones are solved in
+    chunks of ``chunk`` poses (sized to stay in cache) on
     :func:`_threads` threads. ``solutions``, ``reachable`` and ``within_limits`` are
     transposed views of branch-major arrays (``(8, 6, N)`` underneath), which is what makes the
     solver fast; index them as usual, or ``np.ascontiguousarray`` them if that matters.
@@ -405,6 +408,8 @@ def ik(
         b_fixed = -1
     if not np.all(np.isfinite(t)):
         raise ValueError("poses contain NaN or infinite values")
+    if n <= small:
+        return _ik_small(kin, t, ref, b_fixed, tool)
     sol = np.empty((N_BRANCHES, 6, n))
     reach = np.empty((N_BRANCHES, n), dtype=bool)
     lim = np.empty((N_BRANCHES, n), dtype=bool)
@@ -415,7 +420,7 @@ def ik(
         tf_ = kin.tool_T_flange
     else:
         tf_ = np.eye(4)
-    consts = _Consts.of(kin)
+    consts = _consts(kin)
 
     def work(s: int) -> None:
         e = min(n, s + chunk)
@@ -460,6 +465,37 @@ def _singular_split(sum46: F64, ref4: F64, q_min: Sequence[float], q_max: Sequen
         best = np.where(better, cand, best)
         best_d = np.where(better, d, best_d)
     return best
+
+
+def _ik_small(kin: Kinematics, t: F64, ref: F64, b_fixed: int, tool: bool) -> IKResult:
+    n = t.shape[0]
+    sol = np.empty((n, N_BRANCHES, 6))
+    reach = np.empty((n, N_BRANCHES), dtype=bool)
+    lim = np.empty((n, N_BRANCHES), dtype=bool)
+    pick = np.empty((n, 6))
+    ok = np.empty(n, dtype=bool)
+    br = np.empty(n, dtype=np.int8)
+    refs = ref.tolist()
+    for i in range(n):
+        s_, r_, l_, best = ik_one(kin, t[i], refs[i], tool=tool)
+        sol[i], reach[i], lim[i] = s_, r_, l_
+        if b_fixed >= 0:
+            best = b_fixed if (r_[b_fixed] and l_[b_fixed]) else -1
+        ok[i] = best >= 0
+        br[i] = best
+        pick[i] = sol[i, best] if best >= 0 else ref[i]
+    return IKResult(sol, reach, lim, pick, ok, br)
+
+
+_CONSTS: dict[int, tuple[Kinematics, _Consts]] = {}
+
+
+def _consts(kin: Kinematics) -> _Consts:
+    hit = _CONSTS.get(id(kin))
+    if hit is None or hit[0] is not kin:
+        hit = (kin, _Consts.of(kin))
+        _CONSTS[id(kin)] = hit
+    return hit[1]
 
 
 @dataclass(frozen=True)

@@ -867,7 +867,13 @@ def _derivatives(kin: K.Kinematics, line: Line, s: _Samples) -> tuple[F64, F64]:
     """dq/du from the Jacobian (exact at each sample) and d2q/du2 by differences of it."""
     jac = K.jacobian(kin, s.q)
     rhs = np.broadcast_to(line.twist(), (s.u.shape[0], 6))[..., None]
-    dq: F64 = np.asarray(np.linalg.solve(jac, rhs)[..., 0], dtype=np.float64)
+    try:
+        dq: F64 = np.asarray(np.linalg.solve(jac, rhs)[..., 0], dtype=np.float64)
+    except np.linalg.LinAlgError:
+        # a sample exactly on the wrist singularity (J5 = 0 lies on the step grid): the
+        # least-norm joint rate, which for a line the singular wrist can follow (no turn about
+        # the aligned axes) is the continuous one
+        dq = np.asarray((np.linalg.pinv(jac) @ rhs)[..., 0], dtype=np.float64)
     ddq: F64 = np.empty_like(dq)
     if s.u.shape[0] == 2:
         ddq[:] = (dq[1] - dq[0]) / (s.u[1] - s.u[0])
@@ -1037,6 +1043,51 @@ def _ratios(
     return out
 
 
+#: Spatial samples beyond which a line is refused instead of split further (a line that needs
+#: this many is passing a singularity where some joint must turn faster than any segment allows).
+_MAX_SPATIAL_SAMPLES = 4_000
+#: Shortest piece of a line (mm) that may still need splitting.
+_MIN_SPLIT_MM = 1e-3
+
+
+def _check_splittable(
+    model: ArmModel,
+    path: _Path,
+    line: Line | None,
+    u_all: F64,
+    idx: NDArray[np.intp],
+    q_all: F64,
+    n_samples: int,
+) -> None:
+    """Refuse a line whose segments cannot be made to hold the tolerance by splitting.
+
+    Near the wrist singularity a line whose orientation needs a turn about the (nearly) aligned
+    axes 4 and 6 makes J4 and J6 swing by up to half a turn over a vanishing distance; splitting
+    such a segment converges nowhere. Refused as a singularity, where it happens.
+    """
+    if line is None or not isinstance(path, _LinePath):
+        return
+    du = u_all[idx + 1] - u_all[idx]
+    tiny = du * max(line.length_mm, 1e-9) < _MIN_SPLIT_MM
+    if not tiny.any() and n_samples <= _MAX_SPATIAL_SAMPLES:
+        return
+    i = int(idx[np.argmax(tiny)]) if tiny.any() else int(idx[0])
+    d = np.abs(q_all[i + 1] - q_all[i])
+    j = int(np.argmax(d))
+    raise _refusal(
+        model,
+        path.line,
+        path.branch,
+        float(u_all[i]),
+        f"too close to the wrist singularity: J{j + 1} would have to turn "
+        f"{math.degrees(d[j]):.1f} deg within {du[np.argmax(tiny)] * line.length_mm:.2g} mm "
+        "(the line's orientation turns about the aligned axes 4 and 6); move the probe with a "
+        "joint move there, or keep its orientation constant",
+        kind="singularity",
+        joint=j + 1,
+    )
+
+
 def _plan_path(
     model: ArmModel,
     path: _Path,
@@ -1078,6 +1129,7 @@ def _plan_path(
         fail = (jstep > step) | (dev > 0.99 * tol)
         if fail.any():
             idx = np.nonzero(fail)[0]
+            _check_splittable(model, path, line, u_all, idx, q_all, len(u_s))
             k = np.maximum(
                 2,
                 np.maximum(

@@ -174,7 +174,7 @@ def test_round_trip_property(u, flange):
 )
 def test_scalar_path_agrees_with_batched(xyz, rpy):
     pose = tf.pose(np.array(xyz), np.array(rpy))
-    res = K.ik(KIN, pose)
+    res = K.ik(KIN, pose, small=0)  # force the batched path for one pose
     sols, reach, lims, best = K.ik_one(KIN, pose[0])
     # equal as angles (a value right on the +-180 deg window edge may land on either side);
     # out of reach the angles are only "finite", so compare the reachable branches
@@ -344,6 +344,23 @@ def test_bad_shapes_and_values_raise():
         K.ik(KIN, np.eye(4), branch="sideways")
     with pytest.raises(ValueError):
         K.fk(KIN, np.zeros((2, 5)))
+
+
+def test_small_batches_take_the_scalar_path_with_the_same_results():
+    rng = np.random.default_rng(12)
+    poses = K.fk(KIN, random_joints(rng, 8))
+    near = random_joints(rng, 8)
+    a = K.ik(KIN, poses, near=near)  # scalar path
+    b = K.ik(KIN, poses, near=near, small=0)  # batched path
+    r = a.reachable
+    diff = np.angle(np.exp(1j * (a.solutions[r] - b.solutions[r])))
+    assert np.max(np.abs(diff)) < 1e-9
+    assert np.array_equal(a.valid, b.valid) and np.array_equal(a.branch, b.branch)
+    assert np.allclose(a.joints, b.joints, atol=1e-9)
+    for br in range(8):
+        fa = K.ik(KIN, poses, branch=br)
+        fb = K.ik(KIN, poses, branch=br, small=0)
+        assert np.array_equal(fa.ok, fb.ok) and np.array_equal(fa.branch, fb.branch)
 
 
 def test_large_batch_threaded_equals_single_chunk():

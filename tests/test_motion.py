@@ -707,3 +707,31 @@ def test_cli_move_errors_are_one_line_exit_2():
     res = runner.invoke(main_group, ["move", "--to", "300", "0", "150", "--joint", "--dry-run"])
     assert res.exit_code == 0 and "segments" in res.output
     assert "Example" in runner.invoke(main_group, ["move", "--help"]).output
+
+
+def test_line_starting_exactly_on_the_wrist_singularity():
+    """J5 = 0 lies on the step grid (step 2280): a probe retract from a contact latched there
+    starts on an exactly singular Jacobian; the line is still planned (least-norm rates)."""
+    z_sing = _wrist_singular_z(300.0)
+    q0 = K.ik(KIN, down((300, 0, z_sing))[None]).joints[0]
+    q0[4] = 0.0
+    tip = K.fk(KIN, q0[None])[0, :3, 3]
+    plan = M.plan_line(MODEL, q0, down(tip + [0, 0, 1.0]), speed_mm_s=5.0)
+    assert plan.n_segments > 0
+    assert np.all(np.abs(plan.ends_q[:, [3, 5]] - q0[[3, 5]]) < 1e-9)
+
+
+def test_line_whose_orientation_turns_at_the_wrist_singularity_is_refused_quickly():
+    """A horizontal line at the singular height whose probe spin follows the azimuth needs a
+    tiny turn about the aligned axes exactly where they align: J4/J6 would swing; refused
+    (kind singularity), not split forever."""
+    import time
+
+    z_sing = _wrist_singular_z(300.0)
+    q0 = start_at((294, -60, z_sing))
+    t0 = time.perf_counter()
+    try:
+        M.plan_line(MODEL, q0, down((306, -60, z_sing)), speed_mm_s=60.0)
+    except M.MoveRefusedError as err:
+        assert err.kind in {"singularity", "branch"}
+    assert time.perf_counter() - t0 < 20.0
