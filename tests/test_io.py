@@ -18,7 +18,7 @@ from aracmm import shapes as S
 SETTINGS = settings(
     max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
-NIST = Path(__file__).resolve().parents[2] / "shared" / "reference" / "nist-spheres"
+NIST = Path(__file__).parent / "data" / "nist-spheres"
 if not NIST.is_dir():  # CI: shared/ lies beside the clone
     NIST = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "nist-spheres"
 

@@ -1,0 +1,1135 @@
+"""The simulated board: the firmware side of the link protocol (docs/protocol.md) in Python.
+
+:class:`SimBoard` is a byte-in, frames-out state machine with a **virtual clock**: it follows the
+specification's check orders and detail bytes exactly (sections 4, 7, 8.3, 12.2, 13.3), so that
+one conformance suite can run against it and against the real firmware. It has no I/O of its
+own; :mod:`aracmm.link.protocol_sim` puts it behind pyserial (``sim://``) and
+:mod:`aracmm.sim.pty` behind a pseudo-terminal.
+
+Time. ``now_us`` is simulated time. It advances only through :meth:`SimBoard.advance` (motion
+and homing) and :meth:`SimBoard.idle` (wall time passing while nothing moves). The transports
+advance the board *in lockstep with the host*: whenever the host waits for bytes and the board
+is moving, the board runs until it has something to say (a PROGRESS after a segment, a halt, the
+end of homing). So a host that keeps the queue fed never starves it, however slow the host is,
+and simulated motion runs much faster than real time (``uptime_ms`` and :attr:`stats` report
+simulated time).
+
+Motion. Joints move in whole steps, on the Bresenham schedule of section 8.2
+(:func:`~aracmm.link.protocol.bresenham_offsets`). The geometry of every step state of all the
+queued segments is computed in one batch (the *lookahead*, vectorised FK of the true arm) when
+the board first needs it, and checked against the world:
+
+- PROBE segments: the first contact of a ball of :meth:`TrueArm.trigger_radius` (pre-travel,
+  compliance, noise; the full tip radius in the ``ideal`` world) with the world's triangles and
+  table, exactly (:meth:`ContactWorld.first_contact`), along the stepped path; the counts of the
+  step during which it happens are latched, motion stops there (PROBE_CONTACT); a probe run that
+  starts with that ball touching halts with PROBE_ALREADY_TRIGGERED;
+- other segments: the first contact of the full-radius ball is PROBE_UNEXPECTED (a collision),
+  unless the ball was already touching when the move started (a retract from a contact) - then
+  only a new touch after the stylus was free for ``probe_rearm_ms`` counts (section 9.1 rule 4);
+- limit switches: a switch sits at each joint's homing end (active at and beyond step 0 for a
+  ``min`` switch, ``max_steps`` for a ``max`` one, in the true joint position); its becoming
+  active while RUNNING is LIMIT_HIT, ``limit_debounce_ms`` after the step that pressed it.
+
+After a probe contact, the steps the arm cannot absorb within the probe's overtravel are lost
+(:meth:`TrueArm.overshoot_lost_steps`) and stay lost: the board's counters no longer match the
+true joints, as on a real open-loop arm.
+
+Homing (section 10) is computed in closed form per joint (distances and rates of the five
+phases), not step by step. ``broken_switches`` / ``stuck_switches`` (joint masks) make a switch
+never / always read active, to provoke HOMING_FAILED.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from aracmm import kinematics as K
+from aracmm.config import ArmModel
+from aracmm.link import protocol as P
+from aracmm.link.protocol import Code, MsgType, SegFlags, State, StatusFlags
+from aracmm.sim.physics import TrueArm
+from aracmm.sim.world import World
+
+I64 = NDArray[np.int64]
+F64 = NDArray[np.float64]
+
+FW_VERSION = (1, 0, 0)
+#: steps/s the simulated firmware sustains per joint (HELLO_REPLY.max_step_rate)
+MAX_STEP_RATE = 20000
+#: PROGRESS when ``done`` changed and no board frame was sent for this long (us), section 5
+PROGRESS_GAP_US = 10_000
+_PROBE_CODES = (
+    Code.PROBE_CONTACT,
+    Code.PROBE_ALREADY_TRIGGERED,
+    Code.PROBE_NO_CONTACT,
+    Code.PROBE_UNEXPECTED,
+)
+
+
+@dataclass
+class BoardStats:
+    """What the simulated board did (simulated time, work done)."""
+
+    sim_time_us: float = 0.0  #: simulated time since the first boot
+    segments_executed: int = 0  #: segments run to their end
+    steps_issued: int = 0  #: step pulses, all joints
+    states_checked: int = 0  #: step states put through FK and the contact check
+    probe_contacts: int = 0
+    frames_in: int = 0
+    frames_out: int = 0
+    boots: int = 0
+
+
+@dataclass
+class _Seg:
+    """A queued segment with its lookahead: the step states and the first event in it."""
+
+    index: int
+    delta: I64  # (6,)
+    dur_us: int
+    flags: int
+    checked: bool = False
+    states: I64 = field(default_factory=lambda: np.zeros((0, 6), np.int64))  # (n, 6) absolute
+    dirs: F64 = field(default_factory=lambda: np.zeros((0, 6)))  # (n, 6) held directions
+    tip0: F64 = field(default_factory=lambda: np.zeros(3))
+    tip1: F64 = field(default_factory=lambda: np.zeros(3))
+    #: (tick 0..n, code, detail): halt after ``tick`` steps of this segment
+    event: tuple[int, Code, int] | None = None
+    run_dir: F64 | None = None  # approach direction of the probe run (world, unit)
+
+    @property
+    def probe(self) -> bool:
+        return bool(self.flags & SegFlags.PROBE)
+
+    @property
+    def chain(self) -> bool:
+        return bool(self.flags & SegFlags.CHAIN)
+
+    @property
+    def n_ticks(self) -> int:
+        return int(np.abs(self.delta).max())
+
+
+@dataclass
+class _Homing:
+    t_end_us: float
+    final: I64  # counters at the end
+    mask: int
+    fail: tuple[int, int] | None  # (phase, joint)
+    directions: F64
+
+
+class SimBoard:
+    """The simulated firmware (see the module docstring).
+
+    ``model``: the arm the board drives (its nominal kinematics; the true arm differs by the
+    world's error model). ``world``: what the probe can touch. Feed host bytes with
+    :meth:`receive`, take board frames from :attr:`out` (a list of encoded frames, each one
+    ``bytes``) or :meth:`take_output`, move time with :meth:`advance` / :meth:`idle`.
+    """
+
+    def __init__(
+        self,
+        model: ArmModel,
+        world: World,
+        *,
+        queue_size: int = 64,
+        rx_window: int = 256,
+        max_segments_per_frame: int = 4,
+        dedup_window: int = P.DEDUP_WINDOW,
+        boot_id: int = 1,
+        reset_cause: int = 2,
+        broken_switches: int = 0,
+        stuck_switches: int = 0,
+    ) -> None:
+        if not 1 <= queue_size <= 255:
+            raise ValueError("queue_size must be 1..255")
+        if not 64 <= rx_window <= 0xFFFF:
+            raise ValueError("rx_window must be 64..65535")
+        if not 1 <= max_segments_per_frame <= P.MAX_SEGMENTS_PER_FRAME:
+            raise ValueError("max_segments_per_frame must be 1..4")
+        self.model = model
+        self.kin: K.Kinematics = model.kinematics
+        self.world = world
+        self.true_arm = TrueArm(self.kin, world.errors, world.seed)
+        self.r_tip = float(model.probe.tip_radius_mm)
+        self.queue_size = queue_size
+        self.rx_window = rx_window
+        self.max_per_frame = max_segments_per_frame
+        self.dedup_window = dedup_window
+        self.broken_switches = broken_switches
+        self.stuck_switches = stuck_switches
+        self.max_steps = np.array([j.steps_over_range for j in model.joints], dtype=np.int64)
+        self.home_max = np.array([j.home == "max" for j in model.joints])
+        self.stats = BoardStats()
+        self.out: list[bytes] = []
+        self.now_us = 0.0
+        self.estop = False  # the E-stop input (tests set it)
+        # the physical arm starts at rest; the counters start at 0 (unreferenced)
+        rest = K.angles_to_steps(self.kin, self.kin.q_rest[None])[0]
+        self.pos = np.zeros(6, dtype=np.int64)
+        self.offset = -rest  # counters - true motor position
+        self._boot(boot_id, reset_cause)
+
+    # ---------------------------------------------------------------- boot and reset
+
+    def _boot(self, boot_id: int, reset_cause: int) -> None:
+        self.boot_id = boot_id & 0xFFFF
+        self.reset_cause = reset_cause
+        self.boot_us = self.now_us
+        self.decoder = P.Decoder()
+        self.session = False
+        self.expected = 0
+        self.results: list[tuple[int, int]] = [(0, 0)] * 16
+        self.nak_armed = True
+        self.overflow_pending = False
+        self.rx_count = 0
+        self.event_seq = 0
+        self.parts: list[bytes | None] = [None] * P.N_CONFIG_PARTS
+        self.configured = False
+        self.config_hash = 0
+        self.cfg: P.BoardConfig | None = None
+        self.enabled = False
+        self.state = State.IDLE
+        self.halt_code = Code.OK
+        self.halt_detail = 0
+        self.halt_index = 0
+        self.referenced = 0
+        # counters restart at 0: the arm did not move, so the offset absorbs it
+        self.offset = self.offset - self.pos
+        self.pos = np.zeros(6, dtype=np.int64)
+        self.planned = self.pos.copy()
+        self.next_index = 0
+        self.done = 0
+        self.queue: deque[_Seg] = deque()
+        self.tick = 0  # ticks done in queue[0]
+        self.seg_t0 = self.now_us  # start time of queue[0]
+        self.progress_pending = False
+        self.last_tx_us = -1e18
+        self.probe_record: tuple[Code, int, int, tuple[int, ...]] = (Code.OK, 0, 0, (0,) * 6)
+        self.crc_errors = self.frame_errors = self.rx_overflows = self.duplicates = 0
+        self.homing: _Homing | None = None
+        self.last_rx_us = self.now_us
+        self._r_active = self.r_tip
+        self._active_cache: tuple[Any, bool] | None = None
+        self._tip_cache: tuple[Any, F64] | None = None
+        self._la_reset()
+        self.stats.boots += 1
+        self._event(P.Boot(self._status(), P.PROTOCOL_VERSION, reset_cause, self.boot_id))
+
+    def reset(self, reset_cause: int = 4) -> None:
+        """A board reset (brown-out by default): everything but the physical arm is forgotten;
+        ``boot_id`` increments, a BOOT event follows."""
+        self._boot(self.boot_id + 1, reset_cause)
+
+    # ---------------------------------------------------------------- output
+
+    def take_output(self) -> list[bytes]:
+        out, self.out = self.out, []
+        return out
+
+    def _send(self, msg: P.Message, seq: int) -> None:
+        self.out.append(P.encode(msg, seq))
+        self.stats.frames_out += 1
+        self.last_tx_us = self.now_us
+
+    def _event(self, msg: P.Message) -> None:
+        self._send(msg, self.event_seq)
+        self.event_seq = (self.event_seq + 1) & 0xFF
+
+    def _status(self) -> P.Status:
+        f = StatusFlags(0)
+        if self.session:
+            f |= StatusFlags.SESSION
+        if self.configured:
+            f |= StatusFlags.CONFIGURED
+        if self.enabled:
+            f |= StatusFlags.ENABLED
+        if self.referenced == 0x3F:
+            f |= StatusFlags.HOMED
+        if self.probe_active():
+            f |= StatusFlags.PROBE
+        if self.estop:
+            f |= StatusFlags.ESTOP
+        if self.limits_mask():
+            f |= StatusFlags.LIMIT
+        return P.Status(
+            self.state,
+            f,
+            self.queue_size - len(self.queue),
+            self.halt_code,
+            self.rx_count & 0xFFFF,
+            self.done & 0xFFFF,
+        )
+
+    def _ack(self, seq: int, code: int, detail: int = 0) -> None:
+        self._send(P.Ack(self._status(), Code(code), detail & 0xFF), seq)
+
+    @property
+    def uptime_ms(self) -> int:
+        return int((self.now_us - self.boot_us) // 1000) & 0xFFFFFFFF
+
+    # ---------------------------------------------------------------- physical state
+
+    def motor(self, counters: I64) -> I64:
+        """True motor step positions for board counters (before lost steps and zero errors)."""
+        return counters - self.offset
+
+    def phys(self, counters: I64) -> I64:
+        """True joint positions in steps (what the limit switches see)."""
+        return counters - self.offset - self.true_arm.lost
+
+    def centers(self, counters: I64, dirs: F64 | None = None) -> F64:
+        """``(K, 3)`` true ball centres for ``(K, 6)`` counters."""
+        q = self.true_arm.joint_angles(self.motor(np.atleast_2d(counters)), dirs)
+        return self.true_arm.tool_poses(q)[:, :3, 3]
+
+    def tip_now(self) -> F64:
+        key = (self.pos.tobytes(), self.true_arm.lost.tobytes(), self.offset.tobytes())
+        if self._tip_cache is not None and self._tip_cache[0] == key:
+            return self._tip_cache[1]
+        c = self.centers(self.pos[None])[0]
+        self._tip_cache = (key, c)
+        return c
+
+    def _switch_active(self, phys: I64) -> NDArray[np.bool_]:
+        act = np.where(self.home_max, phys >= self.max_steps, phys <= 0)
+        stuck = np.array([(self.stuck_switches >> j) & 1 for j in range(6)], dtype=bool)
+        broken = np.array([(self.broken_switches >> j) & 1 for j in range(6)], dtype=bool)
+        return (act | stuck) & ~broken
+
+    def limits_mask(self) -> int:
+        a = self._switch_active(self.phys(self.pos))
+        return int(sum(1 << j for j in range(6) if a[j]))
+
+    def probe_active(self) -> bool:
+        """The probe input: the ball of the current trigger radius touches something."""
+        key = (
+            self.pos.tobytes(),
+            self.true_arm.lost.tobytes(),
+            self.offset.tobytes(),
+            self._r_active,
+        )
+        if self._active_cache is not None and self._active_cache[0] == key:
+            return self._active_cache[1]
+        c = self.tip_now()
+        with np.errstate(invalid="ignore"):
+            hit = self.world.contact.first_contact(c[None], self._r_active)
+        active = hit is not None
+        self._active_cache = (key, active)
+        return active
+
+    # ---------------------------------------------------------------- receiving
+
+    def receive(self, data: bytes) -> None:
+        """Bytes from the host, as the receive interrupt sees them: STOP bytes act at once;
+        more than ``rx_window`` bytes in one call overflow the receive ring (the excess is lost,
+        counted, and reported as RX_OVERFLOW in the next NAK)."""
+        data = bytes(data)
+        stored = len(data) - data.count(P.STOP)
+        if stored > self.rx_window:
+            keep = bytearray()
+            n = 0
+            for b in data:
+                if b == P.STOP:
+                    keep.append(b)
+                elif n < self.rx_window:
+                    keep.append(b)
+                    n += 1
+                else:
+                    self.rx_overflows = min(0xFFFF, self.rx_overflows + 1)
+                    self.overflow_pending = True
+            data = bytes(keep)
+        start = 0
+        while start < len(data):
+            end = data.find(b"\x7e", start)
+            end = len(data) if end < 0 else end + 1
+            self._piece(data[start:end])
+            start = end
+
+    def _piece(self, piece: bytes) -> None:
+        st = self.decoder.stats
+        crc0, fe0 = st.crc_errors, st.frame_errors
+        items = self.decoder.feed(piece)
+        # bytes taken from the ring (the STOP byte is never stored)
+        for it in items:
+            if it is P.STOP_BYTE:
+                self.stop()
+        self.rx_count = (self.rx_count + len(piece) - piece.count(P.STOP)) & 0xFFFF
+        bad = None
+        if st.crc_errors > crc0:
+            self.crc_errors = min(0xFFFF, self.crc_errors + 1)
+            bad = Code.BAD_CRC
+        elif st.frame_errors > fe0:
+            self.frame_errors = min(0xFFFF, self.frame_errors + 1)
+            bad = Code.BAD_FRAME
+        if bad is not None:
+            self._nak(bad)
+        for it in items:
+            if isinstance(it, P.Frame):
+                self.stats.frames_in += 1
+                self.last_rx_us = self.now_us
+                self._frame(it)
+
+    def _nak(self, reason: Code) -> None:
+        if not self.session or not self.nak_armed:
+            return
+        if self.overflow_pending:
+            reason = Code.RX_OVERFLOW
+            self.overflow_pending = False
+        self.nak_armed = False
+        self._event(P.Nak(self._status(), self.expected, reason))
+
+    def _frame(self, fr: P.Frame) -> None:
+        t, seq = fr.msg_type, fr.seq
+        if t == MsgType.HELLO:
+            if len(fr.payload) == 0:
+                self._ack(seq, Code.BAD_LENGTH, 0)
+                return
+            version = fr.payload[0]
+            ok = version == P.PROTOCOL_VERSION
+            self.session = ok
+            if ok:
+                self.expected = (seq + 1) & 0xFF
+                self.results = [(0, 0)] * 16
+                self.rx_count = 0
+                self.event_seq = 0
+                self.nak_armed = True
+            self._send(self._hello_reply(Code.OK if ok else Code.PROTOCOL_MISMATCH), seq)
+            return
+        if not self.session:
+            self._ack(seq, Code.NO_SESSION)
+            return
+        cls = P.classify_seq(self.expected, seq, self.dedup_window)
+        if cls is P.SeqClass.AHEAD:
+            self._nak(Code.OUT_OF_ORDER)
+            return
+        if cls is P.SeqClass.DUPLICATE:
+            self.duplicates = min(0xFFFF, self.duplicates + 1)
+            if P.is_query(t):
+                self._execute(fr)
+            else:
+                code, detail = self.results[seq % 16]
+                self._ack(seq, code, detail)
+            return
+        self.expected = (self.expected + 1) & 0xFF
+        self.nak_armed = True
+        self._execute(fr)
+
+    def _execute(self, fr: P.Frame) -> None:
+        t, seq = fr.msg_type, fr.seq
+        post: list[P.Message] = []
+        if not P.is_command(t) or t not in P.MESSAGE_CLASSES:
+            code, detail = Code.UNKNOWN_COMMAND, t
+        else:
+            try:
+                msg = P.decode_message(fr)
+            except P.DecodeError as exc:
+                code = exc.code
+                detail = len(fr.payload) if exc.code is Code.BAD_LENGTH else exc.detail
+            else:
+                if P.is_query(t):
+                    self._query(msg, seq)
+                    return
+                code, detail = self._action(msg, post)
+        if not P.is_query(t):
+            self.results[seq % 16] = (int(code), detail & 0xFF)
+        self._ack(seq, code, detail)
+        for ev in post:
+            self._event(ev)
+
+    # ---------------------------------------------------------------- queries
+
+    def _hello_reply(self, result: Code) -> P.HelloReply:
+        return P.HelloReply(
+            self._status(),
+            P.PROTOCOL_VERSION,
+            result,
+            FW_VERSION,
+            6,
+            self.queue_size,
+            self.max_per_frame,
+            self.dedup_window,
+            self.rx_window,
+            self.boot_id,
+            self.next_index & 0xFFFF,
+            MAX_STEP_RATE,
+            self.config_hash if self.configured else 0,
+            self.uptime_ms,
+        )
+
+    def _query(self, msg: P.Message, seq: int) -> None:
+        s = self._status()
+        if isinstance(msg, P.Ping):
+            self._send(P.Pong(s, msg.token, self.uptime_ms), seq)
+        elif isinstance(msg, P.QueryStatus):
+            self._send(
+                P.StatusReply(
+                    s,
+                    self.halt_detail,
+                    self.referenced,
+                    self.limits_mask(),
+                    self.halt_index & 0xFFFF,
+                    self.next_index & 0xFFFF,
+                    self.uptime_ms,
+                    self.config_hash if self.configured else 0,
+                    self.crc_errors,
+                    self.frame_errors,
+                    self.rx_overflows,
+                    self.duplicates,
+                ),
+                seq,
+            )
+        elif isinstance(msg, P.QueryPosition):
+            self._send(P.PositionReply(s, self.referenced, tuple(int(v) for v in self.pos)), seq)
+        elif isinstance(msg, P.QueryProbe):
+            r, count, idx, steps = self.probe_record
+            self._send(P.ProbeReply(s, r, count, idx, steps), seq)
+
+    # ---------------------------------------------------------------- actions
+
+    def _action(self, msg: P.Message, post: list[P.Message]) -> tuple[Code, int]:
+        if isinstance(msg, P.Configure):
+            return self._config(msg)
+        if isinstance(msg, P.Enable):
+            return self._enable(msg, post)
+        if isinstance(msg, P.Home):
+            return self._home(msg)
+        if isinstance(msg, P.SetPosition):
+            return self._set_position(msg)
+        if isinstance(msg, P.Clear):
+            if self.state is not State.HALTED:
+                return Code.OK, 0
+            if self.estop:
+                return Code.CLEAR_REFUSED, 0
+            self.state = State.IDLE
+            self.halt_code = Code.OK
+            self.halt_detail = 0
+            return Code.OK, 0
+        if isinstance(msg, P.Segments):
+            return self._segments(msg)
+        return Code.UNKNOWN_COMMAND, int(msg.TYPE)  # pragma: no cover
+
+    def _config(self, msg: P.Configure) -> tuple[Code, int]:
+        if self.enabled:
+            return Code.BAD_STATE, 0x80
+        code, detail = P.validate_config_part(msg.part, msg.data, MAX_STEP_RATE)
+        if code is not Code.OK:
+            return code, detail
+        self.parts[msg.part] = msg.data
+        if all(p is not None for p in self.parts):
+            parts = [p for p in self.parts if p is not None]
+            self.configured = True
+            self.config_hash = P.config_hash(b"".join(parts))
+            self.cfg = P.BoardConfig.from_parts(parts)
+        return Code.OK, 0
+
+    def _enable(self, msg: P.Enable, post: list[P.Message]) -> tuple[Code, int]:
+        if msg.on:
+            if not self.configured:
+                return Code.NOT_CONFIGURED, 0
+            if self.state is State.HALTED:
+                return Code.HALTED, 0
+            if msg.config_hash != self.config_hash:
+                return Code.CONFIG_MISMATCH, 0
+            self.enabled = True
+            return Code.OK, 0
+        if self.state in (State.RUNNING, State.HOMING):
+            self._halt(Code.DISABLED_WHILE_MOVING, defer=post)
+        self.enabled = False
+        self.referenced = 0
+        return Code.OK, 0
+
+    def _home(self, msg: P.Home) -> tuple[Code, int]:
+        if not self.configured:
+            return Code.NOT_CONFIGURED, 0
+        if self.state is State.HALTED:
+            return Code.HALTED, 0
+        if self.state is not State.IDLE:
+            return Code.BAD_STATE, int(self.state)
+        if not self.enabled:
+            return Code.MOTORS_DISABLED, 0
+        seen = 0
+        ended = False
+        stages = []
+        for k, m in enumerate(msg.stages):
+            if m == 0:
+                ended = True
+                continue
+            if (m & 0xC0) or (m & seen) or ended:
+                return Code.BAD_ARGUMENT, k
+            seen |= m
+            stages.append(m)
+        if msg.stages[0] == 0:
+            return Code.BAD_ARGUMENT, 0
+        self.referenced &= ~seen
+        self.homing = self._plan_homing(stages)
+        self.state = State.HOMING
+        return Code.OK, 0
+
+    def _set_position(self, msg: P.SetPosition) -> tuple[Code, int]:
+        if not self.configured:
+            return Code.NOT_CONFIGURED, 0
+        if self.state in (State.RUNNING, State.HOMING):
+            return Code.BAD_STATE, int(self.state)
+        if msg.mask & 0xC0:
+            return Code.BAD_ARGUMENT, 0
+        for j in range(6):
+            if msg.mask & (1 << j) and not 0 <= msg.steps[j] <= self.max_steps_cfg[j]:
+                return Code.BAD_ARGUMENT, 1 + 4 * j
+        for j in range(6):
+            if msg.mask & (1 << j):
+                new = int(msg.steps[j])
+                self.offset[j] += new - self.pos[j]
+                self.pos[j] = new
+        self.planned = self.pos.copy()
+        self.referenced |= msg.mask
+        self._la_reset()
+        return Code.OK, 0
+
+    @property
+    def max_steps_cfg(self) -> I64:
+        assert self.cfg is not None
+        return np.array([j.max_steps for j in self.cfg.joints], dtype=np.int64)
+
+    @property
+    def max_rate_cfg(self) -> I64:
+        assert self.cfg is not None
+        return np.array([j.max_rate for j in self.cfg.joints], dtype=np.int64)
+
+    def _segments(self, msg: P.Segments) -> tuple[Code, int]:
+        if not self.configured:
+            return Code.NOT_CONFIGURED, 0
+        if self.state is State.HALTED:
+            return Code.HALTED, 0
+        if self.state is State.HOMING:
+            return Code.BAD_STATE, int(self.state)
+        if not self.enabled:
+            return Code.MOTORS_DISABLED, 0
+        if self.referenced != 0x3F:
+            return Code.NOT_HOMED, 0x3F & ~self.referenced
+        if msg.first_index != self.next_index & 0xFFFF:
+            return Code.SEGMENT_INDEX, self.next_index & 0xFF
+        free = self.queue_size - len(self.queue)
+        if msg.count > free:
+            return Code.QUEUE_FULL, free
+        rec = msg.array
+        code, detail, after = P.validate_segments(
+            rec, self.planned, self.max_steps_cfg, self.max_rate_cfg
+        )
+        if code is not Code.OK:
+            return code, detail
+        for k in range(msg.count):
+            self.queue.append(
+                _Seg(
+                    (self.next_index + k) & 0xFFFF,
+                    rec["steps"][k].astype(np.int64),
+                    int(rec["duration_us"][k]),
+                    int(rec["flags"][k]),
+                )
+            )
+        self.next_index = (self.next_index + msg.count) & 0xFFFF
+        self.planned = after
+        if self.state is State.IDLE:
+            self.state = State.RUNNING
+            self.tick = 0
+            self.seg_t0 = self.now_us
+        return Code.OK, 0
+
+    # ---------------------------------------------------------------- halts
+
+    def stop(self) -> None:
+        """The STOP byte (section 11.3)."""
+        if self.state is State.HALTED:
+            return
+        self._halt(Code.STOPPED)
+
+    def set_estop(self, active: bool) -> None:
+        """The E-stop input (section 11.4; only monitored if ESTOP_PRESENT is configured, but
+        the simulator always honours it)."""
+        self.estop = bool(active)
+        if active:
+            if self.state is State.HALTED:
+                self.halt_code = Code.ESTOP
+                self.halt_detail = 0
+                self.enabled = False
+                self.referenced = 0
+                self._event(
+                    P.AlarmEvent(
+                        self._status(), Code.ESTOP, 0, self.halt_index, tuple(self.pos.tolist())
+                    )
+                )
+            else:
+                self._halt(Code.ESTOP)
+
+    def inject_alarm(self, code: Code, detail: int = 0) -> None:
+        """Halt with any code (e.g. INTERNAL or WATCHDOG) as if the firmware had raised it."""
+        self._halt(Code(code), detail)
+
+    def _halt(
+        self,
+        code: Code,
+        detail: int = 0,
+        *,
+        seg_index: int | None = None,
+        latched: I64 | None = None,
+        defer: list[P.Message] | None = None,
+    ) -> None:
+        if self.state is State.HALTED:
+            return
+        if seg_index is None:
+            seg_index = self.queue[0].index if self.queue else self.next_index
+        self.done = self.next_index
+        self.queue.clear()
+        self.homing = None
+        self.planned = self.pos.copy()
+        self.state = State.HALTED
+        self.halt_code = code
+        self.halt_detail = detail
+        self.halt_index = seg_index
+        self.progress_pending = False
+        if code in (Code.ESTOP, Code.DISABLED_WHILE_MOVING):
+            self.referenced = 0
+        if code is Code.ESTOP:
+            self.enabled = False
+        self._la_reset()
+        steps = tuple(int(v) for v in (latched if latched is not None else self.pos))
+        if code in _PROBE_CODES:
+            count = (self.probe_record[1] + 1) & 0xFF
+            self.probe_record = (code, count, seg_index, steps)
+            ev: P.Message = P.ProbeEvent(self._status(), code, count, seg_index, steps)
+        else:
+            ev = P.AlarmEvent(self._status(), code, detail, seg_index, steps)
+        if defer is not None:
+            defer.append(ev)
+        else:
+            self._event(ev)
+
+    # ---------------------------------------------------------------- time
+
+    def idle(self, dt_us: float) -> None:
+        """Wall time passing: the clock moves only while nothing moves (else see advance)."""
+        if self.state not in (State.RUNNING, State.HOMING) and dt_us > 0:
+            self.now_us += dt_us
+            self.stats.sim_time_us += dt_us
+
+    @property
+    def moving(self) -> bool:
+        return self.state in (State.RUNNING, State.HOMING)
+
+    def advance(self, budget_us: float = math.inf, *, until_output: bool = True) -> None:
+        """Run motion for at most ``budget_us`` of simulated time, stopping as soon as a frame
+        has been produced (``until_output``) or nothing moves any more."""
+        t_end = self.now_us + budget_us
+        n_out = len(self.out)
+        wd = self.cfg.global_.watchdog_ms * 1000.0 if self.cfg is not None else 0.0
+        while self.moving and self.now_us < t_end:
+            if wd and self.now_us >= self.last_rx_us + wd:
+                self._halt(Code.WATCHDOG)
+                break
+            if wd:
+                t_end = min(t_end, max(self.now_us, self.last_rx_us + wd))
+            if self.state is State.HOMING:
+                self._advance_homing(t_end)
+            else:
+                self._advance_segment(t_end)
+            if until_output and len(self.out) > n_out:
+                break
+            if wd and self.moving and self.now_us >= self.last_rx_us + wd:
+                self._halt(Code.WATCHDOG)
+                break
+
+    def _clock(self, t_us: float) -> None:
+        self.stats.sim_time_us += t_us - self.now_us
+        self.now_us = t_us
+
+    def _advance_segment(self, t_end: float) -> None:
+        seg = self.queue[0]
+        if not seg.checked:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                self._lookahead()
+        n = seg.n_ticks
+        ev = seg.event
+        t_tick = seg.dur_us / n if n else 0.0
+        stop_tick = ev[0] if ev is not None else n
+        t_stop = self.seg_t0 + (stop_tick * t_tick if ev is not None else seg.dur_us)
+        if t_end < t_stop:  # the budget ends first
+            k = math.floor((t_end - self.seg_t0) / t_tick + 1e-9) if n else 0
+            self._move_to(seg, max(self.tick, min(stop_tick, k)))
+            self._clock(t_end)
+            return
+        self._move_to(seg, stop_tick)
+        self._clock(t_stop)
+        if ev is not None:
+            _, code, detail = ev
+            if code is Code.PROBE_CONTACT:
+                self._overshoot(seg)
+                self.stats.probe_contacts += 1
+            self._halt(code, detail, seg_index=seg.index, latched=self.pos.copy())
+            return
+        # the segment ends
+        self.queue.popleft()
+        self.done = (self.done + 1) & 0xFFFF
+        self.stats.segments_executed += 1
+        self.tick = 0
+        self.seg_t0 = t_stop
+        nxt = self.queue[0] if self.queue else None
+        if seg.probe and (not seg.chain or (nxt is not None and not nxt.probe)):
+            self._halt(Code.PROBE_NO_CONTACT, seg_index=seg.index)
+            return
+        if nxt is None:
+            if seg.chain:
+                self._halt(Code.QUEUE_UNDERRUN, seg_index=self.next_index)
+                return
+            self.state = State.IDLE
+            self.progress_pending = False
+            self._event(P.Progress(self._status()))
+            return
+        if self.now_us - self.last_tx_us >= PROGRESS_GAP_US:
+            self.progress_pending = False
+            self._event(P.Progress(self._status()))
+        else:
+            self.progress_pending = True
+
+    def _move_to(self, seg: _Seg, k: int) -> None:
+        if k <= self.tick:
+            return
+        self.stats.steps_issued += int(np.abs(seg.states[k - 1] - self.pos).sum())
+        self.pos = seg.states[k - 1].copy()
+        if np.any(self.true_arm.backlash):
+            self.true_arm.direction = seg.dirs[k - 1].copy()
+        self.tick = k
+        if k == seg.n_ticks:  # the lookahead knows the centre there
+            key = (self.pos.tobytes(), self.true_arm.lost.tobytes(), self.offset.tobytes())
+            self._tip_cache = (key, seg.tip1)
+
+    def _overshoot(self, seg: _Seg) -> None:
+        if seg.run_dir is None:
+            return
+        speed = float(np.linalg.norm(seg.tip1 - seg.tip0)) / (seg.dur_us * 1e-6)
+        q = self.true_arm.joint_angles(self.motor(self.pos[None]))[0]
+        self.true_arm.overshoot_lost_steps(q, speed, seg.run_dir)
+
+    # ---------------------------------------------------------------- the lookahead
+
+    def _la_reset(self) -> None:
+        self.la_pos = self.pos.copy()
+        self.la_dir = self.true_arm.direction.copy()
+        #: the run the last checked segment belongs to: (probe?, radius, direction, chained?)
+        self.la_run: tuple[bool, float, F64 | None, bool] | None = None
+        #: non-probe runs: the ball touches, or touched until this time (us, relative)
+        self.la_touching: bool | None = None
+        for s in getattr(self, "queue", ()):
+            s.checked = False
+
+    def _lookahead(self) -> None:
+        """Compute the step states of every unchecked queued segment and find the first event
+        among them (one batch: FK of all states at once, one contact query per run)."""
+        segs = [s for s in self.queue if not s.checked]
+        if not segs:
+            return
+        blocks = []
+        start = self.la_pos
+        owner = []
+        for s in segs:
+            n = s.n_ticks
+            if n:
+                st = start + P.bresenham_offsets(s.delta, np.arange(1, n + 1))
+                blocks.append(st)
+                start = st[-1]
+            owner.append(n)
+        states = np.concatenate(blocks) if blocks else np.zeros((0, 6), np.int64)
+        prev = np.vstack([self.la_pos[None], states])  # index 0 = before the batch
+        dirs: F64 | None = None
+        all_dirs = np.zeros((len(states), 6))
+        if np.any(self.true_arm.backlash) and len(states):
+            raw = np.sign(np.diff(prev, axis=0)).astype(float)
+            all_dirs = _ffill(raw, self.la_dir)
+            dirs = np.vstack([self.la_dir[None], all_dirs])
+        centers = self.centers(prev, dirs)
+        self.stats.states_checked += len(prev)
+        offs = np.concatenate([[0], np.cumsum(owner)]).astype(np.int64)
+        for i, s in enumerate(segs):
+            a, b = int(offs[i]), int(offs[i + 1])
+            s.states = states[a:b]
+            s.dirs = all_dirs[a:b]
+            s.tip0, s.tip1 = centers[a], centers[b]
+            s.checked = True
+        # the first contact event, run by run
+        best: tuple[int, int, Code] | None = None  # (batch state index, segment, code)
+        i = 0
+        while i < len(segs):
+            kind = segs[i].probe
+            j = i
+            while j + 1 < len(segs) and segs[j + 1].probe == kind and (not kind or segs[j].chain):
+                j += 1
+            a, b = int(offs[i]), int(offs[j + 1])
+            cont = (
+                i == 0
+                and self.la_run is not None
+                and self.la_run[0] == kind
+                and (not kind or self.la_run[3])
+            )
+            hit = self._check_run(segs[i : j + 1], centers[a : b + 1], prev[a], kind, cont)
+            if hit is not None:
+                rel, code = hit
+                if rel == 0:  # at the start of the run (already triggered)
+                    best = (a, i, code)
+                else:
+                    idx = a + rel
+                    best = (idx, int(np.searchsorted(offs, idx, side="left")) - 1, code)
+                break
+            i = j + 1
+        # limit switches along the path (only the debounced change to active counts)
+        active = self._switch_active(self.phys(prev))
+        edges = active[1:] & ~active[:-1]
+        if edges.any():
+            e = int(np.argmax(edges.any(axis=1)))  # transition prev[e] -> prev[e + 1]
+            deb = (self.cfg.global_.limit_debounce_ms if self.cfg is not None else 3) * 1000.0
+            times = self._run_times(segs)
+            later = np.nonzero(times >= times[e + 1] + deb)[0]
+            idx = int(later[0]) if later.size else len(times) - 1
+            idx = max(idx, 1)
+            if best is None or idx < best[0] or (idx == best[0] and best[0] == 0):
+                seg_i = int(np.searchsorted(offs, idx, side="left")) - 1
+                segs[seg_i].event = (
+                    idx - int(offs[seg_i]),
+                    Code.LIMIT_HIT,
+                    int(np.argmax(edges[e])),
+                )
+                best = None
+        if best is not None:
+            idx, seg_i, code = best
+            tick = 0 if code is Code.PROBE_ALREADY_TRIGGERED else idx - int(offs[seg_i])
+            segs[seg_i].event = (tick, code, 0)
+        self.la_pos = states[-1].copy() if len(states) else self.la_pos
+        if dirs is not None:
+            self.la_dir = all_dirs[-1].copy()
+
+    def _check_run(
+        self, segs: list[_Seg], centers: F64, start: I64, probe: bool, cont: bool
+    ) -> tuple[int, Code] | None:
+        """First event of one run of the batch. ``centers[0]`` is the state before the run
+        (counters ``start``), ``centers[k]`` its k-th step state. Returns ``(k, code)``: the
+        event happens on reaching state k (0: before the run moves)."""
+        contact = self.world.contact
+        if probe:
+            if cont and self.la_run is not None:
+                radius, run_dir = self.la_run[1], self.la_run[2]
+            else:
+                d = centers[-1] - centers[0]
+                nd = float(np.linalg.norm(d))
+                run_dir = d / nd if nd > 1e-12 else np.array([0.0, 0.0, -1.0])
+                q0 = self.true_arm.joint_angles(self.motor(start[None]))[0]
+                # the cruise speed of the run sets how far the arm goes during the trigger delay
+                speed = max(
+                    float(np.linalg.norm(sg.tip1 - sg.tip0)) / max(sg.dur_us * 1e-6, 1e-9)
+                    for sg in segs
+                )
+                radius = self.true_arm.trigger_radius(self.r_tip, q0, run_dir, speed)
+                self._r_active = radius
+                self._active_cache = None
+            for s in segs:
+                s.run_dir = run_dir
+            self.la_run = (True, radius, run_dir, segs[-1].chain)
+            with np.errstate(invalid="ignore"):
+                hit = contact.first_contact(centers, radius)
+            if hit is None:
+                return None
+            if hit.already_touching and not cont:
+                return 0, Code.PROBE_ALREADY_TRIGGERED
+            return hit.piece + 1, Code.PROBE_CONTACT
+        # non-probe run: a touch is a collision, unless the stylus was already deflected
+        self.la_run = (False, self.r_tip, None, segs[-1].chain)
+        r = self.r_tip
+        rearm_us = (self.cfg.global_.probe_rearm_ms if self.cfg is not None else 20) * 1000.0
+        times = self._run_times(segs)
+        touching = self.la_touching if cont else None
+        base = 0
+        for _ in range(16):
+            c = centers[base:]
+            if touching is None:
+                touching = bool(_touching(contact, c[:1], r)[0])
+            if not touching:
+                hit = contact.first_contact(c, r)
+                if hit is None:
+                    self.la_touching = False
+                    return None
+                return base + hit.piece + 1, Code.PROBE_UNEXPECTED
+            free = _first_free(contact, c, r)
+            if free is None:
+                self.la_touching = True
+                return None
+            base += free
+            hit = contact.first_contact(centers[base:], r)
+            if hit is None:
+                self.la_touching = False
+                return None
+            k = base + hit.piece + 1
+            if times[k] - times[base] >= rearm_us:
+                return k, Code.PROBE_UNEXPECTED
+            base = k  # chatter within probe_rearm_ms: ignored, still deflected
+            touching = True
+        return None  # pragma: no cover
+
+    @staticmethod
+    def _run_times(segs: list[_Seg]) -> F64:
+        """Times (us, from the run start) of state 0 (start) and every step state."""
+        out: list[F64] = [np.zeros(1)]
+        t = 0.0
+        for s in segs:
+            n = s.n_ticks
+            if n:
+                out.append(t + np.arange(1, n + 1, dtype=np.float64) * (s.dur_us / n))
+            t += s.dur_us
+        return np.concatenate(out)
+
+    # ---------------------------------------------------------------- homing
+
+    def _plan_homing(self, stages: list[int]) -> _Homing:
+        assert self.cfg is not None
+        debounce = self.cfg.global_.limit_debounce_ms
+        final = self.pos.copy()
+        phys_all = self.phys(self.pos)
+        t = self.now_us
+        mask = 0
+        directions = self.true_arm.direction.copy()
+        broken = self.broken_switches
+        stuck = self.stuck_switches
+        for m in stages:
+            t_stage = 0.0
+            fail: tuple[float, int, int] | None = None
+            for j in range(6):
+                if not m & (1 << j):
+                    continue
+                jc = self.cfg.joints[j]
+                toward = 1 if jc.home_to_max else -1
+                trip = int(self.max_steps[j]) if self.home_max[j] else 0
+                fast, slow, back, travel = (
+                    jc.home_fast_rate,
+                    jc.home_slow_rate,
+                    jc.home_backoff,
+                    jc.home_max_travel,
+                )
+                p = int(phys_all[j])
+                tj = 0.0
+
+                def active(x: int, j: int = j, trip: int = trip, toward: int = toward) -> bool:
+                    if (broken >> j) & 1:
+                        return False
+                    if (stuck >> j) & 1:
+                        return True
+                    return (x - trip) * toward >= 0
+
+                if active(p):  # phase 1: move off
+                    if (stuck >> j) & 1:
+                        tj += travel / fast
+                        fail = fail or (t + tj * 1e6, 1, j)
+                        continue
+                    dist = abs(p - trip) + 1 + back
+                    if dist > travel:
+                        tj += travel / fast
+                        fail = fail or (t + tj * 1e6, 1, j)
+                        continue
+                    tj += dist / fast
+                    p -= toward * dist
+                # phase 2: fast approach
+                dist = abs(trip - p)
+                if (broken >> j) & 1 or dist > travel:
+                    tj += travel / fast
+                    cand = (t + tj * 1e6, 2, j)
+                    fail = cand if fail is None or cand[0] < fail[0] else fail
+                    continue
+                ovs_f = int(fast * max(0, debounce - 1) / 1000)
+                tj += (dist + ovs_f) / fast
+                # phase 3: back off; phase 4: slow approach
+                if back <= ovs_f:
+                    cand = (t + tj * 1e6, 3, j)
+                    fail = cand if fail is None or cand[0] < fail[0] else fail
+                    continue
+                tj += back / fast + (back - ovs_f) / slow
+                ovs_s = int(slow * max(0, debounce - 1) / 1000)
+                tj += (ovs_s + back) / slow
+                final[j] = jc.home_steps + toward * ovs_s - toward * back
+                directions[j] = -toward
+                t_stage = max(t_stage, tj)
+            if fail is not None:
+                return _Homing(fail[0], final, mask, (fail[1], fail[2]), directions)
+            mask |= m
+            t += t_stage * 1e6
+        return _Homing(t, final, mask, None, directions)
+
+    def _advance_homing(self, t_end: float) -> None:
+        h = self.homing
+        assert h is not None
+        if t_end < h.t_end_us:
+            self._clock(t_end)
+            return
+        self._clock(h.t_end_us)
+        if h.fail is not None:
+            phase, j = h.fail
+            self._halt(Code.HOMING_FAILED, (phase << 4) | j)
+            return
+        self.true_arm.home(h.directions)
+        assert self.cfg is not None
+        for j in range(6):
+            if h.mask & (1 << j):
+                # the switch defines the reference: counters = home_steps where it trips
+                trip = int(self.max_steps[j]) if self.home_max[j] else 0
+                self.offset[j] = self.cfg.joints[j].home_steps - trip
+                self.pos[j] = h.final[j]
+        self.true_arm.lost[:] = 0
+        self.referenced |= h.mask
+        self.planned = self.pos.copy()
+        self.homing = None
+        self.state = State.IDLE
+        self._la_reset()
+        self._active_cache = None
+        self._event(P.HomedEvent(self._status(), self.referenced))
+
+
+# ------------------------------------------------------------------------------ helpers
+
+
+def _ffill(raw: F64, initial: F64) -> F64:
+    """Replace zeros (joint not moving) by the last non-zero direction before them."""
+    k = raw.shape[0]
+    idx = np.where(raw != 0.0, np.arange(k)[:, None], -1)
+    np.maximum.accumulate(idx, axis=0, out=idx)
+    return np.where(idx >= 0, raw[np.maximum(idx, 0), np.arange(raw.shape[1])], initial)
+
+
+def _touching(contact: Any, centers: F64, r: float) -> NDArray[np.bool_]:
+    """Whether a ball of radius r at each centre ``(K, 3)`` touches the world (vectorised)."""
+    out = np.zeros(len(centers), dtype=bool)
+    for p, n in contact.planes:
+        out |= (centers - p) @ n <= r
+    if len(contact.triangles) and len(centers):
+        from aracmm.sim.contact import _closest_points
+
+        lo = centers.min(axis=0) - r
+        hi = centers.max(axis=0) + r
+        cand = np.nonzero(np.all((contact.hi >= lo) & (contact.lo <= hi), axis=1))[0]
+        if cand.size:
+            tri = contact.triangles[cand]
+            for i in np.nonzero(~out)[0]:
+                q = _closest_points(np.broadcast_to(centers[i], (len(tri), 3)), tri)
+                out[i] = bool(np.min(np.sum((q - centers[i]) ** 2, axis=1)) <= r * r)
+    return out
+
+
+def _first_free(contact: Any, centers: F64, r: float, block: int = 16) -> int | None:
+    """Index of the first centre at which the ball no longer touches the world, or None."""
+    for s in range(0, len(centers), block):
+        t = _touching(contact, centers[s : s + block], r)
+        free = np.nonzero(~t)[0]
+        if free.size:
+            return s + int(free[0])
+    return None

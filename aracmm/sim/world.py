@@ -1,0 +1,170 @@
+"""The simulated world: the table, the objects on it (real STL meshes placed by a pose), and
+which error model the simulated arm has.
+
+A world is a TOML file (``configs/sim/*.toml``)::
+
+    name = "wing"
+    table_z_mm = 0.0          # the table top in the arm's base frame (optional, default 0)
+    errors = "ideal"          # an error preset of aracmm.sim.physics (ideal, realistic)
+    seed = 1                  # seeds the true arm's kinematic errors and the trigger noise
+
+    [[object]]
+    name = "wing"
+    mesh = "../../examples/wing/naca6409.stl"   # relative to this file
+    position_mm = [250.0, -75.0, 0.0]
+    rotation_deg = [0.0, 0.0, 0.0]              # RX RY RZ, fixed-axis X-Y-Z
+
+    [error_overrides]         # optional: any ErrorModel field, e.g.
+    trigger_noise_mm = 0.001
+
+Validated like the arm model: an unknown key, a wrong type or a bad value is one line naming the
+file, the key and the problem.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from aracmm import transforms as tf
+from aracmm.config import _Table
+from aracmm.errors import ConfigError
+from aracmm.sim.contact import ContactWorld
+from aracmm.sim.physics import PRESETS, ErrorModel
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class WorldObject:
+    name: str
+    mesh_path: str
+    base_T_object: F64  # (4, 4)
+    triangles: F64  # (M, 3, 3) in the base frame, mm
+
+
+@dataclass(frozen=True)
+class World:
+    name: str
+    table_z_mm: float
+    objects: tuple[WorldObject, ...]
+    errors: ErrorModel
+    error_preset: str
+    seed: int
+    source: str = "<memory>"
+    contact: ContactWorld = field(init=False, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        tris = (
+            np.concatenate([o.triangles for o in self.objects])
+            if self.objects
+            else np.zeros((0, 3, 3))
+        )
+        planes = [(np.array([0.0, 0.0, self.table_z_mm]), np.array([0.0, 0.0, 1.0]))]
+        object.__setattr__(self, "contact", ContactWorld(tris, planes))
+
+    def with_errors(self, preset: str | None = None, seed: int | None = None) -> World:
+        """The same objects with another error preset and/or seed."""
+        errors = self.errors
+        name = self.error_preset
+        if preset is not None:
+            if preset not in PRESETS:
+                raise ConfigError(
+                    f"unknown error preset {preset!r}; choose one of {', '.join(PRESETS)}"
+                )
+            errors, name = PRESETS[preset], preset
+        return World(
+            self.name,
+            self.table_z_mm,
+            self.objects,
+            errors,
+            name,
+            self.seed if seed is None else seed,
+            self.source,
+        )
+
+
+def empty_world(errors: str = "ideal", seed: int = 0) -> World:
+    """Just the table at z = 0."""
+    return World("empty", 0.0, (), PRESETS[errors], errors, seed)
+
+
+def load_world(path: str | Path) -> World:
+    """Read and validate a world file; meshes are read with :func:`aracmm.io.read_stl`."""
+    from aracmm.io import read_mesh
+
+    p = Path(path)
+    shown = str(p)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{shown}: no such world file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{shown}: cannot read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{shown}: TOML syntax error: {exc}") from None
+    top = _Table(data, shown, "")
+    name = top.string("name")
+    table_z = top.number("table_z_mm", -2000.0, 2000.0, default=0.0)
+    preset = top.string("errors", tuple(PRESETS))
+    seed = int(top.number("seed", 0, 2**32 - 1, default=0))
+    raw_objects = top._raw("object", [])
+    overrides_raw = top._raw("error_overrides", {})
+    top.finish()
+    if not isinstance(raw_objects, list):
+        raise ConfigError(f"{shown}: object: must be an array of [[object]] tables")
+    objects = []
+    for i, raw in enumerate(raw_objects):
+        if not isinstance(raw, dict):
+            raise ConfigError(f"{shown}: object[{i + 1}]: must be a table")
+        t = _Table(raw, shown, f"object[{i + 1}]")
+        oname = t.string("name")
+        mesh_rel = t.string("mesh")
+        pos = t.vector3("position_mm", 5000.0, (0.0, 0.0, 0.0))
+        rot = t.vector3("rotation_deg", 360.0, (0.0, 0.0, 0.0))
+        t.finish()
+        mesh_path = (p.parent / mesh_rel).resolve()
+        mesh = read_mesh(mesh_path)
+        pose = tf.pose(np.array(pos), np.radians(np.array(rot)))[0]
+        tri = mesh.triangles @ pose[:3, :3].T + pose[:3, 3]
+        objects.append(WorldObject(oname, str(mesh_path), pose, tri))
+    errors = PRESETS[preset]
+    if not isinstance(overrides_raw, dict):
+        raise ConfigError(f"{shown}: error_overrides: must be a table")
+    if overrides_raw:
+        errors = _apply_overrides(errors, overrides_raw, shown)
+    return World(name, table_z, tuple(objects), errors, preset, seed, shown)
+
+
+def _apply_overrides(errors: ErrorModel, raw: dict[str, Any], path: str) -> ErrorModel:
+    kw: dict[str, Any] = {}
+    for key, value in raw.items():
+        where = f"{path}: error_overrides.{key}"
+        if not hasattr(errors, key):
+            raise ConfigError(f"{where}: unknown error term")
+        current = getattr(errors, key)
+        if isinstance(current, tuple):
+            if (
+                not isinstance(value, list)
+                or len(value) != 6
+                or any(isinstance(v, bool) or not isinstance(v, int | float) for v in value)
+            ):
+                raise ConfigError(f"{where}: must be a list of 6 numbers")
+            if any(v < 0 or (isinstance(v, float) and math.isnan(v)) for v in value):
+                raise ConfigError(f"{where}: values must not be negative")
+            kw[key] = tuple(float(v) for v in value)
+        elif isinstance(current, int) and not isinstance(current, bool):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ConfigError(f"{where}: must be a non-negative integer")
+            kw[key] = value
+        else:
+            if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:
+                raise ConfigError(f"{where}: must be a non-negative number")
+            kw[key] = float(value)
+    return errors.with_overrides(**kw)
