@@ -1,0 +1,94 @@
+"""The arm as the scan and the probe cycles see it: straight lines of the ball centre with a
+fixed approach orientation, planned by :mod:`aracmm.motion` and run through
+:class:`aracmm.link.arm.Arm`.
+
+This is the one place that turns "move the probe to X" into plans and link calls; the scan
+executor (:mod:`aracmm.scan`) and the metrology tests only see :class:`ArmMachine`'s five
+methods.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from aracmm import kinematics as K
+from aracmm import motion
+from aracmm import transforms as tf
+
+F64 = NDArray[np.float64]
+
+
+class ArmMachine:
+    """Ball-centre straight lines with the probe along ``approach`` (unit, base frame)."""
+
+    def __init__(self, arm: Any, approach: ArrayLike = (0.0, 0.0, -1.0)) -> None:
+        self.arm = arm
+        self.model = arm.model
+        self.kin: K.Kinematics = arm.model.kinematics
+        self.approach = np.asarray(approach, dtype=float) / np.linalg.norm(approach)
+        self.lines = 0
+        self.segments = 0
+
+    # the arm's joints are whatever its step counters say (after a probe: the latched stop)
+    def _q(self) -> F64:
+        return K.steps_to_angles(self.kin, np.asarray(self.arm.position())[None])[0]
+
+    def set_approach(self, approach: ArrayLike) -> None:
+        self.approach = np.asarray(approach, dtype=float) / np.linalg.norm(approach)
+
+    def _plan(self, target: ArrayLike, speed: float, probe: bool) -> motion.SegmentPlan:
+        pose = tf.approach_poses(np.asarray(target, dtype=float)[None], self.approach)[0]
+        plan = motion.plan_line(self.model, self._q(), pose, speed_mm_s=speed, probe=probe)
+        self.lines += 1
+        self.segments += plan.n_segments
+        return plan
+
+    def position(self) -> F64:
+        return K.fk(self.kin, self._q()[None])[0, :3, 3]
+
+    def move(self, target: F64, speed: float) -> None:
+        plan = self._plan(target, speed, probe=False)
+        if plan.n_segments:
+            self.arm.run(plan)
+
+    def probe(self, target: F64, speed: float) -> F64:
+        plan = self._plan(target, speed, probe=True)
+        contact = self.arm.probe(plan)
+        return np.asarray(contact.center_mm, dtype=float)
+
+    def recover(self) -> None:
+        self.arm.clear()
+
+    def stop(self) -> None:
+        self.arm.stop()
+
+    def elapsed_s(self) -> float:
+        return float(self.arm.status().uptime_ms) / 1000.0
+
+    def travel(self, target: F64, speed: float) -> None:
+        """A joint-interpolated move to ``target`` with the approach orientation: not straight,
+        but free of the wrist singularity's trouble (the approach frames keep J4 and J6 at their
+        angles, so J5 just passes through 0). For short hops above the part and for getting
+        from anywhere (e.g. the rest pose) to the first point. ``speed`` caps the tip's mean
+        speed over the hop (mm/s)."""
+        q = self._q()
+        pose = tf.approach_poses(np.asarray(target, dtype=float)[None], self.approach)
+        res = K.ik(self.kin, pose, near=q)
+        if not res.ok[0]:
+            from aracmm.errors import UnreachableError
+
+            raise UnreachableError(K.explain_failure(self.kin, res, 0, list(map(float, target))))
+        plan = motion.plan_joint_move(self.model, q, res.joints[0])
+        dist = float(np.linalg.norm(np.asarray(target) - self.position()))
+        if plan.n_segments and dist / max(plan.total_duration_s, 1e-9) > speed:
+            frac = max(0.01, min(1.0, plan.total_duration_s * speed / max(dist, 1e-9)))
+            plan = motion.plan_joint_move(self.model, q, res.joints[0], speed_fraction=frac)
+        self.lines += 1
+        self.segments += plan.n_segments
+        if plan.n_segments:
+            self.arm.run(plan)
+
+    travel_to_start = travel

@@ -1,0 +1,364 @@
+"""The scan executor, journal, resume and outputs, against a fake machine over exact geometry."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from aracmm.link.errors import (
+    LinkLostError,
+    ProbeAlreadyTriggeredError,
+    ProbeNoContactError,
+    ProbeUnexpectedError,
+)
+from aracmm.planning import (
+    PlanError,
+    ProbeCycle,
+    RetractPolicy,
+    ScanGrid,
+    next_approach_height,
+    touch_statistics,
+)
+from aracmm.scan import (
+    Journal,
+    ScanError,
+    ScanSettings,
+    ScanStopped,
+    build_surface,
+    journal_params,
+    output_paths,
+    run_scan,
+    write_outputs,
+)
+from aracmm.shapes import box_mesh, icosphere
+from aracmm.sim.contact import ContactWorld, closest_point_on_triangle
+from aracmm.surface import NORMAL_QUADRIC, estimate_normals, grid_faces
+
+R_TIP = 2.0
+
+
+class FakeMachine:
+    """Exact, continuous motion over a ContactWorld (no steps, no errors)."""
+
+    def __init__(self, world: ContactWorld, start, *, fail_after_probes: int | None = None):
+        self.world = world
+        self.pos = np.asarray(start, dtype=float)
+        self.clock = 0.0
+        self.travelled = 0.0
+        self.probes = 0
+        self.fail_after = fail_after_probes
+        self.stopped = 0
+        self.alarm = False
+
+    def position(self):
+        return self.pos.copy()
+
+    def _go(self, target, speed):
+        d = float(np.linalg.norm(np.asarray(target) - self.pos))
+        self.clock += d / speed
+        self.travelled += d
+
+    def _contact(self, target):
+        c = self.world.first_contact([self.pos, target], R_TIP)
+        if c is not None and c.already_touching:
+            # touching already (just after a contact): only a new, deeper contact triggers
+            c = self.world.first_contact([self.pos, target], R_TIP - 1e-6)
+        return c
+
+    def move(self, target, speed):
+        assert not self.alarm
+        c = self._contact(target)
+        if c is not None:
+            self._go(c.center, speed)
+            self.pos = c.center
+            self.alarm = True
+            raise ProbeUnexpectedError(0)
+        self._go(target, speed)
+        self.pos = np.asarray(target, dtype=float)
+
+    def probe(self, target, speed):
+        assert not self.alarm
+        self.probes += 1
+        if self.fail_after is not None and self.probes > self.fail_after:
+            raise LinkLostError("link lost (test)")
+        c = self._contact(target)
+        if c is None:
+            self._go(target, speed)
+            self.pos = np.asarray(target, dtype=float)
+            self.alarm = True
+            raise ProbeNoContactError(0)
+        if c.already_touching:
+            self.alarm = True
+            raise ProbeAlreadyTriggeredError(0)
+        self._go(c.center, speed)
+        self.pos = c.center.copy()
+        return c.center.copy()
+
+    def recover(self):
+        self.alarm = False
+
+    def stop(self):
+        self.stopped += 1
+
+    def elapsed_s(self):
+        return self.clock
+
+
+def plane_world(tilt=(0.1, -0.05), z0=10.0):
+    s = 400.0
+    xy = np.array([[-s, -s], [s, -s], [s, s], [-s, s]])
+    z = z0 + tilt[0] * xy[:, 0] / 100 + tilt[1] * xy[:, 1] / 100
+    v = np.column_stack([xy, z]) + [300, 0, 0]
+    tri = np.array([[v[0], v[1], v[2]], [v[0], v[2], v[3]]])
+    return ContactWorld(tri), v
+
+
+def dist_to_mesh(p, tri):
+    return min(np.linalg.norm(p - closest_point_on_triangle(p, t)) for t in tri)
+
+
+def settings_for(grid, **kw):
+    return ScanSettings(grid=grid, **kw)
+
+
+def scan(world, grid, tmp_path, name="s", **kw):
+    st = settings_for(grid, **kw)
+    j = Journal.create(tmp_path / f"{name}.journal.jsonl", journal_params(st, {}))
+    m = FakeMachine(world, [*grid.corner[:2], grid.corner[2] + 20])
+    latest = run_scan(m, st, j, R_TIP)
+    return latest, m, j
+
+
+def test_tilted_plane_is_recovered_exactly(tmp_path):
+    world, _ = plane_world()
+    grid = ScanGrid((280.0, -20.0, 40.0), rows=5, cols=6, pitch_row=5.0, pitch_col=4.0)
+    latest, _, _ = scan(world, grid, tmp_path)
+    assert all(r.status == "ok" for r in latest.values()) and len(latest) == 30
+    surf = build_surface(grid, latest, R_TIP)
+    tri = world.triangles
+    err = max(dist_to_mesh(p, tri) for p in surf.points.reshape(-1, 3))
+    assert err < 1e-9
+    assert np.all(surf.method[1:-1, 1:-1] == NORMAL_QUADRIC)  # borders: plane fits
+    paths = write_outputs(surf, tmp_path / "plane.stl", report={"ok": True})
+    mesh = trimesh.load(paths["stl"], force="mesh")
+    assert len(mesh.faces) == 2 * 4 * 5
+    assert np.all(mesh.face_normals[:, 2] > 0.99)  # away from the part (up)
+    assert trimesh.load(paths["ply"]).vertices.shape == (30, 3)
+
+
+def test_sphere_cap_within_normal_estimation_bound(tmp_path):
+    ball = icosphere(radius=40.0, subdivisions=5, center=(300.0, 0.0, -10.0))
+    world = ContactWorld(ball.vertices[ball.faces])
+    grid = ScanGrid(
+        (285.0, -15.0, 60.0), rows=7, cols=7, pitch_row=5.0, pitch_col=5.0, max_travel=60.0
+    )
+    latest, _, _ = scan(world, grid, tmp_path)
+    surf = build_surface(grid, latest, R_TIP)
+    tri = world.triangles
+    near = tri[np.linalg.norm(tri.mean(axis=1) - [300, 0, 30], axis=1) < 25]
+    errs = np.array([dist_to_mesh(p, near) for p in surf.points.reshape(-1, 3)])
+    # interior points (quadric normals) are second-order exact; the tessellation of the
+    # icosphere (edge ~1.2 mm on R 40, sagitta ~5 um) is ~1 um; edges use plane fits
+    inner = surf.method.reshape(-1) == NORMAL_QUADRIC
+    assert errs[inner].max() < 5e-3
+    assert errs.max() < 0.05
+
+
+def test_adaptive_retract_travels_less_than_fixed(tmp_path):
+    world, _ = plane_world(tilt=(0.0, 0.0), z0=5.0)
+    grid = ScanGrid(
+        (280.0, -20.0, 60.0), rows=6, cols=6, pitch_row=6.0, pitch_col=6.0, max_travel=80.0
+    )
+    _, m_adapt, _ = scan(world, grid, tmp_path, "a")
+    _, m_fixed, _ = scan(
+        world,
+        grid,
+        tmp_path,
+        "b",
+        retract=RetractPolicy(fixed=True),
+        cycle=ProbeCycle(double_touch=False),
+    )
+    assert m_adapt.travelled < 0.5 * m_fixed.travelled
+    assert m_adapt.clock < m_fixed.clock
+
+
+def test_next_approach_height_rules():
+    grid = ScanGrid((0.0, 0.0, 50.0), rows=3, cols=3, pitch_row=5.0, pitch_col=5.0)
+    h = np.full((3, 3), np.nan)
+    pol = RetractPolicy(clearance=2.0, slope_factor=1.0)
+    assert next_approach_height(grid, h, (0, 0), None, pol) == 50.0  # nothing known: full
+    h[0, 0], h[1, 0] = 10.0, 12.0
+    assert next_approach_height(grid, h, (0, 1), (1, 0), pol) == pytest.approx(12 + 2 + 2)
+    h[2, 0] = 49.0
+    assert next_approach_height(grid, h, (1, 1), (2, 0), pol) == 50.0  # capped at the corner
+    assert next_approach_height(grid, h, (1, 1), None, RetractPolicy(fixed=True)) == 50.0
+
+
+def test_missing_points_leave_holes_not_bad_triangles(tmp_path):
+    box = box_mesh(extents=(20.0, 40.0, 10.0), center=(300.0, 0.0, 5.0))
+    world = ContactWorld(box.vertices[box.faces])
+    grid = ScanGrid(
+        (285.0, -10.0, 30.0), rows=6, cols=3, pitch_row=6.0, pitch_col=10.0, max_travel=20.0
+    )  # rows 0 and 5 are off the box, and the floor is z = 10
+    latest, _, _ = scan(world, grid, tmp_path)
+    miss = {p for p, r in latest.items() if r.status == "missing"}
+    assert miss == {(0, 0), (0, 1), (0, 2), (5, 0), (5, 1), (5, 2)}
+    surf = build_surface(grid, latest, R_TIP)
+    assert len(surf.faces) == 2 * 3 * 2
+    valid = np.all(np.isfinite(surf.points), axis=2).reshape(-1)
+    assert valid[surf.faces].all()
+    paths = write_outputs(surf, tmp_path / "box.stl")
+    rows = (tmp_path / "box.csv").read_text().splitlines()
+    assert rows[0].startswith("row,col,status") and sum(",missing," in r for r in rows) == 6
+    assert paths["centres_ply"].exists()
+
+
+def test_contact_during_travel_recovers(tmp_path):
+    world, _ = plane_world(tilt=(0.0, 0.0), z0=0.0)
+    post = box_mesh(extents=(3.0, 3.0, 30.0), center=(309.0, 0.0, 15.0))  # between two points
+    tri = np.concatenate([world.triangles, post.vertices[post.faces]])
+    world = ContactWorld(tri)
+    grid = ScanGrid(
+        (300.0, 0.0, 45.0), rows=4, cols=1, pitch_row=6.0, pitch_col=6.0, max_travel=60.0
+    )
+    latest, _, _ = scan(world, grid, tmp_path, cycle=ProbeCycle(double_touch=False))
+    assert all(r.status == "ok" for r in latest.values())
+    assert any("contact during travel" in r.note for r in latest.values())
+
+
+def test_journal_resume_gives_identical_outputs(tmp_path):
+    ball = icosphere(radius=30.0, subdivisions=5, center=(300.0, 0.0, -5.0))
+    world = ContactWorld(ball.vertices[ball.faces])
+    grid = ScanGrid((290.0, -10.0, 50.0), rows=5, cols=5, pitch_row=5.0, pitch_col=5.0)
+    st = settings_for(grid)
+    # uninterrupted
+    j1 = Journal.create(tmp_path / "full.journal.jsonl", journal_params(st, {}))
+    full = run_scan(FakeMachine(world, [290, -10, 70]), st, j1, R_TIP)
+    write_outputs(build_surface(grid, full, R_TIP), tmp_path / "full.stl")
+    # interrupted by a lost link after 11 probes (some points done), then resumed
+    jp = tmp_path / "part.journal.jsonl"
+    j2 = Journal.create(jp, journal_params(st, {}))
+    with pytest.raises(LinkLostError):
+        run_scan(FakeMachine(world, [290, -10, 70], fail_after_probes=11), st, j2, R_TIP)
+    n_before = len(Journal.open(jp).records)
+    assert 0 < n_before < 25
+    # a crash mid-write leaves half a line: it is dropped, the point measured again
+    with open(jp, "a") as f:
+        f.write('{"i": 4, "k"')
+    j3 = Journal.open(jp)
+    assert j3.truncated_tail and len(j3.records) == n_before
+    resumed_machine = FakeMachine(world, [250, 40, 90])
+    res = run_scan(resumed_machine, ScanSettings.from_params(j3.params), j3, R_TIP)
+    assert len(res) == 25
+    write_outputs(build_surface(grid, res, R_TIP), tmp_path / "part.stl")
+    for ext in ("stl", "ply", "csv"):
+        assert (tmp_path / f"full.{ext}").read_bytes() == (tmp_path / f"part.{ext}").read_bytes()
+    assert (tmp_path / "full_centres.ply").read_bytes() == (
+        tmp_path / "part_centres.ply"
+    ).read_bytes()
+    # the journal is valid JSON lines, one record per point, nothing measured twice
+    lines = jp.read_text().splitlines()
+    assert len(lines) == 1 + 25 and all(json.loads(ln) for ln in lines)
+
+
+def test_journal_errors(tmp_path):
+    st = settings_for(ScanGrid((0.0, 0.0, 0.0), 2, 2, 1.0, 1.0))
+    p = tmp_path / "j.jsonl"
+    Journal.create(p, journal_params(st, {}))
+    with pytest.raises(ScanError, match="already exists"):
+        Journal.create(p, journal_params(st, {}))
+    (tmp_path / "x.jsonl").write_text("hello\n")
+    with pytest.raises(ScanError, match="not an aracmm scan journal"):
+        Journal.open(tmp_path / "x.jsonl")
+    with pytest.raises(ScanError, match="no such journal"):
+        Journal.open(tmp_path / "none.jsonl")
+    with open(p, "a") as f:
+        f.write("{broken}\n")
+    with pytest.raises(ScanError, match="line 2 is corrupt"):
+        Journal.open(p)
+
+
+def test_stop_on_miss_and_ctrl_c(tmp_path):
+    world, _ = plane_world(tilt=(0.0, 0.0), z0=-100.0)  # far below: every search misses
+    grid = ScanGrid((300.0, 0.0, 20.0), rows=3, cols=1, pitch_row=5.0, pitch_col=5.0)
+    with pytest.raises(ScanStopped, match="stop-on-miss"):
+        scan(world, grid, tmp_path, "m", stop_on_miss=True)
+    recs = Journal.open(tmp_path / "m.journal.jsonl").records
+    assert [r.status for r in recs] == ["missing"]
+
+    class Interrupting(FakeMachine):
+        def probe(self, target, speed):
+            if self.probes >= 2:
+                raise KeyboardInterrupt
+            return super().probe(target, speed)
+
+    world2, _ = plane_world(tilt=(0.0, 0.0), z0=0.0)
+    st = settings_for(grid, cycle=ProbeCycle(double_touch=False))
+    j = Journal.create(tmp_path / "c.journal.jsonl", journal_params(st, {}))
+    m = Interrupting(world2, [300, 0, 40])
+    with pytest.raises(ScanStopped, match="resume with aracmm scan --resume"):
+        run_scan(m, st, j, R_TIP)
+    assert m.stopped == 1 and m.pos[2] >= 20.0  # stopped, then retracted
+    assert len(Journal.open(j.path).records) == 2
+
+
+def test_repeats_statistics_and_spread():
+    assert touch_statistics([1.0, 2.0, 4.0]) == {
+        "n": 3,
+        "mean": pytest.approx(7 / 3),
+        "median": 2.0,
+        "std": pytest.approx(np.std([1, 2, 4], ddof=1)),
+        "range": 3.0,
+        "min": 1.0,
+        "max": 4.0,
+    }
+    c = ProbeCycle(repeats=3, statistic="mean")
+    assert np.allclose(c.combine(np.array([[0, 0, 1.0], [0, 0, 2], [0, 0, 6]])), [0, 0, 3])
+
+
+@pytest.mark.parametrize(
+    ("kw", "needle"),
+    [
+        ({"rows": 0}, "--rows must be a positive"),
+        ({"pitch_row": -1.0}, "--pitch-row must be a positive"),
+        ({"max_travel": 0.0}, "--max-travel"),
+        ({"approach": (0.0, 0.0, 0.0)}, "approach direction"),
+        ({"row_dir": (1.0, 0.0, 1.0)}, "mutually orthogonal"),
+    ],
+)
+def test_grid_validation(kw, needle):
+    base = {"corner": (0.0, 0.0, 0.0), "rows": 2, "cols": 2, "pitch_row": 1.0, "pitch_col": 1.0}
+    with pytest.raises(PlanError, match=needle):
+        ScanGrid(**{**base, **kw})
+
+
+def test_serpentine_order_and_faces_orientation():
+    g = ScanGrid((0.0, 0.0, 0.0), rows=3, cols=3, pitch_row=1.0, pitch_col=1.0)
+    assert g.order() == [(0, 0), (1, 0), (2, 0), (2, 1), (1, 1), (0, 1), (0, 2), (1, 2), (2, 2)]
+    ok = np.ones((20, 25), dtype=bool)
+    assert len(grid_faces(ok)) == 2 * 19 * 24  # the paper's 912
+    # a left-handed grid (columns along -y) is rewound so that normals still face the probe
+    pts = np.stack(np.meshgrid(np.arange(3.0), -np.arange(3.0), indexing="ij"), axis=-1)
+    pts = np.concatenate([pts, np.zeros((3, 3, 1))], axis=2).reshape(-1, 3)
+    f = grid_faces(np.ones((3, 3), bool), col_dir=(0, -1, 0))
+    n = np.cross(pts[f[:, 1]] - pts[f[:, 0]], pts[f[:, 2]] - pts[f[:, 0]])
+    assert np.all(n[:, 2] > 0)
+
+
+def test_normals_fall_back_for_sparse_points():
+    c = np.full((3, 3, 3), np.nan)
+    c[1, 1] = [0, 0, 5.0]
+    n, m = estimate_normals(c)
+    assert m[1, 1] == 0 and np.allclose(n[1, 1], [0, 0, 1])
+    c[0, 1] = [-1, 0, 5.0]
+    c[1, 2] = [0, 1, 5.1]
+    n, m = estimate_normals(c)
+    assert m[1, 1] == 1 and n[1, 1, 2] > 0.99
+
+
+def test_output_paths():
+    p = output_paths("out/scan.stl")
+    assert str(p["journal"]) == "out/scan.journal.jsonl" and str(p["csv"]) == "out/scan.csv"
