@@ -20,6 +20,9 @@ from aracmm import transforms as tf
 
 F64 = NDArray[np.float64]
 
+#: Moves up to this long (mm) that cannot be planned straight are made as joint moves.
+SHORT_MOVE_MM = 10.0
+
 
 class ArmMachine:
     """Ball-centre straight lines with the probe along ``approach`` (unit, base frame)."""
@@ -31,6 +34,7 @@ class ArmMachine:
         self.approach = np.asarray(approach, dtype=float) / np.linalg.norm(approach)
         self.lines = 0
         self.segments = 0
+        self.joint_fallbacks = 0
 
     # the arm's joints are whatever its step counters say (after a probe: the latched stop)
     def _q(self) -> F64:
@@ -40,8 +44,15 @@ class ArmMachine:
         self.approach = np.asarray(approach, dtype=float) / np.linalg.norm(approach)
 
     def _plan(self, target: ArrayLike, speed: float, probe: bool) -> motion.SegmentPlan:
-        pose = tf.approach_poses(np.asarray(target, dtype=float)[None], self.approach)[0]
-        plan = motion.plan_line(self.model, self._q(), pose, speed_mm_s=speed, probe=probe)
+        # a pure translation: the line keeps the tool orientation the arm has now (the approach
+        # frame, up to the step resolution). Turning towards the exact approach frame instead
+        # would ask for a tiny turn about the probe axis, which near the wrist singularity (in
+        # the middle of the scanning volume) makes J4/J6 swing; the joint hops between points
+        # (:meth:`travel`) put the exact approach frame back.
+        q = self._q()
+        pose = K.fk(self.kin, q[None])[0]
+        pose[:3, 3] = np.asarray(target, dtype=float)
+        plan = motion.plan_line(self.model, q, pose, speed_mm_s=speed, probe=probe)
         self.lines += 1
         self.segments += plan.n_segments
         return plan
@@ -49,13 +60,46 @@ class ArmMachine:
     def position(self) -> F64:
         return K.fk(self.kin, self._q()[None])[0, :3, 3]
 
+    def _plan_short(self, target: F64, speed: float, probe: bool) -> motion.SegmentPlan:
+        """The straight line, or, for a short move the planner cannot make straight (one that
+        starts right on the wrist singularity, where J5 = 0 lies on the step grid), the joint
+        move to the same pose: over a few millimetres its path stays within micrometres of the
+        straight one."""
+        try:
+            return self._plan(target, speed, probe)
+        except motion.MoveRefusedError as exc:
+            dist = float(np.linalg.norm(np.asarray(target) - self.position()))
+            if exc.kind not in ("singularity", "branch") or dist > SHORT_MOVE_MM:
+                raise
+            self.joint_fallbacks += 1
+            return self._joint_plan(target, speed, probe)
+
+    def _joint_plan(self, target: F64, speed: float, probe: bool) -> motion.SegmentPlan:
+        q = self._q()
+        pose = tf.approach_poses(np.asarray(target, dtype=float)[None], self.approach)
+        res = K.ik(self.kin, pose, near=q)
+        if not res.ok[0]:
+            from aracmm.errors import UnreachableError
+
+            raise UnreachableError(K.explain_failure(self.kin, res, 0, list(map(float, target))))
+        plan = motion.plan_joint_move(self.model, q, res.joints[0], probe=probe)
+        dist = float(np.linalg.norm(np.asarray(target) - self.position()))
+        if plan.n_segments and dist / max(plan.total_duration_s, 1e-9) > speed:
+            frac = max(0.001, min(1.0, plan.total_duration_s * speed / max(dist, 1e-9)))
+            plan = motion.plan_joint_move(
+                self.model, q, res.joints[0], speed_fraction=frac, probe=probe
+            )
+        self.lines += 1
+        self.segments += plan.n_segments
+        return plan
+
     def move(self, target: F64, speed: float) -> None:
-        plan = self._plan(target, speed, probe=False)
+        plan = self._plan_short(target, speed, probe=False)
         if plan.n_segments:
             self.arm.run(plan)
 
     def probe(self, target: F64, speed: float) -> F64:
-        plan = self._plan(target, speed, probe=True)
+        plan = self._plan_short(target, speed, probe=True)
         contact = self.arm.probe(plan)
         return np.asarray(contact.center_mm, dtype=float)
 
@@ -74,20 +118,7 @@ class ArmMachine:
         angles, so J5 just passes through 0). For short hops above the part and for getting
         from anywhere (e.g. the rest pose) to the first point. ``speed`` caps the tip's mean
         speed over the hop (mm/s)."""
-        q = self._q()
-        pose = tf.approach_poses(np.asarray(target, dtype=float)[None], self.approach)
-        res = K.ik(self.kin, pose, near=q)
-        if not res.ok[0]:
-            from aracmm.errors import UnreachableError
-
-            raise UnreachableError(K.explain_failure(self.kin, res, 0, list(map(float, target))))
-        plan = motion.plan_joint_move(self.model, q, res.joints[0])
-        dist = float(np.linalg.norm(np.asarray(target) - self.position()))
-        if plan.n_segments and dist / max(plan.total_duration_s, 1e-9) > speed:
-            frac = max(0.01, min(1.0, plan.total_duration_s * speed / max(dist, 1e-9)))
-            plan = motion.plan_joint_move(self.model, q, res.joints[0], speed_fraction=frac)
-        self.lines += 1
-        self.segments += plan.n_segments
+        plan = self._joint_plan(target, speed, probe=False)
         if plan.n_segments:
             self.arm.run(plan)
 

@@ -864,16 +864,28 @@ def _interp_q(u: F64, us: F64, qs: F64) -> F64:
 
 
 def _derivatives(kin: K.Kinematics, line: Line, s: _Samples) -> tuple[F64, F64]:
-    """dq/du from the Jacobian (exact at each sample) and d2q/du2 by differences of it."""
+    """dq/du from the Jacobian (exact at each sample) and d2q/du2 by differences of it.
+
+    Near the wrist singularity (``inverse_condition`` below :data:`_FD_CONDITION`) solving the
+    Jacobian amplifies rounding into huge J4/J6 rates that the line does not need (a probe line
+    through the singular height keeps J4 and J6 still); there the rate is taken from the sampled
+    joint path itself (central differences), which is what the arm will follow.
+    """
     jac = K.jacobian(kin, s.q)
     rhs = np.broadcast_to(line.twist(), (s.u.shape[0], 6))[..., None]
     try:
         dq: F64 = np.asarray(np.linalg.solve(jac, rhs)[..., 0], dtype=np.float64)
     except np.linalg.LinAlgError:
-        # a sample exactly on the wrist singularity (J5 = 0 lies on the step grid): the
-        # least-norm joint rate, which for a line the singular wrist can follow (no turn about
-        # the aligned axes) is the continuous one
         dq = np.asarray((np.linalg.pinv(jac) @ rhs)[..., 0], dtype=np.float64)
+    ic = K.inverse_condition(kin, s.q)
+    weak = ic < _FD_CONDITION
+    if weak.any() and s.u.shape[0] >= 2:
+        fd = (
+            np.gradient(s.q, s.u, axis=0)
+            if s.u.shape[0] > 2
+            else np.repeat(((s.q[1] - s.q[0]) / (s.u[1] - s.u[0]))[None], 2, axis=0)
+        )
+        dq = np.where(weak[:, None], fd, dq)
     ddq: F64 = np.empty_like(dq)
     if s.u.shape[0] == 2:
         ddq[:] = (dq[1] - dq[0]) / (s.u[1] - s.u[0])
@@ -1043,6 +1055,9 @@ def _ratios(
     return out
 
 
+#: Below this conditioning the joint rates of a line come from its sampled joint path, not from
+#: the Jacobian (see :func:`_derivatives`).
+_FD_CONDITION = 1e-4
 #: Spatial samples beyond which a line is refused instead of split further (a line that needs
 #: this many is passing a singularity where some joint must turn faster than any segment allows).
 _MAX_SPATIAL_SAMPLES = 4_000
@@ -1088,6 +1103,26 @@ def _check_splittable(
     )
 
 
+#: A move planned to take longer than this (s) is refused: some joint would have to turn so
+#: fast that the whole line crawls (a singularity), which is never what was meant.
+_MAX_MOVE_S = 600.0
+
+
+def _refuse_too_slow(
+    model: ArmModel, path: _Path, line: Line | None, duration_s: float, u_s: F64, dq: F64
+) -> None:
+    j = int(np.argmax(np.abs(dq).max(axis=0)))
+    i = int(np.argmax(np.abs(dq[:, j])))
+    reason = (
+        f"too close to a singularity: J{j + 1} would have to turn so fast that the move would "
+        f"take {duration_s:.0f} s"
+    )
+    if line is not None and isinstance(path, _LinePath):
+        u = float(np.interp(i, np.arange(len(dq)), np.linspace(0.0, 1.0, len(dq))))
+        raise _refusal(model, path.line, path.branch, u, reason, kind="singularity", joint=j + 1)
+    raise MoveRefusedError(f"move refused: {reason}", kind="singularity", joint=j + 1)
+
+
 def _plan_path(
     model: ArmModel,
     path: _Path,
@@ -1121,6 +1156,8 @@ def _plan_path(
         if shortest < t_min * (1.0 - 1e-9):
             scale *= t_min / shortest * (1.0 + 1e-6)
             law = base.scaled(scale)
+        if law.duration_s > _MAX_MOVE_S:
+            _refuse_too_slow(model, path, line, law.duration_s, u_s, dq)
         u_all, t_all = _temporal_split(law, u_s, t_min, t_ramp)
         q_all = joints(u_all)
         # geometry of the final segments: tolerance and joint step
@@ -1173,8 +1210,12 @@ def _plan_path(
             rotation_deg=math.degrees(float(rot)),
             peak_tool_speed_mm_s=float(chord.max()),
         )
-    raise RuntimeError(  # pragma: no cover - the loop converges in two or three rounds
-        "motion planning did not converge; please report this move"
+    # it converges in two or three rounds except where a joint cannot follow the line (a
+    # singularity crossed with a turn it cannot make): refuse, never hang or crash
+    raise MoveRefusedError(
+        "move refused: the segments could not be made to follow the line within the tolerance"
+        " and the joint limits (a singularity near the path?); use a joint move",
+        kind="singularity",
     )
 
 

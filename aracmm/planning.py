@@ -122,14 +122,17 @@ class RetractPolicy:
     """How far the probe rises between points (mm).
 
     ``clearance``: above the highest surface expected near the path (the ball's bottom clears it
-    by this much); ``slope_factor``: times the largest height change between neighbouring
-    measured points nearby, added for surface that may rise between grid points; ``fixed``:
+    by this much); ``slope_factor``: times the largest height change between two neighbouring
+    measured points nearby (one pitch), added for surface that may rise again over the next
+    pitch; ``fixed``:
     always go back to the corner's height (the paper's naive plan).
     """
 
     clearance: float = 2.0
-    slope_factor: float = 1.5
+    slope_factor: float = 1.0
     fixed: bool = False
+    #: first move off a contact: straight up this far before a hop (mm)
+    lift: float = 1.0
 
 
 def next_approach_height(
@@ -161,8 +164,15 @@ def next_approach_height(
     # the target itself unknown: a full retract unless two or more neighbours are known
     if known.size < 2:
         return top
-    slope = float(np.max(known) - np.min(known))
-    want = float(np.max(known)) + policy.clearance + policy.slope_factor * slope
+    # slope allowance: the largest height change between grid neighbours seen around here (the
+    # surface may rise that much again over the next pitch)
+    step = 0.0
+    for b in blocks:
+        for d in (np.diff(b, axis=0), np.diff(b, axis=1)):
+            d = d[np.isfinite(d)]
+            if d.size:
+                step = max(step, float(np.max(np.abs(d))))
+    want = float(np.max(known)) + policy.clearance + policy.slope_factor * step
     return min(top, want)
 
 
@@ -178,9 +188,9 @@ class ProbeCycle:
     """
 
     double_touch: bool = True
-    fast_speed: float = 20.0
+    fast_speed: float = 30.0
     touch_speed: float = 5.0
-    backoff: float = 1.0
+    backoff: float = 0.5
     repeats: int = 1
     statistic: str = "median"
     spread_tol: float = math.inf

@@ -29,6 +29,7 @@ from aracmm.link.errors import (
     ProbeNoContactError,
     ProbeUnexpectedError,
 )
+from aracmm.motion import MoveRefusedError
 from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid, iter_points, next_approach_height
 from aracmm.surface import compensate, estimate_normals, grid_faces
 
@@ -275,6 +276,7 @@ def run_scan(
     total = grid.n_points
     t0 = time.monotonic()
     m0 = machine.elapsed_s()
+    lift = settings.retract.lift
     order = grid.order()
     before = {p: (order[n - 1] if n else None) for n, p in enumerate(order)}
     try:
@@ -287,14 +289,14 @@ def run_scan(
             start = _at_height(grid, starts[i, k], h_start)
             note = ""
             try:
-                _travel(machine, grid, start, settings.travel_speed)
+                _travel(machine, grid, start, settings.travel_speed, lift)
             except ProbeUnexpectedError:
                 machine.recover()
                 note = "contact during travel; approached from the corner height"
                 here = machine.position()
                 machine.move(_at_height(grid, here, top), settings.travel_speed)
                 start = _at_height(grid, starts[i, k], top)
-                _travel(machine, grid, start, settings.travel_speed)
+                _travel(machine, grid, start, settings.travel_speed, lift)
             rec = _measure_point(machine, settings, (i, k), start, ends[i, k], note)
             journal.append(rec)  # on disk before the next motion
             latest[(i, k)] = rec
@@ -325,25 +327,39 @@ def run_scan(
     return latest
 
 
-def _travel(machine: Machine, grid: ScanGrid, start: F64, speed: float) -> None:
+def _travel(machine: Machine, grid: ScanGrid, start: F64, speed: float, lift: float) -> None:
+    """From here to the next approach start, clear of the part.
+
+    Up by ``lift`` (or to the start's height if that is lower), then a joint-interpolated hop
+    straight to the start when it is short (:data:`JOINT_HOP_MM`): both ends of the hop are at
+    least the retract clearance above every surface measured around them and a grid pitch
+    apart, and the hop climbs or descends monotonically between them. Longer travel goes up to
+    the higher of the two heights, across and down, in straight lines.
+    """
     here = machine.position()
     up = -grid.approach_unit
     h_here = float(here @ up)
     h_to = float(start @ up)
+    travel = getattr(machine, "travel", None)
+    hop = float(np.linalg.norm((start - here) - ((start - here) @ up) * up))
+    if travel is not None and hop <= JOINT_HOP_MM:
+        h_lift = min(h_here + lift, max(h_to, h_here))
+        if h_lift > h_here + 1e-9:
+            machine.move(_at_height(grid, here, h_lift), speed)
+        if np.linalg.norm(start - machine.position()) > 1e-9:
+            travel(start, speed)
+        return
     h_travel = max(h_here, h_to)
     if h_travel > h_here + 1e-9:
         machine.move(_at_height(grid, here, h_travel), speed)
     across = _at_height(grid, start, h_travel)
-    hop = float(np.linalg.norm(across - machine.position()))
-    if hop > 1e-9:
-        # short hops as joint moves: a straight line across the wrist-singular height would
-        # need J4/J6 to swing (docs/motion.md); the joint path stays within micrometres of the
-        # straight one over a grid pitch, well inside the clearance
-        travel = getattr(machine, "travel", None)
-        if travel is not None and hop <= JOINT_HOP_MM:
-            travel(across, speed)
-        else:
+    if np.linalg.norm(across - machine.position()) > 1e-9:
+        try:
             machine.move(across, speed)
+        except MoveRefusedError:
+            if travel is None:
+                raise
+            travel(across, speed)  # straightness does not matter up here: a joint move
     if h_travel > h_to + 1e-9:
         machine.move(start, speed)
 
@@ -394,7 +410,7 @@ def _measure_point(
         for rep in range(cyc.repeats):
             if cyc.double_touch or rep > 0:
                 back = first - cyc.backoff * a
-                machine.move(back, cyc.touch_speed)
+                machine.move(back, cyc.fast_speed)  # the back-off measures nothing: fast
                 try:
                     c = _touch(machine, back, first + cyc.backoff * a, cyc.touch_speed)
                 except ProbeNoContactError:

@@ -1,0 +1,105 @@
+"""Benchmark: the arm's (simulated) time for the paper's 20 x 25 grid at 6 mm over the wing.
+
+Runs in one process, on the simulator's ideal world:
+
+- naive: the paper's plan: raster order (every column the same way), a full retract to the
+  corner height between points, one touch at the measuring speed;
+- default: aracmm's plan: serpentine, adaptive retract, double touch (fast search, short
+  back-off, slow measuring touch), joint-interpolated hops;
+- lower bound, defined as: visiting the same contact points in the same order, each hop between
+  consecutive contacts a straight minimum-time move under the tool's limits
+  (``motion.tool_max_speed_mm_s`` and ``tool_max_accel_mm_s2``, from rest to rest: the probe
+  must stop at every point), plus, per point, the only distance that must be probed at the
+  measuring speed: the retract clearance (the surface is not known closer than that before
+  touching it). Joint limits, segment rules and the link are ignored, so no plan that obeys
+  the tool limits can be faster. The same bound without the acceleration limit is printed too
+  (``scan_sim_s_lower_bound_no_accel``), looser still.
+
+Prints the arm times (simulated seconds), the ratios and the wall-clock time of the default
+scan, then one JSON line.
+
+    python benchmarks/bench_scan.py [--rows 20 --cols 25]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from aracmm.config import load_model
+from aracmm.link.arm import Arm
+from aracmm.machine import ArmMachine
+from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid
+from aracmm.scan import Journal, ScanSettings, journal_params, run_scan
+
+
+def scan(settings: ScanSettings) -> tuple[float, float, dict]:
+    model = load_model()
+    with tempfile.TemporaryDirectory() as d, Arm("sim://?world=wing&errors=ideal") as arm:
+        arm.enable()
+        arm.home()
+        m = ArmMachine(arm, settings.grid.approach_unit)
+        m.travel(settings.grid.starts()[0, 0], settings.travel_speed)
+        j = Journal.create(Path(d) / "j.jsonl", journal_params(settings, {}))
+        t0, w0 = m.elapsed_s(), time.perf_counter()
+        latest = run_scan(m, settings, j, model.probe.tip_radius_mm)
+        return m.elapsed_s() - t0, time.perf_counter() - w0, latest
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rows", type=int, default=20)
+    ap.add_argument("--cols", type=int, default=25)
+    args = ap.parse_args()
+    model = load_model()
+    grid = ScanGrid((263.0, -72.0, 40.0), args.rows, args.cols, 6.0, 6.0, max_travel=40.0)
+    naive = ScanSettings(
+        ScanGrid(grid.corner, grid.rows, grid.cols, 6.0, 6.0, 40.0, serpentine=False),
+        ProbeCycle(double_touch=False),
+        RetractPolicy(fixed=True),
+    )
+    default = ScanSettings(grid)
+    t_naive, w_naive, _ = scan(naive)
+    print(
+        f"naive   (raster, full retract, single touch): arm {t_naive:8.1f} s, wall {w_naive:.1f} s"
+    )
+    t_def, w_def, latest = scan(default)
+    print(f"default (serpentine, adaptive, double touch): arm {t_def:8.1f} s, wall {w_def:.1f} s")
+    order = grid.order()
+    pts = np.array([latest[p].centre for p in order if latest[p].centre is not None])
+    v_max = model.motion.tool_max_speed_mm_s
+    a_max = model.motion.tool_max_accel_mm_s2
+    d = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    # rest-to-rest minimum time: triangle below v^2/a, trapezoid above
+    t_hops = np.where(d < v_max**2 / a_max, 2 * np.sqrt(d / a_max), d / v_max + v_max / a_max)
+    probed = len(pts) * default.retract.clearance / default.cycle.touch_speed
+    t_lb = float(t_hops.sum()) + probed
+    t_lb_loose = float(d.sum()) / v_max + probed
+    print(
+        f"lower bound ({d.sum():.0f} mm of hops at {v_max:g} mm/s, {a_max:g} mm/s^2, + "
+        f"{default.retract.clearance:g} mm at {default.cycle.touch_speed:g} mm/s per point):"
+        f" {t_lb:8.1f} s (no acceleration limit: {t_lb_loose:.1f} s)"
+    )
+    print(f"naive / default: {t_naive / t_def:.2f}x   default / lower bound: {t_def / t_lb:.2f}x")
+    print(
+        json.dumps(
+            {
+                "scan_sim_s_naive": round(t_naive, 2),
+                "scan_sim_s_default": round(t_def, 2),
+                "scan_sim_s_lower_bound": round(t_lb, 2),
+                "scan_sim_s_lower_bound_no_accel": round(t_lb_loose, 2),
+                "wall_s_default": round(w_def, 2),
+                "wall_s_naive": round(w_naive, 2),
+                "points": len(pts),
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
