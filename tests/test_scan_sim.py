@@ -180,3 +180,25 @@ def test_probe_point_statistics():
     )
     assert wing_distance(np.array(d["point"])) < 0.2
     assert math.isclose(np.linalg.norm(d["direction"]), 1.0)
+
+
+def test_readme_main_command_scans_the_paper_grid(tmp_path, monkeypatch):
+    """The README's install-and-run command: the paper's 20 x 25 grid at 6 mm over the wing on
+    the default simulator gives 2*19*24 = 912 triangles, 500 points, a CSV and a report."""
+    readme = (ROOT / "README.md").read_text()
+    line = next(ln for ln in readme.splitlines() if "aracmm scan --corner" in ln and "&&" in ln)
+    cmd = line.split("&&")[-1].split()
+    assert cmd[:2] == ["aracmm", "scan"]
+    monkeypatch.chdir(tmp_path)
+    code, _, err = run(*cmd[1:])
+    assert code == 0, err
+    out = tmp_path / cmd[cmd.index("-o") + 1]
+    mesh = trimesh.load(out, force="mesh")
+    assert len(mesh.faces) == 912
+    assert trimesh.load(out.with_suffix(".ply")).vertices.shape == (500, 3)
+    assert len(out.with_suffix(".csv").read_text().splitlines()) == 501
+    report = json.loads(Path(str(out.with_suffix("")) + ".report.json").read_text())
+    assert report["counts"] == {"ok": 500, "missing": 0, "failed": 0}
+    # every compensated point near the true wing (quantization ~0.1 mm, normals at the edges)
+    pts = trimesh.load(out.with_suffix(".ply")).vertices
+    assert max(wing_distance(p) for p in pts[::7]) < 0.3

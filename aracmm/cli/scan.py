@@ -214,7 +214,7 @@ def scan_cmd(**o: Any) -> None:
     disk before the next move: an interrupted scan is completed with --resume JOURNAL.
 
     Example (the paper's wing on the simulator):
-    aracmm scan --corner 263 -72 40 --rows 20 --cols 25 --pitch 6 -o wing.stl
+    aracmm scan --corner 263 -72 40 --rows 20 --cols 25 --pitch 6 --max-travel 40 -o wing.stl
     """
     model = load_model(o["config_path"])
     if o["resume"]:
