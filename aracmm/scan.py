@@ -195,7 +195,7 @@ class ScanSettings:
     grid: ScanGrid
     cycle: ProbeCycle = field(default_factory=ProbeCycle)
     retract: RetractPolicy = field(default_factory=RetractPolicy)
-    travel_speed: float = 60.0
+    travel_speed: float = 60.0  # mm/s, between points
     stop_on_miss: bool = False
 
     def to_params(self) -> dict[str, Any]:

@@ -34,6 +34,10 @@ from aracmm.scan import (
     write_outputs,
 )
 
+_CYCLE = ProbeCycle()  # the defaults, one source: aracmm.planning
+_RETRACT = RetractPolicy()
+_SETTINGS_TRAVEL = ScanSettings.__dataclass_fields__["travel_speed"].default
+
 
 class _Progress:
     """points done of total, rate and time left, on a terminal only (quiet in a pipe)."""
@@ -118,28 +122,28 @@ def _ensure_ready(arm: Any) -> None:
 @click.option(
     "--fast-speed",
     type=float,
-    default=20.0,
+    default=_CYCLE.fast_speed,
     show_default=True,
     help="First (searching) touch speed of a double touch (mm/s).",
 )
 @click.option(
     "--touch-speed",
     type=float,
-    default=5.0,
+    default=_CYCLE.touch_speed,
     show_default=True,
     help="Measuring touch speed (mm/s).",
 )
 @click.option(
     "--backoff",
     type=float,
-    default=1.0,
+    default=_CYCLE.backoff,
     show_default=True,
     help="Back-off before the slow touch (mm).",
 )
 @click.option(
     "--travel-speed",
     type=float,
-    default=60.0,
+    default=_SETTINGS_TRAVEL,
     show_default=True,
     help="Speed between points (mm/s).",
 )
@@ -171,7 +175,7 @@ def _ensure_ready(arm: Any) -> None:
 @click.option(
     "--clearance",
     type=float,
-    default=2.0,
+    default=_RETRACT.clearance,
     show_default=True,
     help="Retract this far above the surface measured around the next point (mm).",
 )
@@ -346,7 +350,10 @@ def _settings_from_options(o: dict[str, Any]) -> ScanSettings:
         raise usage_error(f"--travel-speed must be positive, got {o['travel_speed']:g}")
     if not o["clearance"] > 0:
         raise usage_error(f"--clearance must be positive, got {o['clearance']:g}")
-    retract = RetractPolicy(clearance=o["clearance"], fixed=o["fixed_retract"])
+    retract = RetractPolicy(
+        clearance=o["clearance"], slope_factor=_RETRACT.slope_factor, fixed=o["fixed_retract"],
+        lift=_RETRACT.lift,
+    )  # fmt: skip
     return ScanSettings(grid, cycle, retract, o["travel_speed"], o["stop_on_miss"])
 
 
@@ -412,7 +419,7 @@ def _dry_run(
 @click.option(
     "--standoff",
     type=float,
-    default=5.0,
+    default=_CYCLE.touch_speed,
     show_default=True,
     help="Start this far before the expected point (mm).",
 )
@@ -424,7 +431,11 @@ def _dry_run(
     help="Search this far past the expected point (mm).",
 )
 @click.option(
-    "--speed", type=float, default=5.0, show_default=True, help="Measuring touch speed (mm/s)."
+    "--speed",
+    type=float,
+    default=_CYCLE.touch_speed,
+    show_default=True,
+    help="Measuring touch speed (mm/s).",
 )
 @click.option("--single-touch", is_flag=True, help="No fast first touch.")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
