@@ -30,8 +30,23 @@ class FitError(AracmmError):
     """Too few or degenerate points for the requested fit."""
 
 
+class _Residuals:
+    """RMS and form (range) of a fit's ``residuals`` (mm)."""
+
+    residuals: F64
+
+    @property
+    def rms(self) -> float:
+        return float(np.sqrt(np.mean(self.residuals**2)))
+
+    @property
+    def form(self) -> float:
+        """Form error: max - min of the residuals (mm); flatness for a plane."""
+        return float(np.ptp(self.residuals))
+
+
 @dataclass(frozen=True)
-class SphereFit:
+class SphereFit(_Residuals):
     center: F64  # (3,) mm
     radius: float  # mm
     residuals: F64  # (N,) |p - c| - r, mm
@@ -42,35 +57,17 @@ class SphereFit:
     def diameter(self) -> float:
         return 2.0 * self.radius
 
-    @property
-    def rms(self) -> float:
-        return float(np.sqrt(np.mean(self.residuals**2)))
-
-    @property
-    def form(self) -> float:
-        """Form error: max - min of the residuals (mm)."""
-        return float(np.ptp(self.residuals))
-
 
 @dataclass(frozen=True)
-class PlaneFit:
+class PlaneFit(_Residuals):
     point: F64  # (3,) the centroid, on the plane
     normal: F64  # (3,) unit
     residuals: F64  # (N,) signed distances along the normal
     covariance: F64  # (3, 3): offset along the normal and two tilts (rad)
 
-    @property
-    def rms(self) -> float:
-        return float(np.sqrt(np.mean(self.residuals**2)))
-
-    @property
-    def form(self) -> float:
-        """Flatness: max - min of the residuals (mm)."""
-        return float(np.ptp(self.residuals))
-
 
 @dataclass(frozen=True)
-class CircleFit:
+class CircleFit(_Residuals):
     center: F64  # (3,)
     normal: F64  # (3,) unit, the circle's axis
     radius: float
@@ -81,14 +78,6 @@ class CircleFit:
     @property
     def diameter(self) -> float:
         return 2.0 * self.radius
-
-    @property
-    def rms(self) -> float:
-        return float(np.sqrt(np.mean(self.residuals**2)))
-
-    @property
-    def form(self) -> float:
-        return float(np.ptp(self.residuals))
 
 
 def _points(points: ArrayLike, need: int, what: str) -> F64:
