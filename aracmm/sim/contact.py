@@ -184,7 +184,8 @@ def _sweep_sphere_triangles(a: F64, d: F64, r: float, tri: F64, n: F64) -> F64:
             t = (side * r - s0) / sd
         ok = (np.abs(sd) > 1e-300) & (t >= 0.0) & (t <= 1.0) & (side * s0 >= r)
         if ok.any():
-            foot = a + t[:, None] * d - (side * r) * n
+            tt = np.where(ok, t, 0.0)  # where the plane is never reached t is inf or NaN
+            foot = a + tt[:, None] * d - (side * r) * n
             ok &= _inside_triangle(foot, p0, p1, p2, n)
             best = np.where(ok & (t < best), t, best)
 
