@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from aracmm.cli import compare as _compare  # noqa: F401  (registers its commands)
 from aracmm.cli import firmware as _firmware  # noqa: F401  (registers its commands)
+from aracmm.cli import fit as _fit  # noqa: F401  (registers its commands)
 from aracmm.cli import kin as _kin  # noqa: F401  (registers its commands)
 from aracmm.cli import link as _link  # noqa: F401  (registers its commands)
 from aracmm.cli import motion as _motion  # noqa: F401  (registers its commands)
