@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -204,3 +205,74 @@ def evaluate_ballbar(
     return VolumetricResult(
         e, max_abs, float(np.ptp(e)), 2.0 * math.sqrt(float(np.mean(e**2))), mpe, max_abs <= mpe
     )
+
+
+# -------------------------------------------------------------------------------- running
+
+
+def plan_sphere_waypoints(
+    points: list[ProbePoint],
+    center: ArrayLike,
+    diameter: float,
+    tip_radius: float,
+    clearance: float = 5.0,
+) -> list[tuple[F64, F64, F64]]:
+    """Per touch, where the ball travels before its approach: ``(above, outside, start)``.
+
+    The probe keeps pointing down and touches along the normal (a lateral touch on the equator,
+    as a touch-trigger probe allows). It travels at a safe height over the sphere (``above``),
+    descends outside the sphere's silhouette (``outside``: the start pushed out horizontally to
+    the silhouette's radius plus the ball and ``clearance``; a vertical descent straight onto a
+    45-degree start would hit the sphere), then goes in to the approach start.
+    """
+    c = np.asarray(center, dtype=float)
+    r_sph = diameter / 2.0
+    safe_z = c[2] + r_sph + tip_radius + clearance
+    ring = r_sph + tip_radius + clearance
+    out = []
+    for p in points:
+        nh = np.array([p.normal[0], p.normal[1], 0.0])
+        nn = float(np.linalg.norm(nh))
+        if nn < 1e-9:
+            xy = p.start[:2]
+        else:
+            xy = c[:2] + max(ring, float(np.linalg.norm(p.start[:2] - c[:2]))) * nh[:2] / nn
+        outside = np.array([xy[0], xy[1], max(p.start[2], c[2])])
+        above = np.array([xy[0], xy[1], max(safe_z, p.start[2])])
+        out.append((above, outside, p.start.copy()))
+    return out
+
+
+def run_sphere_pattern(
+    machine: Any,
+    points: list[ProbePoint],
+    center: ArrayLike,
+    diameter: float,
+    tip_radius: float,
+    *,
+    fast_speed: float = 30.0,
+    touch_speed: float = 5.0,
+    backoff: float = 0.5,
+    travel_speed: float = 60.0,
+) -> F64:
+    """Touch every point of a pattern (double touch along the normal); the ball centres
+    ``(n, 3)``. ``machine``: an :class:`aracmm.machine.ArmMachine` (or the same interface) with
+    the probe pointing down."""
+    centres = []
+    for p, (above, outside, start) in zip(
+        points, plan_sphere_waypoints(points, center, diameter, tip_radius), strict=True
+    ):
+        here = machine.position()
+        if here[2] < above[2] - 1e-9:
+            machine.move(np.array([here[0], here[1], above[2]]), travel_speed)
+        machine.travel(above, travel_speed)
+        if above[2] - outside[2] > 1e-9:
+            machine.move(outside, travel_speed)
+        if float(np.linalg.norm(start - outside)) > 1e-9:
+            machine.move(start, travel_speed)
+        first = machine.probe(p.end, fast_speed)
+        machine.move(first + backoff * p.normal, fast_speed)
+        c = machine.probe(first - backoff * p.normal, touch_speed)
+        centres.append(c)
+        machine.move(c + (np.linalg.norm(start - c)) * p.normal, travel_speed)
+    return np.array(centres)

@@ -12,6 +12,7 @@ from aracmm.cli import firmware as _firmware  # noqa: F401  (registers its comma
 from aracmm.cli import fit as _fit  # noqa: F401  (registers its commands)
 from aracmm.cli import kin as _kin  # noqa: F401  (registers its commands)
 from aracmm.cli import link as _link  # noqa: F401  (registers its commands)
+from aracmm.cli import metrology as _metrology  # noqa: F401  (registers its commands)
 from aracmm.cli import motion as _motion  # noqa: F401  (registers its commands)
 from aracmm.cli import scan as _scan  # noqa: F401  (registers its commands)
 from aracmm.cli._common import AracmmGroup, main_group

@@ -1,0 +1,147 @@
+"""``aracmm asme-test sphere``: the effective-diameter test on a reference sphere."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import click
+import numpy as np
+
+from aracmm import kinematics as K
+from aracmm import transforms as tf
+from aracmm.cli._common import NUMBERS, echo_json, main_group
+from aracmm.cli.kin import config_option
+from aracmm.cli.link import port_option
+from aracmm.config import load_model
+from aracmm.errors import AracmmError
+from aracmm.metrology import (
+    METHOD_NOTE,
+    evaluate_sphere,
+    plan_sphere_waypoints,
+    run_sphere_pattern,
+    sphere_pattern,
+)
+
+DOWN = (0.0, 0.0, -1.0)
+
+
+@main_group.group("asme-test")
+def asme_group() -> None:
+    """Performance tests after ASME B89.4.22 / ISO 10360 (applied to a motorised arm by
+    agreement)."""
+
+
+@asme_group.command("sphere", context_settings=NUMBERS)
+@click.option(
+    "--center",
+    nargs=3,
+    type=float,
+    required=True,
+    metavar="X Y Z",
+    help="Nominal centre of the reference sphere (mm).",
+)
+@click.option("--diameter", type=float, required=True, help="Calibrated diameter (mm).")
+@click.option(
+    "--pattern",
+    type=click.Choice(["9", "25"]),
+    default="9",
+    show_default=True,
+    help="9: the paper's points (Table 2); 25: after ISO 10360-5.",
+)
+@click.option(
+    "--azimuth",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Longitude 0 of the pattern, from the base +X axis (deg).",
+)
+@click.option(
+    "--touch-speed",
+    type=float,
+    default=5.0,
+    show_default=True,
+    help="Measuring touch speed (mm/s).",
+)
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@port_option
+@config_option
+def asme_sphere_cmd(**o: Any) -> None:
+    """The sphere test: touch a reference sphere along its normals, fit, report the size and
+    form errors with a per-point table like the paper's Table 2.
+
+    The probe keeps pointing down and is moved along each point's normal (lateral touches on
+    the equator, as a touch-trigger probe allows). D = D_fit - 2 r_tip; P_Size = D - D_cal;
+    P_Form = range of the radial residuals.
+
+    Example (the simulator's sphere world):
+    aracmm asme-test sphere --center 300 0 60 --diameter 25 --port "sim://?world=sphere"
+    """
+    model = load_model(o["config_path"])
+    r = model.probe.tip_radius_mm
+    c = np.asarray(o["center"], dtype=float)
+    pts = sphere_pattern(c, o["diameter"], r, o["pattern"], azimuth_deg=o["azimuth"])
+    if not o["touch_speed"] > 0:
+        raise AracmmError(f"--touch-speed must be positive, got {o['touch_speed']:g}")
+    # every place the ball goes, checked before any motion (probe pointing down)
+    kin = model.kinematics
+    bad = []
+    for p, way in zip(pts, plan_sphere_waypoints(pts, c, o["diameter"], r), strict=True):
+        where = np.array([*way, p.end])
+        ik = K.ik(kin, tf.approach_poses(where, DOWN))
+        if not ik.ok.all():
+            i = int(np.argmin(ik.ok))
+            bad.append(
+                f"lat {p.lat_deg:g} lon {p.lon_deg:g}: "
+                + K.explain_failure(kin, ik, i, list(map(float, where[i])))
+            )
+    if bad:
+        more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+        raise AracmmError(f"the pattern cannot be probed: {bad[0]}{more}")
+    from aracmm.cli.scan import _ensure_ready, _open_arm
+    from aracmm.machine import ArmMachine
+
+    with _open_arm(o["port"], model) as arm:
+        _ensure_ready(arm)
+        m = ArmMachine(arm, DOWN)
+        first = plan_sphere_waypoints(pts, c, o["diameter"], r)[0][0]
+        m.travel(first, 60.0)
+        centres = run_sphere_pattern(m, pts, c, o["diameter"], r, touch_speed=o["touch_speed"])
+    res = evaluate_sphere(centres, o["diameter"], r)
+    table = [
+        {"latitude_deg": p.lat_deg, "longitude_deg": p.lon_deg, "diameter_diff_mm": float(dd),
+         "centre": cc}
+        for p, dd, cc in zip(pts, res.point_diameter_diff, centres, strict=True)
+    ]  # fmt: skip
+    out = {
+        "method": METHOD_NOTE,
+        "artefact": {"nominal_center": c, "calibrated_diameter": o["diameter"]},
+        "tip_radius_mm": r,
+        "pattern": o["pattern"],
+        "n_points": res.n_points,
+        "center": res.center,
+        "diameter": res.diameter,
+        "p_size": res.p_size,
+        "p_form": res.p_form,
+        "rms": res.rms,
+        "points": table,
+        "statistic": "P_Size = D_fit - 2 r_tip - D_cal; P_Form = max - min radial residual;"
+        " per point: 2 x radial deviation from the calibrated sphere at the fitted centre",
+    }
+    if o["as_json"]:
+        echo_json(out)
+        return
+    click.echo(f"sphere test ({METHOD_NOTE})")
+    click.echo(
+        f"artefact: diameter {o['diameter']:g} mm (calibrated); tip radius {r:g} mm;"
+        f" {res.n_points} points"
+    )
+    click.echo(f"{'latitude':>9} {'longitude':>10} {'diameter difference (mm)':>26}")
+    for row in table:
+        click.echo(
+            f"{row['latitude_deg']:>9g} {row['longitude_deg']:>10g}"
+            f" {row['diameter_diff_mm']:>26.4f}"
+        )
+    click.echo(
+        f"fitted diameter {res.diameter:.4f} mm: P_Size {res.p_size:+.4f} mm, P_Form"
+        f" {res.p_form:.4f} mm (RMS {res.rms:.4f} mm)"
+    )
