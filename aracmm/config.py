@@ -78,10 +78,20 @@ class Probe:
     length_mm: float
     tip_diameter_mm: float
     offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: written by ``aracmm qualify``: the diameter the probe behaves as if it had, measuring a
+    #: reference sphere at the measuring speed (it absorbs the mean pre-travel); None: nominal
+    effective_tip_diameter_mm: float | None = None
 
     @property
     def tip_radius_mm(self) -> float:
+        """The ball's physical radius (what the simulator's ball has)."""
         return self.tip_diameter_mm / 2.0
+
+    @property
+    def effective_tip_radius_mm(self) -> float:
+        """The radius to compensate measurements with: qualified, else nominal."""
+        d = self.effective_tip_diameter_mm
+        return (d if d is not None else self.tip_diameter_mm) / 2.0
 
     def flange_T_tool(self) -> np.ndarray:
         """The ``(4, 4)`` tool frame in the flange frame.
@@ -284,8 +294,13 @@ def _parse_probe(data: dict[str, Any], path: str) -> Probe:
     length = t.number("length_mm", 0.0, 1000.0)
     tip = t.number("tip_diameter_mm", 0.0, 50.0, lo_open=True)
     offset = t.vector3("offset_mm", 100.0, (0.0, 0.0, 0.0))
+    eff = (
+        t.number("effective_tip_diameter_mm", 0.0, 50.0, lo_open=True)
+        if "effective_tip_diameter_mm" in t.data
+        else None
+    )
     t.finish()
-    return Probe(length, tip, offset)
+    return Probe(length, tip, offset, eff)
 
 
 def _parse_motion(data: Any, path: str) -> MotionLimits:
@@ -386,3 +401,55 @@ def load_model(path: str | os.PathLike[str] | None = None) -> ArmModel:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{shown}: TOML syntax error: {exc}") from None
     return parse_model(data, shown)
+
+
+def write_probe_qualification(
+    path: str | os.PathLike[str], effective_tip_diameter_mm: float
+) -> Path:
+    """Write ``effective_tip_diameter_mm`` into the ``[probe]`` table of a config file, keeping
+    the rest of the file (comments included) as it is; returns the backup of the old file.
+
+    The new file is written atomically and checked by loading it; if it does not load, the old
+    file is put back.
+    """
+    import re
+    import shutil
+    import time
+
+    from aracmm.io import atomic_write
+
+    p = Path(path)
+    text = p.read_text(encoding="utf-8")
+    lines = text.splitlines(keepends=True)
+    start = next((i for i, ln in enumerate(lines) if ln.strip() == "[probe]"), None)
+    if start is None:
+        raise ConfigError(f"{p}: probe: no [probe] table to write the qualification into")
+    end = next(
+        (i for i in range(start + 1, len(lines)) if lines[i].lstrip().startswith("[")), len(lines)
+    )
+    value = f"effective_tip_diameter_mm = {effective_tip_diameter_mm:.6f}"
+    new_line = f"{value}            # written by aracmm qualify\n"
+    key = re.compile(r"^\s*effective_tip_diameter_mm\s*=")
+    hit = next((i for i in range(start + 1, end) if key.match(lines[i])), None)
+    if hit is not None:
+        lines[hit] = new_line
+    else:
+        after = next(
+            (i for i in range(start + 1, end) if re.match(r"^\s*tip_diameter_mm\s*=", lines[i])),
+            end - 1,
+        )
+        lines.insert(after + 1, new_line)
+    backup = p.with_name(f"{p.name}.{time.strftime('%Y%m%dT%H%M%S')}.bak")
+    shutil.copy2(p, backup)
+    body = "".join(lines).encode("utf-8")
+
+    def write(f: Any) -> None:
+        f.write(body)
+
+    atomic_write(p, write)
+    try:
+        load_model(p)
+    except ConfigError:
+        shutil.copy2(backup, p)
+        raise
+    return backup

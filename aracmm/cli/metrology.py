@@ -77,7 +77,7 @@ def asme_sphere_cmd(**o: Any) -> None:
     aracmm asme-test sphere --center 300 0 60 --diameter 25 --port "sim://?world=sphere"
     """
     model = load_model(o["config_path"])
-    r = model.probe.tip_radius_mm
+    r = model.probe.effective_tip_radius_mm
     c = np.asarray(o["center"], dtype=float)
     pts = sphere_pattern(c, o["diameter"], r, o["pattern"], azimuth_deg=o["azimuth"])
     if not o["touch_speed"] > 0:
@@ -145,3 +145,89 @@ def asme_sphere_cmd(**o: Any) -> None:
         f"fitted diameter {res.diameter:.4f} mm: P_Size {res.p_size:+.4f} mm, P_Form"
         f" {res.p_form:.4f} mm (RMS {res.rms:.4f} mm)"
     )
+
+
+@main_group.command("qualify", context_settings=NUMBERS)
+@click.option(
+    "--center",
+    nargs=3,
+    type=float,
+    required=True,
+    metavar="X Y Z",
+    help="Nominal centre of the reference sphere (mm).",
+)
+@click.option("--diameter", type=float, required=True, help="Calibrated diameter (mm).")
+@click.option("--pattern", type=click.Choice(["9", "25"]), default="25", show_default=True)
+@click.option(
+    "--touch-speed",
+    type=float,
+    default=5.0,
+    show_default=True,
+    help="Measuring touch speed (mm/s): qualify at the speed you will measure at.",
+)
+@click.option("--no-write", is_flag=True, help="Report only; leave the config file alone.")
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@port_option
+@config_option
+def qualify_cmd(**o: Any) -> None:
+    """Probe qualification on a reference sphere: the effective tip diameter.
+
+    Touches the sphere like `aracmm asme-test sphere` with the nominal tip, fits the ball
+    centres, and takes the effective tip radius as R_fit - D_cal / 2 (it absorbs the mean
+    pre-travel, the trigger delay at this speed and the arm's mean yield). Writes
+    effective_tip_diameter_mm into the config's [probe] table, keeping a timestamped backup.
+
+    Example: aracmm qualify --center 300 0 60 --diameter 25 --port "sim://?world=sphere"
+    """
+    from aracmm.cli.scan import _ensure_ready, _open_arm
+    from aracmm.config import default_config_path, write_probe_qualification
+    from aracmm.fitting import fit_sphere
+    from aracmm.machine import ArmMachine
+
+    path = o["config_path"] or str(default_config_path())
+    model = load_model(path)
+    r_nom = model.probe.tip_radius_mm
+    c = np.asarray(o["center"], dtype=float)
+    pts = sphere_pattern(c, o["diameter"], r_nom, o["pattern"])
+    ways = plan_sphere_waypoints(pts, c, o["diameter"], r_nom)
+    kin = model.kinematics
+    for p, way in zip(pts, ways, strict=True):
+        ik = K.ik(kin, tf.approach_poses(np.array([*way, p.end]), DOWN))
+        if not ik.ok.all():
+            raise AracmmError(
+                f"the pattern cannot be probed at lat {p.lat_deg:g} lon {p.lon_deg:g}"
+            )
+    with _open_arm(o["port"], model) as arm:
+        _ensure_ready(arm)
+        m = ArmMachine(arm, DOWN)
+        m.travel(ways[0][0], 60.0)
+        centres = run_sphere_pattern(m, pts, c, o["diameter"], r_nom,
+                                     touch_speed=o["touch_speed"])  # fmt: skip
+    fit = fit_sphere(centres)
+    r_eff = fit.radius - o["diameter"] / 2.0
+    if not 0.0 < r_eff < 2.0 * r_nom:
+        raise AracmmError(
+            f"qualification gave an effective tip radius of {r_eff:.4f} mm for a {r_nom:g} mm"
+            " ball: check --center, --diameter and the sphere"
+        )
+    backup = None if o["no_write"] else write_probe_qualification(path, 2.0 * r_eff)
+    out = {
+        "method": METHOD_NOTE,
+        "config": path,
+        "nominal_tip_diameter_mm": 2.0 * r_nom,
+        "effective_tip_diameter_mm": 2.0 * r_eff,
+        "sphere_center": fit.center,
+        "form_mm": fit.form,
+        "n_points": len(centres),
+        "touch_speed_mm_s": o["touch_speed"],
+        "backup": str(backup) if backup else None,
+    }
+    if o["as_json"]:
+        echo_json(out)
+        return
+    click.echo(
+        f"effective tip diameter {2 * r_eff:.4f} mm (nominal {2 * r_nom:g} mm), from"
+        f" {len(centres)} touches at {o['touch_speed']:g} mm/s; form {fit.form:.4f} mm"
+    )
+    if backup:
+        click.echo(f"written to {path} (backup {backup})")

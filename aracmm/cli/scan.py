@@ -243,7 +243,7 @@ def scan_cmd(**o: Any) -> None:
     problems = check_grid(model, grid)
     if problems:
         raise AracmmError(describe_problems(problems))
-    tip_r = model.probe.tip_radius_mm
+    tip_r = model.probe.effective_tip_radius_mm
     if o["dry_run"]:
         _dry_run(model, settings, tip_r, o["expect_z"], o["as_json"])
         return
@@ -461,7 +461,7 @@ def probe_point_cmd(**o: Any) -> None:
         if not o[name] > 0:
             raise usage_error(f"--{name.replace('_', '-')} must be positive, got {o[name]:g}")
     at = np.asarray(o["at"], dtype=float)
-    r = model.probe.tip_radius_mm
+    r = model.probe.effective_tip_radius_mm
     start = at - (o["standoff"] + r) * d
     end = at + (o["max_travel"] - r) * d
     for where, p in (("start", start), ("end", end)):

@@ -1030,7 +1030,7 @@ class Arm:
         q = K.steps_to_angles(self.kin, np.asarray(steps, dtype=np.int64)[None])[0]
         t = K.fk(self.kin, q[None])[0]
         c = t[:3, 3].copy()
-        r = self.model.probe.tip_radius_mm
+        r = self.model.probe.effective_tip_radius_mm
         return ProbeContact(
             tuple(int(s) for s in steps),
             q,
