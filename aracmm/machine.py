@@ -24,6 +24,25 @@ F64 = NDArray[np.float64]
 SHORT_MOVE_MM = 10.0
 
 
+def open_arm(port: str, model: Any) -> Any:
+    """A connected :class:`aracmm.link.arm.Arm` on ``port`` (a URL or device) for ``model``."""
+    from aracmm.link.arm import Arm
+
+    return Arm(port, model)
+
+
+def ensure_ready(arm: Any) -> None:
+    """Motors on and homed (homing only when the board is not referenced yet)."""
+    from aracmm.link.protocol import StatusFlags
+
+    st = arm.status()
+    if not st.flags & StatusFlags.ENABLED:
+        arm.enable()
+        st = arm.status()
+    if not st.homed:
+        arm.home()
+
+
 class ArmMachine:
     """Ball-centre straight lines with the probe along ``approach`` (unit, base frame)."""
 

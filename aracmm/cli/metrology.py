@@ -14,6 +14,7 @@ from aracmm.cli.kin import config_option
 from aracmm.cli.link import port_option
 from aracmm.config import load_model
 from aracmm.errors import AracmmError
+from aracmm.machine import ArmMachine, ensure_ready, open_arm
 from aracmm.metrology import (
     METHOD_NOTE,
     evaluate_sphere,
@@ -97,11 +98,9 @@ def asme_sphere_cmd(**o: Any) -> None:
     if bad:
         more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
         raise AracmmError(f"the pattern cannot be probed: {bad[0]}{more}")
-    from aracmm.cli.scan import _ensure_ready, _open_arm
-    from aracmm.machine import ArmMachine
 
-    with _open_arm(o["port"], model) as arm:
-        _ensure_ready(arm)
+    with open_arm(o["port"], model) as arm:
+        ensure_ready(arm)
         m = ArmMachine(arm, DOWN)
         first = plan_sphere_waypoints(pts, c, o["diameter"], r)[0][0]
         m.travel(first, 60.0)
@@ -179,10 +178,8 @@ def qualify_cmd(**o: Any) -> None:
 
     Example: aracmm qualify --center 300 0 60 --diameter 25 --port "sim://?world=sphere"
     """
-    from aracmm.cli.scan import _ensure_ready, _open_arm
     from aracmm.config import default_config_path, write_probe_qualification
     from aracmm.fitting import fit_sphere
-    from aracmm.machine import ArmMachine
 
     path = o["config_path"] or str(default_config_path())
     model = load_model(path)
@@ -197,8 +194,8 @@ def qualify_cmd(**o: Any) -> None:
             raise AracmmError(
                 f"the pattern cannot be probed at lat {p.lat_deg:g} lon {p.lon_deg:g}"
             )
-    with _open_arm(o["port"], model) as arm:
-        _ensure_ready(arm)
+    with open_arm(o["port"], model) as arm:
+        ensure_ready(arm)
         m = ArmMachine(arm, DOWN)
         m.travel(ways[0][0], 60.0)
         centres = run_sphere_pattern(m, pts, c, o["diameter"], r_nom,

@@ -18,6 +18,7 @@ from aracmm.cli.kin import config_option
 from aracmm.cli.link import port_option
 from aracmm.config import load_model
 from aracmm.errors import AracmmError
+from aracmm.machine import ArmMachine, ensure_ready, open_arm
 from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid, touch_statistics
 from aracmm.scan import (
     EstimatingMachine,
@@ -63,25 +64,6 @@ class _Progress:
         if p.done == p.total:
             sys.stderr.write("\n")
         sys.stderr.flush()
-
-
-def _open_arm(port: str, model: Any) -> Any:
-    from aracmm.link.arm import Arm
-
-    arm = Arm(port, model)
-    return arm
-
-
-def _ensure_ready(arm: Any) -> None:
-    """Motors on and homed (homing only when the board is not referenced)."""
-    from aracmm.link.protocol import StatusFlags
-
-    st = arm.status()
-    if not st.flags & StatusFlags.ENABLED:
-        arm.enable()
-        st = arm.status()
-    if not st.homed:
-        arm.home()
 
 
 @main_group.command("scan", context_settings=NUMBERS)
@@ -258,12 +240,11 @@ def scan_cmd(**o: Any) -> None:
             "tip_radius_mm": tip_r,
         }
         journal = Journal.create(paths["journal"], journal_params(settings, extra))
-    from aracmm.machine import ArmMachine
 
     wall0 = time.monotonic()
     try:
-        with _open_arm(port, model) as arm:
-            _ensure_ready(arm)
+        with open_arm(port, model) as arm:
+            ensure_ready(arm)
             machine = ArmMachine(arm, grid.approach_unit)
             machine.travel(grid.starts()[0, 0], settings.travel_speed)
             m0 = machine.elapsed_s()
@@ -471,12 +452,11 @@ def probe_point_cmd(**o: Any) -> None:
                 f"unreachable: the approach {where} "
                 + K.explain_failure(model.kinematics, res, 0, list(map(float, p)))
             )
-    from aracmm.machine import ArmMachine
 
     cycle = ProbeCycle(double_touch=not o["single_touch"], touch_speed=o["speed"])
     centres = []
-    with _open_arm(o["port"], model) as arm:
-        _ensure_ready(arm)
+    with open_arm(o["port"], model) as arm:
+        ensure_ready(arm)
         m = ArmMachine(arm, d)
         m.travel_to_start(start, 60.0)
         for _ in range(o["repeat"]):
