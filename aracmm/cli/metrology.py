@@ -26,6 +26,57 @@ from aracmm.metrology import (
 DOWN = (0.0, 0.0, -1.0)
 
 
+def _sphere_options(f: Any) -> Any:
+    f = click.option("--diameter", type=float, required=True, help="Calibrated diameter (mm).")(f)
+    return click.option(
+        "--center",
+        nargs=3,
+        type=float,
+        required=True,
+        metavar="X Y Z",
+        help="Nominal centre of the reference sphere (mm).",
+    )(f)
+
+
+def _touch_sphere(
+    model: Any,
+    port: str,
+    center: Any,
+    diameter: float,
+    tip_radius: float,
+    pattern: str,
+    azimuth_deg: float,
+    touch_speed: float,
+) -> tuple[list[Any], np.ndarray]:
+    """Check every place the ball will go (probe pointing down), then touch the pattern:
+    ``(points, ball centres)``. Bad input is an AracmmError before any motion."""
+    c = np.asarray(center, dtype=float)
+    pts = sphere_pattern(c, diameter, tip_radius, pattern, azimuth_deg=azimuth_deg)
+    if not touch_speed > 0:
+        raise AracmmError(f"--touch-speed must be positive, got {touch_speed:g}")
+    kin = model.kinematics
+    ways = plan_sphere_waypoints(pts, c, diameter, tip_radius)
+    bad = []
+    for p, way in zip(pts, ways, strict=True):
+        where = np.array([*way, p.end])
+        ik = K.ik(kin, tf.approach_poses(where, DOWN))
+        if not ik.ok.all():
+            i = int(np.argmin(ik.ok))
+            bad.append(
+                f"lat {p.lat_deg:g} lon {p.lon_deg:g}: "
+                + K.explain_failure(kin, ik, i, list(map(float, where[i])))
+            )
+    if bad:
+        more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+        raise AracmmError(f"the pattern cannot be probed: {bad[0]}{more}")
+    with open_arm(port, model) as arm:
+        ensure_ready(arm)
+        m = ArmMachine(arm, DOWN)
+        m.travel(ways[0][0], 60.0)
+        centres = run_sphere_pattern(m, pts, c, diameter, tip_radius, touch_speed=touch_speed)
+    return pts, centres
+
+
 @main_group.group("asme-test")
 def asme_group() -> None:
     """Performance tests after ASME B89.4.22 / ISO 10360 (applied to a motorised arm by
@@ -33,15 +84,7 @@ def asme_group() -> None:
 
 
 @asme_group.command("sphere", context_settings=NUMBERS)
-@click.option(
-    "--center",
-    nargs=3,
-    type=float,
-    required=True,
-    metavar="X Y Z",
-    help="Nominal centre of the reference sphere (mm).",
-)
-@click.option("--diameter", type=float, required=True, help="Calibrated diameter (mm).")
+@_sphere_options
 @click.option(
     "--pattern",
     type=click.Choice(["9", "25"]),
@@ -79,32 +122,10 @@ def asme_sphere_cmd(**o: Any) -> None:
     """
     model = load_model(o["config_path"])
     r = model.probe.effective_tip_radius_mm
-    c = np.asarray(o["center"], dtype=float)
-    pts = sphere_pattern(c, o["diameter"], r, o["pattern"], azimuth_deg=o["azimuth"])
-    if not o["touch_speed"] > 0:
-        raise AracmmError(f"--touch-speed must be positive, got {o['touch_speed']:g}")
-    # every place the ball goes, checked before any motion (probe pointing down)
-    kin = model.kinematics
-    bad = []
-    for p, way in zip(pts, plan_sphere_waypoints(pts, c, o["diameter"], r), strict=True):
-        where = np.array([*way, p.end])
-        ik = K.ik(kin, tf.approach_poses(where, DOWN))
-        if not ik.ok.all():
-            i = int(np.argmin(ik.ok))
-            bad.append(
-                f"lat {p.lat_deg:g} lon {p.lon_deg:g}: "
-                + K.explain_failure(kin, ik, i, list(map(float, where[i])))
-            )
-    if bad:
-        more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
-        raise AracmmError(f"the pattern cannot be probed: {bad[0]}{more}")
-
-    with open_arm(o["port"], model) as arm:
-        ensure_ready(arm)
-        m = ArmMachine(arm, DOWN)
-        first = plan_sphere_waypoints(pts, c, o["diameter"], r)[0][0]
-        m.travel(first, 60.0)
-        centres = run_sphere_pattern(m, pts, c, o["diameter"], r, touch_speed=o["touch_speed"])
+    pts, centres = _touch_sphere(
+        model, o["port"], o["center"], o["diameter"], r, o["pattern"], o["azimuth"],
+        o["touch_speed"],
+    )  # fmt: skip
     res = evaluate_sphere(centres, o["diameter"], r)
     table = [
         {"latitude_deg": p.lat_deg, "longitude_deg": p.lon_deg, "diameter_diff_mm": float(dd),
@@ -113,7 +134,7 @@ def asme_sphere_cmd(**o: Any) -> None:
     ]  # fmt: skip
     out = {
         "method": METHOD_NOTE,
-        "artefact": {"nominal_center": c, "calibrated_diameter": o["diameter"]},
+        "artefact": {"nominal_center": o["center"], "calibrated_diameter": o["diameter"]},
         "tip_radius_mm": r,
         "pattern": o["pattern"],
         "n_points": res.n_points,
@@ -147,15 +168,7 @@ def asme_sphere_cmd(**o: Any) -> None:
 
 
 @main_group.command("qualify", context_settings=NUMBERS)
-@click.option(
-    "--center",
-    nargs=3,
-    type=float,
-    required=True,
-    metavar="X Y Z",
-    help="Nominal centre of the reference sphere (mm).",
-)
-@click.option("--diameter", type=float, required=True, help="Calibrated diameter (mm).")
+@_sphere_options
 @click.option("--pattern", type=click.Choice(["9", "25"]), default="25", show_default=True)
 @click.option(
     "--touch-speed",
@@ -184,22 +197,9 @@ def qualify_cmd(**o: Any) -> None:
     path = o["config_path"] or str(default_config_path())
     model = load_model(path)
     r_nom = model.probe.tip_radius_mm
-    c = np.asarray(o["center"], dtype=float)
-    pts = sphere_pattern(c, o["diameter"], r_nom, o["pattern"])
-    ways = plan_sphere_waypoints(pts, c, o["diameter"], r_nom)
-    kin = model.kinematics
-    for p, way in zip(pts, ways, strict=True):
-        ik = K.ik(kin, tf.approach_poses(np.array([*way, p.end]), DOWN))
-        if not ik.ok.all():
-            raise AracmmError(
-                f"the pattern cannot be probed at lat {p.lat_deg:g} lon {p.lon_deg:g}"
-            )
-    with open_arm(o["port"], model) as arm:
-        ensure_ready(arm)
-        m = ArmMachine(arm, DOWN)
-        m.travel(ways[0][0], 60.0)
-        centres = run_sphere_pattern(m, pts, c, o["diameter"], r_nom,
-                                     touch_speed=o["touch_speed"])  # fmt: skip
+    _, centres = _touch_sphere(
+        model, o["port"], o["center"], o["diameter"], r_nom, o["pattern"], 0.0, o["touch_speed"]
+    )
     fit = fit_sphere(centres)
     r_eff = fit.radius - o["diameter"] / 2.0
     if not 0.0 < r_eff < 2.0 * r_nom:
