@@ -103,7 +103,8 @@ def test_any_value_for_a_length_is_accepted_or_rejected_cleanly(value):
     """Parser property: whatever TOML value sits in d_mm, loading either succeeds with that
     value or fails with a one-line ConfigError naming joint[1].d_mm."""
     if isinstance(value, str):
-        lit = json.dumps(value, ensure_ascii=False)  # a valid TOML basic string
+        # a valid TOML basic string: JSON escapes, plus DEL, which TOML forbids raw
+        lit = json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
     elif isinstance(value, bool):
         lit = "true" if value else "false"
     elif isinstance(value, float) and math.isnan(value):
