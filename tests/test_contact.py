@@ -104,3 +104,20 @@ def test_closest_point_against_barycentric_search(seed):
     dq = np.linalg.norm(q - x)
     assert dq <= dmin + 1e-9
     assert dq >= dmin - 0.05  # the grid's own resolution
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_block_broad_phase_finds_exactly_the_brute_force_candidates(seed):
+    """The spatially sorted blocks only prune: every triangle whose box meets the query box is
+    returned, and nothing else (also across block borders and for many scattered objects)."""
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(-300, 300, (40, 3))
+    tri = (centres[:, None, None, :] + rng.normal(0, 8, (40, 50, 3, 3))).reshape(-1, 3, 3)
+    world = ContactWorld(tri)
+    assert sorted(world.index) == list(range(len(tri)))  # all kept, each once
+    assert np.array_equal(world.triangles, tri[world.index])
+    for _ in range(50):
+        lo = rng.uniform(-320, 300, 3)
+        hi = lo + rng.uniform(0, 120, 3)
+        brute = np.nonzero(np.all((world.hi >= lo) & (world.lo <= hi), axis=1))[0]
+        assert np.array_equal(np.sort(world.candidates(lo, hi)), brute)

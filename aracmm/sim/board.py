@@ -158,7 +158,10 @@ class SimBoard:
         self.model = model
         self.kin: K.Kinematics = model.kinematics
         self.world = world
-        self.true_arm = TrueArm(self.kin, world.errors, world.seed)
+        # the true arm carries the probe as built: a qualification only changes what the host
+        # believes (config.Probe.qualified_tool_mm)
+        physical = self.kin.with_tool(model.probe.flange_T_tool(physical=True))
+        self.true_arm = TrueArm(physical, world.errors, world.seed)
         self.r_tip = float(model.probe.tip_radius_mm)
         self.queue_size = queue_size
         self.rx_window = rx_window
@@ -1116,7 +1119,7 @@ def _touching(contact: Any, centers: F64, r: float) -> NDArray[np.bool_]:
 
         lo = centers.min(axis=0) - r
         hi = centers.max(axis=0) + r
-        cand = np.nonzero(np.all((contact.hi >= lo) & (contact.lo <= hi), axis=1))[0]
+        cand = contact.candidates(lo, hi)
         if cand.size:
             tri = contact.triangles[cand]
             for i in np.nonzero(~out)[0]:

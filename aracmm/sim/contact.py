@@ -26,6 +26,23 @@ F64 = NDArray[np.float64]
 #: Pieces examined per vectorised batch (bounds memory for long paths).
 _BATCH_PIECES = 256
 
+#: Triangles per block of the broad phase (blocks of spatially sorted triangles, each with its
+#: box: a path's box is tested against the blocks first, then against their triangles).
+_BLOCK = 128
+
+
+def _morton_order(points: F64) -> NDArray[np.intp]:
+    """An order of ``(M, 3)`` points along a Z-order curve (10 bits per axis): neighbours in
+    the order are near in space, so consecutive blocks have small boxes."""
+    lo = points.min(axis=0)
+    span = np.maximum(points.max(axis=0) - lo, 1e-9)
+    q = np.minimum((points - lo) / span * 1023.0, 1023.0).astype(np.uint64)
+    code = np.zeros(len(points), dtype=np.uint64)
+    for bit in range(10):
+        for axis in range(3):
+            code |= ((q[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+    return np.argsort(code, kind="stable")
+
 
 @dataclass(frozen=True)
 class Contact:
@@ -67,11 +84,21 @@ class ContactWorld:
         n = np.cross(e1, e2)
         area2 = np.linalg.norm(n, axis=1)
         keep = area2 > 1e-12  # drop degenerate triangles: their edges are other triangles' too
-        self.triangles = tri[keep]
-        self.index = np.nonzero(keep)[0]
-        self.normals = n[keep] / area2[keep, None]
+        index = np.nonzero(keep)[0]
+        if index.size:
+            index = index[_morton_order(tri[index].mean(axis=1))]
+        self.triangles = tri[index]
+        self.index = index  # the caller's triangle index of each stored triangle
+        self.normals = n[index] / area2[index, None]
         self.lo = self.triangles.min(axis=1)
         self.hi = self.triangles.max(axis=1)
+        starts = np.arange(0, len(index), _BLOCK)
+        self.block_lo = (
+            np.minimum.reduceat(self.lo, starts, axis=0) if index.size else np.zeros((0, 3))
+        )
+        self.block_hi = (
+            np.maximum.reduceat(self.hi, starts, axis=0) if index.size else np.zeros((0, 3))
+        )
         self.planes = [
             (np.asarray(p, dtype=float), np.asarray(nn, dtype=float) / np.linalg.norm(nn))
             for p, nn in (planes or [])
@@ -100,10 +127,18 @@ class ContactWorld:
                 best = self._contact_at(c, radius, *hit_t)
         return best
 
+    def candidates(self, lo: F64, hi: F64) -> NDArray[np.intp]:
+        """Indices of the stored triangles whose boxes meet the box ``[lo, hi]`` (exact)."""
+        blocks = np.all((self.block_hi >= lo) & (self.block_lo <= hi), axis=1)
+        if not blocks.any():
+            return np.zeros(0, dtype=np.intp)
+        near = np.nonzero(np.repeat(blocks, _BLOCK)[: len(self.lo)])[0]
+        return near[np.all((self.hi[near] >= lo) & (self.lo[near] <= hi), axis=1)]
+
     def _triangles_first(self, c: F64, r: float) -> tuple[int, float, int] | None:
         lo_path = c.min(axis=0) - r
         hi_path = c.max(axis=0) + r
-        cand = np.nonzero(np.all((self.hi >= lo_path) & (self.lo <= hi_path), axis=1))[0]
+        cand = self.candidates(lo_path, hi_path)
         if cand.size == 0:
             return None
         lo_t, hi_t = self.lo[cand], self.hi[cand]
