@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from aracmm.errors import ConfigError
 
@@ -72,7 +73,9 @@ class Probe:
     The tool frame (``flange_T_tool``) has its origin at the centre of the tip ball and its z axis
     pointing out of the probe, along the direction of approach. ``length_mm`` is the distance from
     the flange face to the ball centre; ``offset_mm`` is an extra translation of the ball centre in
-    the flange frame (zero nominally, written by probe qualification).
+    the flange frame (zero nominally): together they describe the probe as built, which is what
+    the simulator's ball follows. ``qualified_tool_mm``, written by ``aracmm qualify``, is where
+    the ball centre was measured to be (flange frame); the host's kinematics use it when present.
     """
 
     length_mm: float
@@ -81,6 +84,9 @@ class Probe:
     #: written by ``aracmm qualify``: the diameter the probe behaves as if it had, measuring a
     #: reference sphere at the measuring speed (it absorbs the mean pre-travel); None: nominal
     effective_tip_diameter_mm: float | None = None
+    #: written by ``aracmm qualify``: the ball centre in the flange frame as measured on a
+    #: reference sphere at several J6 spins; None: nominal (``length_mm`` and ``offset_mm``)
+    qualified_tool_mm: tuple[float, float, float] | None = None
 
     @property
     def tip_radius_mm(self) -> float:
@@ -93,15 +99,25 @@ class Probe:
         d = self.effective_tip_diameter_mm
         return (d if d is not None else self.tip_diameter_mm) / 2.0
 
-    def flange_T_tool(self) -> np.ndarray:
-        """The ``(4, 4)`` tool frame in the flange frame.
+    def nominal_tool_mm(self) -> np.ndarray:
+        """The ball centre in the flange frame as built: ``offset_mm + (0, 0, -length_mm)``."""
+        return np.array(self.offset_mm) + np.array([0.0, 0.0, -self.length_mm])
+
+    def tool_mm(self) -> np.ndarray:
+        """The ball centre in the flange frame the host measures with: qualified, else nominal."""
+        q = self.qualified_tool_mm
+        return np.array(q, dtype=float) if q is not None else self.nominal_tool_mm()
+
+    def flange_T_tool(self, *, physical: bool = False) -> np.ndarray:
+        """The ``(4, 4)`` tool frame in the flange frame (``physical``: as built, ignoring the
+        qualification; what the simulator's true arm carries).
 
         The AR3 flange frame's z axis points back into the flange, so the ball centre sits at
         ``z = -length``, and the tool frame is turned half a revolution about x so that its z axis
         points away from the flange.
         """
         t = np.diag([1.0, -1.0, -1.0, 1.0])
-        t[:3, 3] = np.array(self.offset_mm) + np.array([0.0, 0.0, -self.length_mm])
+        t[:3, 3] = self.nominal_tool_mm() if physical else self.tool_mm()
         return t
 
 
@@ -299,8 +315,13 @@ def _parse_probe(data: dict[str, Any], path: str) -> Probe:
         if "effective_tip_diameter_mm" in t.data
         else None
     )
+    qual = (
+        t.vector3("qualified_tool_mm", 1000.0, (0.0, 0.0, 0.0))
+        if "qualified_tool_mm" in t.data
+        else None
+    )
     t.finish()
-    return Probe(length, tip, offset, eff)
+    return Probe(length, tip, offset, eff, qual)
 
 
 def _parse_motion(data: Any, path: str) -> MotionLimits:
@@ -404,10 +425,15 @@ def load_model(path: str | os.PathLike[str] | None = None) -> ArmModel:
 
 
 def write_probe_qualification(
-    path: str | os.PathLike[str], effective_tip_diameter_mm: float
+    path: str | os.PathLike[str],
+    effective_tip_diameter_mm: float | None = None,
+    *,
+    tool_mm: ArrayLike | None = None,
 ) -> Path:
-    """Write ``effective_tip_diameter_mm`` into the ``[probe]`` table of a config file, keeping
-    the rest of the file (comments included) as it is; returns the backup of the old file.
+    """Write the results of ``aracmm qualify`` into the ``[probe]`` table of a config file:
+    ``effective_tip_diameter_mm`` and/or ``qualified_tool_mm`` (the ball centre in the flange
+    frame). The rest of the file (comments included) stays as it is; returns the backup of the
+    old file.
 
     The new file is written atomically and checked by loading it; if it does not load, the old
     file is put back.
@@ -418,28 +444,40 @@ def write_probe_qualification(
 
     from aracmm.io import atomic_write
 
+    values: dict[str, str] = {}
+    if effective_tip_diameter_mm is not None:
+        values["effective_tip_diameter_mm"] = f"{effective_tip_diameter_mm:.6f}"
+    if tool_mm is not None:
+        v = np.asarray(tool_mm, dtype=float).reshape(3)
+        values["qualified_tool_mm"] = "[" + ", ".join(f"{x:.6f}" for x in v) + "]"
+    if not values:
+        raise ValueError("nothing to write")
     p = Path(path)
     text = p.read_text(encoding="utf-8")
     lines = text.splitlines(keepends=True)
     start = next((i for i, ln in enumerate(lines) if ln.strip() == "[probe]"), None)
     if start is None:
         raise ConfigError(f"{p}: probe: no [probe] table to write the qualification into")
-    end = next(
-        (i for i in range(start + 1, len(lines)) if lines[i].lstrip().startswith("[")), len(lines)
-    )
-    value = f"effective_tip_diameter_mm = {effective_tip_diameter_mm:.6f}"
-    new_line = f"{value}            # written by aracmm qualify\n"
-    key = re.compile(r"^\s*effective_tip_diameter_mm\s*=")
-    hit = next((i for i in range(start + 1, end) if key.match(lines[i])), None)
-    if hit is not None:
-        lines[hit] = new_line
-    else:
-        after = next(
-            (i for i in range(start + 1, end) if re.match(r"^\s*tip_diameter_mm\s*=", lines[i])),
-            end - 1,
+    for name, value in values.items():
+        end = next(
+            (i for i in range(start + 1, len(lines)) if lines[i].lstrip().startswith("[")),
+            len(lines),
         )
+        new_line = f"{name} = {value}            # written by aracmm qualify\n"
+        key = re.compile(rf"^\s*{name}\s*=")
+        hit = next((i for i in range(start + 1, end) if key.match(lines[i])), None)
+        if hit is not None:
+            lines[hit] = new_line
+            continue
+        anchor = re.compile(r"^\s*(tip_diameter_mm|offset_mm|effective_tip_diameter_mm)\s*=")
+        after = max((i for i in range(start + 1, end) if anchor.match(lines[i])), default=end - 1)
         lines.insert(after + 1, new_line)
-    backup = p.with_name(f"{p.name}.{time.strftime('%Y%m%dT%H%M%S')}.bak")
+    stamp = time.strftime("%Y%m%dT%H%M%S")
+    backup = p.with_name(f"{p.name}.{stamp}.bak")
+    n = 1
+    while backup.exists():  # never overwrite an older backup (two runs in one second)
+        backup = p.with_name(f"{p.name}.{stamp}-{n}.bak")
+        n += 1
     shutil.copy2(p, backup)
     body = "".join(lines).encode("utf-8")
 

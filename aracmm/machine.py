@@ -20,8 +20,12 @@ from aracmm import transforms as tf
 
 F64 = NDArray[np.float64]
 
-#: Moves up to this long (mm) that cannot be planned straight are made as joint moves.
+#: Probe moves up to this long (mm) that cannot be planned straight are made as joint moves.
 SHORT_MOVE_MM = 10.0
+#: ... and other moves up to this long (retreats from a touch, approaches to a start): over
+#: 30 mm the joint path stays within 0.75 mm of the straight one with the probe pointing down
+#: (the worst of 300 random moves in the working volume; tests/test_asme_point.py).
+SHORT_TRAVEL_MM = 30.0
 
 
 def open_arm(port: str, model: Any) -> Any:
@@ -51,6 +55,10 @@ class ArmMachine:
         self.model = arm.model
         self.kin: K.Kinematics = arm.model.kinematics
         self.approach = np.asarray(approach, dtype=float) / np.linalg.norm(approach)
+        #: a full tool rotation (base frame) and IK branch for joint moves, instead of the
+        #: approach frame (:meth:`set_orientation`)
+        self.rotation: F64 | None = None
+        self.branch: int | None = None
         self.lines = 0
         self.segments = 0
         self.joint_fallbacks = 0
@@ -61,6 +69,25 @@ class ArmMachine:
 
     def set_approach(self, approach: ArrayLike) -> None:
         self.approach = np.asarray(approach, dtype=float) / np.linalg.norm(approach)
+        self.rotation = self.branch = None
+
+    def set_orientation(self, rotation: ArrayLike, branch: int | None = None) -> None:
+        """Hold the tool at ``rotation`` (3 x 3, base frame) from the next joint move
+        (:meth:`travel`) on; straight lines keep whatever orientation the arm has. ``branch``:
+        the IK branch of that next joint move (later ones take the valid branch nearest the
+        joints the arm has: lines may cross the wrist singularity, which changes the branch's
+        name but not the arm's configuration)."""
+        self.rotation = np.asarray(rotation, dtype=float).reshape(3, 3)
+        self.approach = self.rotation[:, 2].copy()
+        self.branch = branch
+
+    def _target_pose(self, target: F64) -> F64:
+        if self.rotation is None:
+            return tf.approach_poses(np.asarray(target, dtype=float)[None], self.approach)
+        pose = np.eye(4)[None].copy()
+        pose[0, :3, :3] = self.rotation
+        pose[0, :3, 3] = target
+        return pose
 
     def _plan(self, target: ArrayLike, speed: float, probe: bool) -> motion.SegmentPlan:
         # a pure translation: the line keeps the tool orientation the arm has now (the approach
@@ -88,26 +115,39 @@ class ArmMachine:
             return self._plan(target, speed, probe)
         except motion.MoveRefusedError as exc:
             dist = float(np.linalg.norm(np.asarray(target) - self.position()))
-            if exc.kind not in ("singularity", "branch") or dist > SHORT_MOVE_MM:
+            limit = SHORT_MOVE_MM if probe else SHORT_TRAVEL_MM
+            if exc.kind not in ("singularity", "branch") or dist > limit:
                 raise
             self.joint_fallbacks += 1
             return self._joint_plan(target, speed, probe)
 
     def _joint_plan(self, target: F64, speed: float, probe: bool) -> motion.SegmentPlan:
         q = self._q()
-        pose = tf.approach_poses(np.asarray(target, dtype=float)[None], self.approach)
-        res = K.ik(self.kin, pose, near=q)
+        pose = self._target_pose(target)
+        res = K.ik(self.kin, pose, near=q, branch=self.branch)
+        self.branch = None
         if not res.ok[0]:
             from aracmm.errors import UnreachableError
 
             raise UnreachableError(K.explain_failure(self.kin, res, 0, list(map(float, target))))
-        plan = motion.plan_joint_move(self.model, q, res.joints[0], probe=probe)
-        dist = float(np.linalg.norm(np.asarray(target) - self.position()))
-        if plan.n_segments and dist / max(plan.total_duration_s, 1e-9) > speed:
-            frac = max(0.001, min(1.0, plan.total_duration_s * speed / max(dist, 1e-9)))
-            plan = motion.plan_joint_move(
-                self.model, q, res.joints[0], speed_fraction=frac, probe=probe
-            )
+        q1 = res.joints[0]
+        plan = motion.plan_joint_move(self.model, q, q1, probe=probe)
+        if probe:
+            # a touch: the tip's *peak* speed must stay within ``speed`` (the arm has to stop
+            # within the probe's overtravel). Every joint follows one time law s(t), so the tip
+            # moves at |J(q(s)) dq| ds/dt, and a trapezoid's peak ds/dt is at most 2 / T.
+            s = np.linspace(0.0, 1.0, 24)[:, None]
+            jac = K.jacobian(self.kin, q + s * (q1 - q))[:, :3, :]
+            reach = float(np.linalg.norm(jac @ (q1 - q), axis=1).max())
+            need = 2.0 * reach / speed
+        else:  # a hop: ``speed`` caps the mean speed
+            need = float(np.linalg.norm(np.asarray(target) - self.position())) / speed
+        frac = 1.0
+        for _ in range(6):  # slower until long enough (a speed limit scales T by 1 / frac)
+            if not plan.n_segments or plan.total_duration_s >= 0.999 * need:
+                break
+            frac = max(0.001, frac * plan.total_duration_s / need)
+            plan = motion.plan_joint_move(self.model, q, q1, speed_fraction=frac, probe=probe)
         self.lines += 1
         self.segments += plan.n_segments
         return plan

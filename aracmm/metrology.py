@@ -59,7 +59,11 @@ ISO_25: tuple[tuple[float, float], ...] = (
     + tuple((0.0, 22.5 + 45.0 * i) for i in range(8))
 )
 
-PATTERNS = {"9": PAPER_9, "25": ISO_25}
+#: 5 points for locating a small sphere's centre (single-point and ball-bar tests): the pole and
+#: four on the equator, 90 degrees apart.
+CENTRE_5: tuple[tuple[float, float], ...] = ((90, 0), (0, 0), (0, 90), (0, 180), (0, -90))
+
+PATTERNS = {"9": PAPER_9, "25": ISO_25, "5": CENTRE_5}
 
 
 class MetrologyError(AracmmError):
@@ -207,7 +211,182 @@ def evaluate_ballbar(
     )
 
 
+def parse_bar_positions(text: str, source: str = "<positions>") -> F64:
+    """Ball-bar positions from CSV text: one row per position, ``ax, ay, az, bx, by, bz`` (mm,
+    the nominal centres of the bar's two balls), comma or white-space separated; ``#`` starts a
+    comment; a first row that is not numbers is a header. Returns ``(m, 2, 3)``."""
+    rows: list[list[float]] = []
+    seen_data = False
+    for n, raw in enumerate(text.splitlines(), 1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        fields = [f for f in line.replace(",", " ").split() if f]
+        try:
+            values = [float(f) for f in fields]
+        except ValueError:
+            if not seen_data and not rows:
+                seen_data = True  # the header
+                continue
+            raise MetrologyError(f"{source}: line {n}: not numbers: {raw.strip()[:60]!r}") from None
+        seen_data = True
+        if len(values) != 6:
+            raise MetrologyError(
+                f"{source}: line {n}: need 6 numbers (ax ay az bx by bz), got {len(values)}"
+            )
+        if not all(math.isfinite(v) for v in values):
+            raise MetrologyError(f"{source}: line {n}: numbers must be finite")
+        rows.append(values)
+    if not rows:
+        raise MetrologyError(f"{source}: no ball-bar positions")
+    return np.array(rows, dtype=float).reshape(-1, 2, 3)
+
+
 # -------------------------------------------------------------------------------- running
+
+
+@dataclass(frozen=True)
+class ToolQualification:
+    """The ball centre's correction in the flange frame from sphere centres measured at several
+    tool orientations: ``delta`` (mm) is to be added to the tool position the host used."""
+
+    delta: F64
+    center: F64  # the sphere centre consistent with the corrected tool, base frame
+    residuals: F64  # (k, 3) what is left of the centres' scatter after the correction
+    observable: NDArray[np.bool_]  # (3,) flange axes the orientations could resolve
+    rank: int
+
+
+def fit_tool_offset(centres: ArrayLike, flange_rotations: ArrayLike) -> ToolQualification:
+    """Solve ``c_k = c - R_k delta`` for the tool correction ``delta`` (flange frame).
+
+    A sphere centre measured with the tool thought to be at ``t`` while it really is at
+    ``t + delta`` comes out shifted by ``-R_k delta`` (``R_k`` the flange's rotation while
+    measuring). Orientations that differ only by turns about one axis (J6 spins with the probe
+    pointing down) cannot see ``delta`` along that axis: it moves every measurement alike. That
+    component is left at zero (the minimum-norm solution of the differences) and reported as not
+    observable.
+    """
+    c = np.asarray(centres, dtype=float)
+    r = np.asarray(flange_rotations, dtype=float)
+    if c.ndim != 2 or c.shape[1] != 3 or r.shape != (len(c), 3, 3) or len(c) < 2:
+        raise MetrologyError("the tool offset needs sphere centres at two or more orientations")
+    d = (r[1:] - r[0]).reshape(-1, 3)  # (c_k - c_0) = -(R_k - R_0) delta
+    rhs = -(c[1:] - c[0]).reshape(-1)
+    u, sv, vt = np.linalg.svd(d, full_matrices=False)
+    keep = sv > 1e-3 * max(float(sv[0]), 1e-12)
+    delta = vt[keep].T @ ((u[:, keep].T @ rhs) / sv[keep])
+    observable = np.abs(vt[keep]).max(axis=0) > 0.5 if keep.any() else np.zeros(3, dtype=bool)
+    centre_k = c + np.einsum("kij,j->ki", r, delta)
+    centre = centre_k.mean(axis=0)
+    return ToolQualification(delta, centre, centre_k - centre, observable, int(keep.sum()))
+
+
+def _rot(axis: int, deg: float) -> F64:
+    a = math.radians(deg)
+    c, s = math.cos(a), math.sin(a)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    m = np.eye(3)
+    m[i, i], m[i, j], m[j, i], m[j, j] = c, -s, s, c
+    return m
+
+
+@dataclass(frozen=True)
+class ArmConfiguration:
+    """One way of holding the probe for the single-point test: the tool orientation (base
+    frame), the IK branch, and a name saying what is different about it."""
+
+    name: str
+    rotation: F64
+    branch: int
+
+
+#: (name, tilt axis in the probe-down frame (0 x, 1 y) or -1, tilt deg, spin about the probe
+#: axis deg), in the order they are picked. The probe-down frame's x axis points back at the
+#: base, so a turn about y tips the probe's tip towards or away from the base; the probe axis
+#: points down, against the flange's z, so a spin s turns J6 by -s.
+ORIENTATIONS: tuple[tuple[str, int, float, float], ...] = (
+    ("down", -1, 0.0, 0.0),
+    ("down, J6 -90", -1, 0.0, 90.0),
+    ("down, J6 +90", -1, 0.0, -90.0),
+    ("tilted 20, tip towards the base", 1, 20.0, 0.0),
+    ("tilted 20, tip away from the base", 1, -20.0, 0.0),
+    ("tilted 20, tip to the left", 0, 20.0, 0.0),
+    ("tilted 20, tip to the right", 0, -20.0, 0.0),
+    ("down, J6 -135", -1, 0.0, 135.0),
+    ("down, J6 +135", -1, 0.0, -135.0),
+    ("tilted 20, tip towards the base, J6 -90", 1, 20.0, 90.0),
+)
+
+
+def orientation_rotation(
+    position: ArrayLike, tilt_axis: int, tilt_deg: float, spin_deg: float
+) -> F64:
+    """The tool rotation (base frame) for an :data:`ORIENTATIONS` entry at ``position``."""
+    from aracmm import transforms as tf
+
+    base = tf.approach_poses(np.asarray(position, dtype=float)[None], (0.0, 0.0, -1.0))[0, :3, :3]
+    tilt = np.eye(3) if tilt_axis < 0 else _rot(tilt_axis, tilt_deg)
+    return base @ tilt @ _rot(2, spin_deg)
+
+
+def sphere_route(
+    points: list[ProbePoint], center: ArrayLike, diameter: float, tip_radius: float
+) -> F64:
+    """Every ball-centre position a pattern visits, ``(m, 3)``: the waypoints, each approach's
+    start and end, and the point high over the sphere the tests travel between."""
+    ways = plan_sphere_waypoints(points, center, diameter, tip_radius)
+    where = [w for p, way in zip(points, ways, strict=True) for w in (*way, p.end)]
+    return np.array([*where, travel_top(center, diameter, tip_radius)])
+
+
+def travel_top(
+    center: ArrayLike, diameter: float, tip_radius: float, clearance: float = 30.0
+) -> F64:
+    """The ball centre high over a sphere, where the tests change orientation or leave."""
+    return np.asarray(center, dtype=float) + [0.0, 0.0, diameter / 2 + tip_radius + clearance]
+
+
+def point_test_configurations(
+    kin: Any,
+    center: ArrayLike,
+    diameter: float,
+    tip_radius: float,
+    n: int = 8,
+    pattern: str = "5",
+) -> tuple[list[ArmConfiguration], list[str]]:
+    """Up to ``n`` arm configurations that can each probe the whole ``pattern`` on a sphere:
+    first every :data:`ORIENTATIONS` entry with the branch nearest the rest pose, then the
+    same orientations on their other valid branches. Returns the configurations and, for
+    the orientations that cannot, why not (one line each)."""
+    from aracmm import kinematics as K
+
+    c = np.asarray(center, dtype=float)
+    pts = sphere_pattern(c, diameter, tip_radius, pattern)
+    where = sphere_route(pts, c, diameter, tip_radius)
+    first: list[ArmConfiguration] = []
+    more: list[ArmConfiguration] = []
+    why: list[str] = []
+    for name, axis, tilt, spin in ORIENTATIONS:
+        rot = orientation_rotation(c, axis, tilt, spin)
+        poses = np.broadcast_to(np.eye(4), (len(where), 4, 4)).copy()
+        poses[:, :3, :3] = rot
+        poses[:, :3, 3] = where
+        res = K.ik(kin, poses)
+        valid = np.asarray(res.valid.all(axis=0), dtype=bool)
+        if not valid.any():
+            i = int(np.argmin(res.ok))
+            why.append(f"{name}: " + K.explain_failure(kin, res, i, list(map(float, where[i]))))
+            continue
+        top = K.ik(kin, poses[-1:])
+        pick = (
+            int(top.branch[0]) if top.ok[0] and valid[int(top.branch[0])] else int(np.argmax(valid))
+        )
+        first.append(ArmConfiguration(name, rot, pick))
+        for b in np.flatnonzero(valid):
+            if b != pick:
+                more.append(ArmConfiguration(f"{name}, {K.BRANCH_NAMES[b]}", rot, int(b)))
+    return (first + more)[:n], why
 
 
 def plan_sphere_waypoints(
@@ -276,3 +455,39 @@ def run_sphere_pattern(
         centres.append(c)
         machine.move(c + (np.linalg.norm(start - c)) * p.normal, travel_speed)
     return np.array(centres)
+
+
+def locate_sphere(
+    machine: Any,
+    center: ArrayLike,
+    diameter: float,
+    tip_radius: float,
+    *,
+    pattern: str = "5",
+    touch_speed: float = 5.0,
+) -> tuple[F64, F64]:
+    """Touch ``pattern`` on a sphere with the machine's current orientation and fit it:
+    ``(fitted centre, ball centres (n, 3))``. The arm is left high over the sphere."""
+    pts = sphere_pattern(center, diameter, tip_radius, pattern)
+    balls = run_sphere_pattern(machine, pts, center, diameter, tip_radius, touch_speed=touch_speed)
+    top = travel_top(center, diameter, tip_radius)
+    here = machine.position()
+    machine.move(np.array([here[0], here[1], top[2]]), 60.0)
+    return fit_sphere(balls).center, balls
+
+
+def joint_path_clearance(
+    kin: Any, q_from: ArrayLike, q_to: ArrayLike, spheres: ArrayLike, samples: int = 24
+) -> float:
+    """Least distance (mm) of the ball centre from any of ``spheres`` ``(m, 4)`` (centre,
+    radius) along the joint-interpolated move ``q_from -> q_to``, minus the sphere's radius:
+    how much room a joint move leaves the tip ball (compare with the tip radius)."""
+    from aracmm import kinematics as K
+
+    a = np.asarray(q_from, dtype=float)
+    b = np.asarray(q_to, dtype=float)
+    s = np.linspace(0.0, 1.0, samples)[:, None]
+    p = K.fk(kin, a + s * (b - a))[:, :3, 3]
+    sph = np.atleast_2d(np.asarray(spheres, dtype=float))
+    d = np.linalg.norm(p[:, None, :] - sph[None, :, :3], axis=2) - sph[None, :, 3]
+    return float(d.min())

@@ -81,3 +81,126 @@ def test_bad_parameters(kw, needle):
     args = {"center": (0, 0, 0), "diameter": 10.0, "tip_radius": 1.0, "pattern": "9", **kw}
     with pytest.raises(MetrologyError, match=needle):
         sphere_pattern(**args)
+
+
+# ------------------------------------------------------------------ tool offset, positions
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from aracmm.metrology import (  # noqa: E402
+    CENTRE_5,
+    ORIENTATIONS,
+    fit_tool_offset,
+    joint_path_clearance,
+    orientation_rotation,
+    parse_bar_positions,
+    point_test_configurations,
+    sphere_route,
+)
+
+finite = st.floats(-1.0, 1.0, allow_nan=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.tuples(finite, finite, finite), st.tuples(finite, finite, finite), st.booleans())
+def test_tool_offset_recovered_from_synthetic_centres(delta, centre, tilted):
+    """c_k = c - R_k delta, built forwards: spins only about the probe axis recover delta
+    across it (along it: reported unobservable and left 0); tilts as well recover all of it."""
+    delta = np.array(delta)
+    c = np.array([300.0, 0.0, 60.0]) + np.array(centre)
+    to_flange = np.diag([1.0, -1.0, -1.0])  # config.Probe: tool z = -flange z
+    entries = [(-1, 0.0, s) for s in (-120.0, 0.0, 120.0)]
+    if tilted:
+        entries += [(1, 20.0, 0.0), (0, -20.0, 45.0)]
+    rots = np.array([orientation_rotation(c, *e) @ to_flange.T for e in entries])
+    centres = np.array([c - r @ delta for r in rots])
+    q = fit_tool_offset(centres, rots)
+    if tilted:
+        assert q.rank == 3 and q.observable.all()
+        assert np.allclose(q.delta, delta, atol=1e-9)
+    else:
+        assert q.rank == 2 and list(q.observable) == [True, True, False]
+        assert np.allclose(q.delta[:2], delta[:2], atol=1e-9) and abs(q.delta[2]) < 1e-9
+        # what cannot be seen moves every centre alike: the fitted centre takes it
+        assert np.allclose(q.center[2], c[2] - delta[2], atol=1e-9)  # flange z points up
+    assert np.abs(q.residuals).max() < 1e-9
+
+
+def test_tool_offset_needs_two_orientations():
+    with pytest.raises(MetrologyError, match="two or more"):
+        fit_tool_offset(np.zeros((1, 3)), np.eye(3)[None])
+
+
+rows = st.lists(
+    st.lists(st.floats(-2000, 2000, allow_nan=False, width=32), min_size=6, max_size=6),
+    min_size=1,
+    max_size=30,
+)
+
+
+@settings(max_examples=80, deadline=None)
+@given(rows, st.booleans(), st.sampled_from([",", " ", "\t", ", "]), st.booleans())
+def test_bar_positions_round_trip(data, header, sep, comments):
+    lines = ["ax,ay,az,bx,by,bz"] if header else []
+    for row in data:
+        lines.append(sep.join(repr(v) for v in row) + ("  # a note" if comments else ""))
+        if comments:
+            lines.append("# a comment line")
+            lines.append("")
+    got = parse_bar_positions("\n".join(lines) + "\n", "p.csv")
+    assert got.shape == (len(data), 2, 3)
+    assert np.array_equal(got.reshape(len(data), 6), np.array(data, dtype=float))
+
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ("", "no ball-bar positions"),
+        ("ax,ay,az,bx,by,bz\n", "no ball-bar positions"),
+        ("1,2,3,4,5\n", "line 1: need 6 numbers"),
+        ("1,2,3,4,5,6\nx,2,3,4,5,6\n", "line 2: not numbers"),
+        ("1,2,3,4,5,inf\n", "line 1: numbers must be finite"),
+    ],
+)
+def test_bar_positions_errors(text, needle):
+    with pytest.raises(MetrologyError, match=needle) as exc:
+        parse_bar_positions(text, "p.csv")
+    assert str(exc.value).startswith("p.csv: ") and "\n" not in str(exc.value)
+
+
+def test_point_test_configurations_are_reachable_and_distinct():
+    from aracmm import kinematics as K
+    from aracmm.config import load_model
+
+    kin = load_model().kinematics
+    c, d, r = np.array([300.0, 0.0, 60.0]), 10.0, 2.0  # low: the wrist flips here too
+    configs, why = point_test_configurations(kin, c, d, r, n=len(ORIENTATIONS) + 5)
+    assert len(configs) > len(ORIENTATIONS) - len(why)  # other branches were added too
+    assert any("flip" in cf.name for cf in configs)
+    assert len({(cf.name) for cf in configs}) == len(configs)
+    where = sphere_route(sphere_pattern(c, d, r, "5"), c, d, r)
+    assert len(where) == 4 * len(CENTRE_5) + 1
+    for cf in configs:
+        assert np.allclose(cf.rotation.T @ cf.rotation, np.eye(3), atol=1e-12)
+        poses = np.broadcast_to(np.eye(4), (len(where), 4, 4)).copy()
+        poses[:, :3, :3], poses[:, :3, 3] = cf.rotation, where
+        res = K.ik(kin, poses, branch=cf.branch)
+        assert res.valid[:, cf.branch].all(), cf.name
+    few, _ = point_test_configurations(kin, c, d, r, n=3)
+    assert [f.name for f in few] == [f.name for f in configs[:3]]
+    none, why = point_test_configurations(kin, [900.0, 0.0, 60.0], d, r)
+    assert none == [] and len(why) == len(ORIENTATIONS)
+
+
+def test_joint_path_clearance_analytic():
+    from aracmm import kinematics as K
+    from aracmm.config import load_model
+
+    kin = load_model().kinematics
+    q = kin.q_rest
+    p = K.fk(kin, q[None])[0, :3, 3]
+    sph = [[*(p + [30.0, 40.0, 0.0]), 10.0]]  # 50 mm away, radius 10
+    assert joint_path_clearance(kin, q, q, sph) == pytest.approx(40.0, abs=1e-9)
+    q2 = q + np.radians([20.0, 0, 0, 0, 0, 0])
+    assert joint_path_clearance(kin, q, q2, sph) <= 40.0 + 1e-9

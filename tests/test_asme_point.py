@@ -1,0 +1,172 @@
+"""``aracmm asme-test point`` (single-point articulation) and the tool-offset qualification."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from quantization import centre_error_bound, touch_bound
+
+from aracmm import kinematics as K
+from aracmm import transforms as tf
+from aracmm.cli import main_group
+from aracmm.config import load_model
+
+ROOT = Path(__file__).resolve().parent.parent
+KIN = load_model().kinematics
+POINTS = tomllib.loads((ROOT / "configs/sim/points.toml").read_text())["sphere"]
+FACETING = 0.006  # 10 mm icosphere, subdivision 4: 0.0057 mm (tests/test_world.py)
+
+
+def run(*args: str) -> dict:
+    r = CliRunner().invoke(main_group, [*args, "--json"])
+    assert r.exit_code == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+@pytest.mark.parametrize("sphere", POINTS, ids=[s["name"] for s in POINTS])
+def test_ideal_world_centres_within_their_quantization_bound(sphere):
+    """Every configuration's centre lies within the bound its touches' step quantization gives
+    (tests/quantization.py), so L_Dia, 2 sigma and the largest deviation are all explained."""
+    c = np.array(sphere["center_mm"])
+    d = run("asme-test", "point", "--center", *map(str, c), "--diameter", "10",
+            "--port", "sim://?world=points")  # fmt: skip
+    assert "by agreement" in d["method"] and d["points_per_centre"] == 5
+    assert d["n_configurations"] == 8  # every shipped sphere is reachable in 8 ways
+    assert len({row["configuration"] for row in d["configurations"]}) == 8
+    assert abs(d["distance_from_base_mm"] - np.hypot(c[0], c[1])) < 1e-9
+    j6 = [row["joints_deg"][5] for row in d["configurations"]]
+    assert max(j6) - min(j6) > 150  # the wrist really turns between configurations
+    worst = 0.0
+    for row in d["configurations"]:
+        rot = np.array(row["rotation"])
+        near = np.radians(row["joints_deg"])
+        for t in np.array(row["touches"]):  # each touch: tight, one step event inside at most
+            n = (t - c) / np.linalg.norm(t - c)
+            radial = np.linalg.norm(t - c) - (5.0 + 2.0)
+            b = touch_bound(KIN, rot, t, n, near)
+            assert -b - FACETING - 1e-3 <= radial <= 1e-3, (row["configuration"], radial, b)
+        beta = centre_error_bound(KIN, rot, row["touches"], c, FACETING, near)
+        err = np.abs(np.array(row["centre"]) - c)
+        assert np.all(err <= beta + 1e-3), (row["configuration"], err, beta)
+        worst = max(worst, float(np.linalg.norm(beta)))
+    assert d["max_deviation"] <= 2 * worst + 1e-3
+    assert d["l_dia"] <= 2 * worst + 1e-3
+    assert 0 < d["l_dia"] <= 2 * d["max_deviation"] + 1e-12
+
+
+def test_point_test_bad_input_before_motion():
+    for args, needle in [
+        (["--center", "300", "0", "160", "--diameter", "-1"], "--diameter"),
+        (["--center", "900", "0", "60", "--diameter", "10"], "probed from 0 configuration"),
+        (["--center", "300", "0", "160", "--diameter", "10", "--configs", "1"], "--configs"),
+        (["--center", "300", "0", "160", "--diameter", "10", "--touch-speed", "0"], "touch"),
+    ]:
+        r = CliRunner().invoke(
+            main_group, ["asme-test", "point", *args, "--port", "sim://?world=points"]
+        )
+        assert r.exit_code == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_tool_offset_qualification_shrinks_the_spin_scatter(tmp_path):
+    """Realistic arm (its last links' DH errors put the ball off the J6 axis): the centre found
+    with the probe spun to J6 0, -90, +90 scatters; after `aracmm qualify` (spins -120, 0, 120:
+    other angles than the test's) it scatters less than half as much."""
+    cfg = tmp_path / "arm.toml"
+    shutil.copy(ROOT / "configs" / "ar3.toml", cfg)
+    port = "sim://?world=sphere&errors=realistic&seed=3"
+    args = ["asme-test", "point", "--center", "300", "0", "60", "--diameter", "25",
+            "--configs", "3", "--config", str(cfg), "--port", port]  # fmt: skip
+    before = run(*args)
+    assert [r["configuration"] for r in before["configurations"]] == [
+        "down", "down, J6 -90", "down, J6 +90"
+    ]  # fmt: skip
+    q = run("qualify", "--center", "300", "0", "60", "--diameter", "25", "--config", str(cfg),
+            "--port", port)  # fmt: skip
+    assert q["tool_axes_qualified"] == ["x", "y"]  # along the probe axis it cannot be seen
+    assert q["qualified_tool_mm"][2] == pytest.approx(-80.0, abs=1e-9)
+    assert 0.01 < np.hypot(*q["tool_correction_mm"][:2]) < 1.0
+    probe = load_model(cfg).probe
+    assert np.allclose(probe.qualified_tool_mm, q["qualified_tool_mm"], atol=1e-6)
+    assert np.allclose(probe.flange_T_tool(physical=True)[:3, 3], [0, 0, -80])  # as built
+    after = run(*args)
+    assert after["l_dia"] < 0.5 * before["l_dia"], (before["l_dia"], after["l_dia"])
+
+
+def test_qualify_refuses_bad_spins():
+    for spins in ["0", "a,b", "0,nan"]:
+        r = CliRunner().invoke(
+            main_group,
+            ["qualify", "--center", "300", "0", "60", "--diameter", "25", "--spins", spins,
+             "--no-write"],
+        )  # fmt: skip
+        assert r.exit_code == 2 and "--spins" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_joint_fallback_for_travel_stays_near_the_line():
+    """The documented bound behind machine.SHORT_TRAVEL_MM: 30 mm moves with the probe
+    pointing down, made as joint moves, stay within 0.75 mm of the straight line."""
+    rng = np.random.default_rng(0)
+    worst, tried = 0.0, 0
+    for _ in range(300):
+        a = np.array([rng.uniform(220, 450), rng.uniform(-200, 200), rng.uniform(10, 120)])
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        b = a + 30 * d
+        ra = K.ik(KIN, tf.approach_poses(a[None], (0, 0, -1)))
+        rb = K.ik(KIN, tf.approach_poses(b[None], (0, 0, -1)), near=ra.joints[0])
+        if not (ra.ok[0] and rb.ok[0]):
+            continue
+        tried += 1
+        s = np.linspace(0, 1, 60)[:, None]
+        p = K.fk(KIN, ra.joints[0] + s * (rb.joints[0] - ra.joints[0]))[:, :3, 3]
+        worst = max(worst, float(np.linalg.norm(np.cross(p - a, d), axis=1).max()))
+    assert tried > 200
+    assert 0.1 < worst <= 0.75
+
+
+class _StillArm:
+    """Just enough of link.arm.Arm for ArmMachine's planning: a model and step counters."""
+
+    def __init__(self, model, q):
+        self.model = model
+        self._steps = K.angles_to_steps(model.kinematics, np.asarray(q)[None])[0]
+
+    def position(self):
+        return self._steps
+
+
+@pytest.mark.parametrize("speed", [5.0, 30.0])
+def test_a_touch_made_as_a_joint_move_never_exceeds_its_speed(speed):
+    """Next to the wrist singularity a short touch may be made as a joint move; the tip's peak
+    speed along it (from the plan's own segments) must stay within the touch speed, or the arm
+    cannot stop within the probe's overtravel."""
+    from aracmm.machine import ArmMachine
+
+    model = load_model()
+    rng = np.random.default_rng(1)
+    worst = 0.0
+    for _ in range(20):
+        a = np.array([rng.uniform(220, 450), rng.uniform(-200, 200), rng.uniform(10, 120)])
+        ra = K.ik(KIN, tf.approach_poses(a[None], (0, 0, -1)))
+        if not ra.ok[0]:
+            continue
+        m = ArmMachine(_StillArm(model, ra.joints[0]))
+        d = rng.normal(size=3)
+        target = m.position() + 8.0 * d / np.linalg.norm(d)
+        plan = m._joint_plan(target, speed, probe=True)
+        steps = plan.start_steps + np.cumsum(plan.steps, axis=0)
+        q = K.steps_to_angles(KIN, np.vstack([plan.start_steps, steps]))
+        p = K.fk(KIN, q)[:, :3, 3]
+        # over windows of 8 segments: single segments carry the steps' quantization (one step
+        # is about 0.1 mm at the tip, a 10 ms segment at 5 mm/s only 0.05 mm)
+        k = min(8, len(plan.duration_us))
+        t = np.concatenate([[0.0], np.cumsum(plan.duration_us * 1e-6)])
+        v = np.linalg.norm(p[k:] - p[:-k], axis=1) / (t[k:] - t[:-k])
+        worst = max(worst, float(v.max()) / speed)
+    assert 0.5 < worst <= 1.05

@@ -1,0 +1,93 @@
+"""``aracmm asme-test volumetric``: the ball bar in the simulator's 20 positions."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from click.testing import CliRunner
+from quantization import centre_error_bound
+
+from aracmm import transforms as tf
+from aracmm.cli import main_group
+from aracmm.config import load_model
+from aracmm.metrology import parse_bar_positions
+
+ROOT = Path(__file__).resolve().parent.parent
+KIN = load_model().kinematics
+POSITIONS = ROOT / "examples" / "ballbar" / "positions.csv"
+BARS = parse_bar_positions(POSITIONS.read_text())
+FACETING = 0.009  # 15 mm icosphere, subdivision 4: 0.0085 mm (tests/test_world.py)
+ARGS = ["asme-test", "volumetric", "--positions", str(POSITIONS), "--length", "200",
+        "--diameter", "15"]  # fmt: skip
+
+
+def test_ideal_world_length_errors_within_their_quantization_bound(tmp_path):
+    out = tmp_path / "bar.csv"
+    r = CliRunner().invoke(
+        main_group,
+        [*ARGS, "--mpe", "0.5", "--output", str(out), "--port", "sim://?world=ballbar", "--json"],
+    )
+    assert r.exit_code == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["n_positions"] == len(BARS) >= 20 and "by agreement" in d["method"]
+    assert d["passed"] and d["mpe"] == 0.5
+    for row, (a, b) in zip(d["positions"], BARS, strict=True):
+        bounds = []
+        for key, true in (("a", a), ("b", b)):
+            rot = tf.approach_poses(true[None], (0, 0, -1))[0, :3, :3]
+            beta = centre_error_bound(KIN, rot, row[f"touches_{key}"], true, FACETING)
+            assert np.all(np.abs(np.array(row[key]) - true) <= beta + 1e-3), (row, beta)
+            bounds.append(float(np.linalg.norm(beta)))
+        assert abs(row["error"]) <= sum(bounds) + 1e-3
+    e = np.array([row["error"] for row in d["positions"]])
+    assert d["max_abs_error"] == np.abs(e).max()
+    assert abs(d["two_rms"] - 2 * np.sqrt(np.mean(e**2))) < 1e-12
+    # the file has the same numbers, written position by position
+    rows = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert rows.shape == (len(BARS), 9)
+    assert np.allclose(rows[:, 8], e, atol=1e-6)
+
+
+def test_a_lost_link_keeps_the_positions_measured(tmp_path):
+    out = tmp_path / "bar.csv"
+    r = CliRunner().invoke(
+        main_group,
+        [*ARGS, "--mpe", "0.5", "--output", str(out),
+         "--port", "sim://?world=ballbar&lose_after_s=200"],
+    )  # fmt: skip
+    assert r.exit_code == 2 and "Traceback" not in r.stderr
+    assert "positions measured (saved in" in r.stderr
+    k = int(r.stderr.split(" of ")[0].split()[-1])
+    assert 0 < k < len(BARS)
+    rows = np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2)
+    assert len(rows) == k and list(rows[:, 0]) == list(range(1, k + 1))
+    # and a second run does not overwrite them
+    again = CliRunner().invoke(main_group, [*ARGS, "--mpe", "0.5", "--output", str(out)])
+    assert again.exit_code == 2 and "already exists" in again.stderr
+    assert len(np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2)) == k
+
+
+def test_bad_input_before_motion(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("ax,ay,az,bx,by,bz\n300,0,60,500,0,60\n1,2,3\n")
+    far = tmp_path / "far.csv"
+    far.write_text("900,0,60,1100,0,60\n")
+    short = tmp_path / "short.csv"
+    short.write_text("300,0,60,400,0,60\n")
+    cases = [
+        (["--positions", str(tmp_path / "none.csv")], "cannot read"),
+        (["--positions", str(bad)], "line 3: need 6 numbers"),
+        (["--positions", str(far)], "position 1 ball a cannot be probed"),
+        (["--positions", str(short)], "100.0 mm apart"),
+        (["--positions", str(POSITIONS), "--mpe", "0"], "--mpe"),
+        (["--positions", str(POSITIONS), "--length", "-200"], "--length"),
+    ]
+    for extra, needle in cases:
+        args = ["asme-test", "volumetric", "--length", "200", "--diameter", "15", "--mpe", "0.5"]
+        r = CliRunner().invoke(main_group, [*args, *extra, "--port", "sim://?world=ballbar"])
+        assert r.exit_code == 2 and needle in r.stderr and "Traceback" not in r.stderr, (
+            extra,
+            r.stderr,
+        )
