@@ -47,13 +47,34 @@ def ensure_ready(arm: Any) -> None:
         arm.home()
 
 
+def planning_model(model: Any) -> Any:
+    """The model the moves are planned with: the probe as built, without the qualified tool
+    position (``config.Probe.qualified_tool_mm``). Measurements (the contacts the link
+    reports) keep the qualified one.
+
+    Why: qualification moves the ball by a fraction of a millimetre, often off the J6 axis. A
+    straight line of an off-axis ball with a fixed orientation that passes the wrist singularity
+    (J5 = 0, in the middle of the probe-down scanning volume) needs J4 and J6 to turn half a
+    revolution within a fraction of a millimetre, which the planner rightly refuses; planned for
+    the on-axis ball, the same line crosses the singularity with J4 and J6 still. The real ball
+    then runs that fraction of a millimetre beside the planned line, which no touch notices:
+    where it touches is computed from the latched steps with the qualified tool."""
+    from dataclasses import replace
+
+    probe = model.probe
+    if getattr(probe, "qualified_tool_mm", None) is None:
+        return model
+    return replace(model, probe=replace(probe, qualified_tool_mm=None))
+
+
 class ArmMachine:
-    """Ball-centre straight lines with the probe along ``approach`` (unit, base frame)."""
+    """Ball-centre straight lines with the probe along ``approach`` (unit, base frame), planned
+    with :func:`planning_model`."""
 
     def __init__(self, arm: Any, approach: ArrayLike = (0.0, 0.0, -1.0)) -> None:
         self.arm = arm
-        self.model = arm.model
-        self.kin: K.Kinematics = arm.model.kinematics
+        self.model = planning_model(arm.model)
+        self.kin: K.Kinematics = self.model.kinematics
         self.approach = np.asarray(approach, dtype=float) / np.linalg.norm(approach)
         #: a full tool rotation (base frame) and IK branch for joint moves, instead of the
         #: approach frame (:meth:`set_orientation`)
@@ -62,6 +83,7 @@ class ArmMachine:
         self.lines = 0
         self.segments = 0
         self.joint_fallbacks = 0
+        self.split_searches = 0
 
     # the arm's joints are whatever its step counters say (after a probe: the latched stop)
     def _q(self) -> F64:
@@ -158,7 +180,27 @@ class ArmMachine:
             self.arm.run(plan)
 
     def probe(self, target: F64, speed: float) -> F64:
-        plan = self._plan_short(target, speed, probe=True)
+        """Search towards ``target``; the ball centre at the trigger. A search line the
+        planner refuses at the wrist singularity (J5 = 0 lies on the step grid, and a line
+        ending right on it can need the flip branch there) is searched in two halves, each
+        again straight or, once at most SHORT_MOVE_MM long, as a joint move; between the
+        halves the arm stops, so a touch just after the split comes at a lower speed."""
+        from aracmm.link.errors import ProbeNoContactError
+
+        try:
+            plan = self._plan_short(target, speed, probe=True)
+        except motion.MoveRefusedError as exc:
+            here = self.position()
+            if exc.kind not in ("singularity", "branch") or float(
+                np.linalg.norm(np.asarray(target) - here)
+            ) <= SHORT_MOVE_MM:
+                raise
+            self.split_searches += 1
+            try:
+                return self.probe(0.5 * (here + np.asarray(target, dtype=float)), speed)
+            except ProbeNoContactError:
+                self.arm.clear()
+                return self.probe(target, speed)
         contact = self.arm.probe(plan)
         return np.asarray(contact.center_mm, dtype=float)
 

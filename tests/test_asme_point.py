@@ -170,3 +170,78 @@ def test_a_touch_made_as_a_joint_move_never_exceeds_its_speed(speed):
         v = np.linalg.norm(p[k:] - p[:-k], axis=1) / (t[k:] - t[:-k])
         worst = max(worst, float(v.max()) / speed)
     assert 0.5 < worst <= 1.05
+
+
+class _ProbingArm(_StillArm):
+    """A still arm whose probe moves go to their plan's end; contact below z = ``surface``."""
+
+    def __init__(self, model, q, surface):
+        super().__init__(model, q)
+        self.surface = surface
+        self.clears = 0
+
+    def probe(self, plan):
+        from types import SimpleNamespace
+
+        from aracmm.link.errors import ProbeNoContactError
+
+        end = plan.start_steps + plan.steps.sum(axis=0)
+        p = K.fk(self.model.kinematics, K.steps_to_angles(self.model.kinematics, end[None]))[0]
+        self._steps = end
+        if p[2, 3] > self.surface:
+            raise ProbeNoContactError(0, "probing")
+        return SimpleNamespace(center_mm=p[:3, 3])
+
+    def clear(self):
+        self.clears += 1
+
+
+def test_a_refused_search_is_searched_in_halves(monkeypatch):
+    """Where the planner refuses a long search line at the wrist singularity, the machine
+    searches it in halves (stopping in between) down to joint moves, and still finds the
+    surface; a plain refusal of another kind is passed on."""
+    from aracmm import motion
+    from aracmm.machine import ArmMachine
+
+    model = load_model()
+    start = np.array([300.0, 0.0, 40.0])
+    q = K.ik(KIN, tf.approach_poses(start[None], (0, 0, -1))).joints[0]
+    arm = _ProbingArm(model, q, surface=3.0)
+    m = ArmMachine(arm)
+    real = motion.plan_line
+
+    def refusing(model_, q0, pose, **kw):
+        here = K.fk(KIN, np.asarray(q0)[None])[0, :3, 3]
+        if np.linalg.norm(pose[:3, 3] - here) > 12.0:
+            raise motion.MoveRefusedError("too close to the wrist singularity", kind="singularity")
+        return real(model_, q0, pose, **kw)
+
+    monkeypatch.setattr(motion, "plan_line", refusing)
+    hit = m.probe(np.array([300.0, 0.0, 0.0]), 5.0)
+    assert m.split_searches >= 2 and arm.clears >= 1
+    assert hit[2] <= 3.0 and abs(hit[0] - 300.0) < 0.2 and abs(hit[1]) < 0.2
+
+    def other(model_, q0, pose, **kw):
+        raise motion.MoveRefusedError("outside the joint limits", kind="limit")
+
+    monkeypatch.setattr(motion, "plan_line", other)
+    with pytest.raises(motion.MoveRefusedError, match="joint limits"):
+        m.probe(np.array([300.0, 0.0, 0.0]), 5.0)
+
+
+def test_moves_are_planned_with_the_probe_as_built(tmp_path):
+    from aracmm.config import write_probe_qualification
+    from aracmm.machine import ArmMachine, planning_model
+
+    cfg = tmp_path / "arm.toml"
+    shutil.copy(ROOT / "configs" / "ar3.toml", cfg)
+    write_probe_qualification(cfg, 3.8, tool_mm=[0.2, -0.1, -80.05])
+    model = load_model(cfg)
+    assert np.allclose(model.kinematics.flange_T_tool[:3, 3], [0.2, -0.1, -80.05])
+    plan = planning_model(model)
+    assert np.allclose(plan.kinematics.flange_T_tool[:3, 3], [0.0, 0.0, -80.0])
+    assert plan.probe.effective_tip_diameter_mm == 3.8  # only the tool position is dropped
+    m = ArmMachine(_StillArm(model, KIN.q_rest))
+    assert m.model is not model and m.arm.model is model
+    plain = load_model()
+    assert planning_model(plain) is plain  # nothing qualified: the model itself

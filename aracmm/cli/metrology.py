@@ -18,10 +18,20 @@ from aracmm.errors import AracmmError
 from aracmm.machine import ArmMachine, ensure_ready, open_arm
 from aracmm.metrology import (
     METHOD_NOTE,
+    evaluate_ballbar,
+    evaluate_point,
     evaluate_sphere,
+    fit_tool_offset,
+    joint_path_clearance,
+    locate_sphere,
+    orientation_rotation,
+    parse_bar_positions,
     plan_sphere_waypoints,
+    point_test_configurations,
     run_sphere_pattern,
     sphere_pattern,
+    sphere_route,
+    travel_top,
 )
 
 DOWN = (0.0, 0.0, -1.0)
@@ -209,14 +219,6 @@ def qualify_cmd(**o: Any) -> None:
     """
     from aracmm.config import default_config_path, write_probe_qualification
     from aracmm.fitting import fit_sphere
-    from aracmm.metrology import (
-        fit_tool_offset,
-        locate_sphere,
-        orientation_rotation,
-        sphere_pattern,
-        sphere_route,
-        travel_top,
-    )
 
     path = o["config_path"] or str(default_config_path())
     model = load_model(path)
@@ -362,15 +364,8 @@ def asme_point_cmd(**o: Any) -> None:
     the per-axis half ranges.
 
     Example (the simulator's small spheres at 120, 300 and 500 mm from the base):
-    aracmm asme-test point --center 300 0 60 --diameter 10 --port "sim://?world=points"
+    aracmm asme-test point --center 300 0 160 --diameter 10 --port "sim://?world=points"
     """
-    from aracmm.metrology import (
-        evaluate_point,
-        joint_path_clearance,
-        locate_sphere,
-        point_test_configurations,
-        travel_top,
-    )
 
     model = load_model(o["config_path"])
     kin = model.kinematics
@@ -512,15 +507,6 @@ def asme_volumetric_cmd(**o: Any) -> None:
     --diameter 15 --mpe 0.5 --port "sim://?world=ballbar"
     """
     from pathlib import Path
-
-    from aracmm.metrology import (
-        evaluate_ballbar,
-        joint_path_clearance,
-        locate_sphere,
-        parse_bar_positions,
-        sphere_pattern,
-        sphere_route,
-    )
 
     model = load_model(o["config_path"])
     kin = model.kinematics

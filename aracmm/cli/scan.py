@@ -253,6 +253,12 @@ def scan_cmd(**o: Any) -> None:
             arm_s = machine.elapsed_s() - m0
             link = arm.stats.as_dict() if hasattr(arm.stats, "as_dict") else {}
             info = arm.info
+            moves = {
+                "lines": machine.lines,
+                "segments": machine.segments,
+                "joint_fallbacks": machine.joint_fallbacks,
+                "split_searches": machine.split_searches,
+            }
     except AracmmError as exc:
         done = len(journal.latest())
         raise ScanError(
@@ -271,6 +277,7 @@ def scan_cmd(**o: Any) -> None:
         "arm_clock_start_s": m0,
         "wall_time_s": time.monotonic() - wall0,
         "link": link,
+        "moves": moves,
         "firmware": getattr(info, "firmware", None) if info is not None else None,
         "points": [
             {
