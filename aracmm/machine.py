@@ -191,9 +191,10 @@ class ArmMachine:
             plan = self._plan_short(target, speed, probe=True)
         except motion.MoveRefusedError as exc:
             here = self.position()
-            if exc.kind not in ("singularity", "branch") or float(
-                np.linalg.norm(np.asarray(target) - here)
-            ) <= SHORT_MOVE_MM:
+            if (
+                exc.kind not in ("singularity", "branch")
+                or float(np.linalg.norm(np.asarray(target) - here)) <= SHORT_MOVE_MM
+            ):
                 raise
             self.split_searches += 1
             try:

@@ -567,13 +567,19 @@ def asme_volumetric_cmd(**o: Any) -> None:
             m = ArmMachine(arm, DOWN)
             for k, (a, b) in enumerate(bars, 1):
                 if pause:
-                    click.prompt(
-                        f"place the bar at position {k}/{len(bars)} (A {a[0]:g} {a[1]:g}"
-                        f" {a[2]:g}, B {b[0]:g} {b[1]:g} {b[2]:g}), then press Enter",
-                        default="",
-                        show_default=False,
-                        err=True,
-                    )
+                    try:
+                        click.prompt(
+                            f"place the bar at position {k}/{len(bars)} (A {a[0]:g} {a[1]:g}"
+                            f" {a[2]:g}, B {b[0]:g} {b[1]:g} {b[2]:g}), then press Enter",
+                            default="",
+                            show_default=False,
+                            err=True,
+                        )
+                    except click.Abort:
+                        raise AracmmError(
+                            f"stopped before position {k}: no Enter on the input (use"
+                            " --no-pause when the positions need no one to move the bar)"
+                        ) from None
                 pair, touched = [], []
                 for c in (a, b):
                     here = m.position()
