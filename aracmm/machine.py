@@ -58,7 +58,10 @@ def planning_model(model: Any) -> Any:
     revolution within a fraction of a millimetre, which the planner rightly refuses; planned for
     the on-axis ball, the same line crosses the singularity with J4 and J6 still. The real ball
     then runs that fraction of a millimetre beside the planned line, which no touch notices:
-    where it touches is computed from the latched steps with the qualified tool."""
+    where it touches is computed from the latched steps with the qualified tool. (So
+    :meth:`ArmMachine.position` and the targets it plans for are in the as-built frame, that
+    fraction of a millimetre from the contacts' frame: harmless for back-offs of 0.5 mm and
+    retracts, which is all the callers derive from contacts.)"""
     from dataclasses import replace
 
     probe = model.probe
