@@ -331,13 +331,49 @@ def orientation_rotation(
 
 
 def sphere_route(
-    points: list[ProbePoint], center: ArrayLike, diameter: float, tip_radius: float
+    points: list[ProbePoint],
+    center: ArrayLike,
+    diameter: float,
+    tip_radius: float,
+    *,
+    find: bool = False,
 ) -> F64:
     """Every ball-centre position a pattern visits, ``(m, 3)``: the waypoints, each approach's
-    start and end, and the point high over the sphere the tests travel between."""
+    start and end, and the point high over the sphere the tests travel between; with ``find``
+    also those of :func:`find_sphere` (the pattern then measured around the centre found is
+    checked as it goes: it is up to :func:`find_range` away)."""
     ways = plan_sphere_waypoints(points, center, diameter, tip_radius)
     where = [w for p, way in zip(points, ways, strict=True) for w in (*way, p.end)]
+    if find:
+        rng = find_range(diameter)
+        c = np.asarray(center, dtype=float)
+        rough = sphere_pattern(c, diameter, tip_radius, "5", standoff=rng, overtravel=rng)
+        ways = plan_sphere_waypoints(rough, c, diameter, tip_radius, 5.0 + rng)
+        where += [w for p, way in zip(rough, ways, strict=True) for w in (*way, p.end)]
     return np.array([*where, travel_top(center, diameter, tip_radius)])
+
+
+def find_range(diameter: float) -> float:
+    """How far (mm) :func:`find_sphere` finds a sphere from where it was said to be."""
+    return min(max(diameter / 2.0, 3.0), 8.0)
+
+
+def find_sphere(
+    machine: Any,
+    center: ArrayLike,
+    diameter: float,
+    tip_radius: float,
+    *,
+    speed: float = 30.0,
+) -> F64:
+    """A rough centre of a sphere up to :func:`find_range` from ``center`` in any direction:
+    the 5-point pattern with searches that long (single touches at ``speed``), fitted. The
+    measuring pattern then goes around it."""
+    rng = find_range(diameter)
+    pts = sphere_pattern(center, diameter, tip_radius, "5", standoff=rng, overtravel=rng)
+    balls = run_sphere_pattern(machine, pts, center, diameter, tip_radius, fast_speed=speed,
+                               double=False, clearance=5.0 + rng)  # fmt: skip
+    return fit_sphere(balls).center
 
 
 def travel_top(
@@ -433,14 +469,16 @@ def run_sphere_pattern(
     touch_speed: float = 5.0,
     backoff: float = 0.5,
     travel_speed: float = 60.0,
+    double: bool = True,
+    clearance: float = 5.0,
 ) -> F64:
-    """Touch every point of a pattern (double touch along the normal); the ball centres
-    ``(n, 3)``. ``machine``: an :class:`aracmm.machine.ArmMachine` (or the same interface) with
-    the probe pointing down."""
+    """Touch every point of a pattern (double touch along the normal, or a single one at
+    ``fast_speed``); the ball centres ``(n, 3)``. ``machine``: an
+    :class:`aracmm.machine.ArmMachine` (or the same interface) with the probe pointing down;
+    ``clearance``: of the travel around the sphere (:func:`plan_sphere_waypoints`)."""
     centres = []
-    for p, (above, outside, start) in zip(
-        points, plan_sphere_waypoints(points, center, diameter, tip_radius), strict=True
-    ):
+    ways = plan_sphere_waypoints(points, center, diameter, tip_radius, clearance)
+    for p, (above, outside, start) in zip(points, ways, strict=True):
         here = machine.position()
         if here[2] < above[2] - 1e-9:
             machine.move(np.array([here[0], here[1], above[2]]), travel_speed)
@@ -450,8 +488,11 @@ def run_sphere_pattern(
         if float(np.linalg.norm(start - outside)) > 1e-9:
             machine.move(start, travel_speed)
         first = machine.probe(p.end, fast_speed)
-        machine.move(first + backoff * p.normal, fast_speed)
-        c = machine.probe(first - backoff * p.normal, touch_speed)
+        if double:
+            machine.move(first + backoff * p.normal, fast_speed)
+            c = machine.probe(first - backoff * p.normal, touch_speed)
+        else:
+            c = first
         centres.append(c)
         machine.move(c + (np.linalg.norm(start - c)) * p.normal, travel_speed)
     return np.array(centres)
@@ -465,9 +506,13 @@ def locate_sphere(
     *,
     pattern: str = "5",
     touch_speed: float = 5.0,
+    find: bool = False,
 ) -> tuple[F64, F64]:
     """Touch ``pattern`` on a sphere with the machine's current orientation and fit it:
-    ``(fitted centre, ball centres (n, 3))``. The arm is left high over the sphere."""
+    ``(fitted centre, ball centres (n, 3))``; ``find``: around the centre
+    :func:`find_sphere` finds first. The arm is left high over the sphere."""
+    if find:
+        center = find_sphere(machine, center, diameter, tip_radius)
     pts = sphere_pattern(center, diameter, tip_radius, pattern)
     balls = run_sphere_pattern(machine, pts, center, diameter, tip_radius, touch_speed=touch_speed)
     top = travel_top(center, diameter, tip_radius)

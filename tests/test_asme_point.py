@@ -245,3 +245,43 @@ def test_moves_are_planned_with_the_probe_as_built(tmp_path):
     assert m.model is not model and m.arm.model is model
     plain = load_model()
     assert planning_model(plain) is plain  # nothing qualified: the model itself
+
+
+def test_find_locates_a_sphere_that_is_not_where_it_was_said():
+    """4 mm off in x: the 3 mm searches miss, and the error says what to do; --find locates
+    it first, and the centres then meet the same quantization bound as from the right place."""
+    true = np.array([300.0, 0.0, 160.0])  # configs/sim/points.toml "mid"
+    told = ["--center", "304", "-1", "161", "--diameter", "10", "--configs", "3"]
+    port = ["--port", "sim://?world=points"]
+    r = CliRunner().invoke(main_group, ["asme-test", "point", *told, *port])
+    assert r.exit_code == 2 and "add --find" in r.stderr and "Traceback" not in r.stderr
+    d = run("asme-test", "point", *told, "--find", *port)
+    for row in d["configurations"]:
+        beta = centre_error_bound(KIN, np.array(row["rotation"]), row["touches"], true,
+                                  FACETING, np.radians(row["joints_deg"]))  # fmt: skip
+        assert np.all(np.abs(np.array(row["centre"]) - true) <= beta + 1e-3)
+    # the sphere test and its bound (tests/test_asme_sphere.py) from 5 mm off, with --find
+    s = run("asme-test", "sphere", "--center", "304", "-3", "62", "--diameter", "25", "--find",
+            "--port", "sim://?world=sphere")  # fmt: skip
+    c = np.array([300.0, 0.0, 60.0])
+    bounds = []
+    for p in s["points"]:
+        t = np.array(p["centre"])
+        n = (t - c) / np.linalg.norm(t - c)
+        bounds.append(touch_bound(KIN, tf.approach_poses(t[None], (0, 0, -1))[0, :3, :3], t, n))
+        assert -bounds[-1] - 0.015 - 1e-3 <= np.linalg.norm(t - c) - 14.5 <= 1e-3
+    assert -2 * max(bounds) - 0.03 <= s["p_size"] <= 1e-3
+
+
+def test_find_range_and_route():
+    from aracmm.metrology import find_range, sphere_pattern, sphere_route
+
+    assert find_range(10) == 5.0 and find_range(4) == 3.0 and find_range(25) == 8.0
+    c = np.array([300.0, 0.0, 160.0])
+    plain = sphere_route(sphere_pattern(c, 10, 2, "5"), c, 10, 2)
+    found = sphere_route(sphere_pattern(c, 10, 2, "5"), c, 10, 2, find=True)
+    assert len(found) > len(plain)
+    assert all(np.min(np.linalg.norm(found - p, axis=1)) < 1e-12 for p in plain)
+    # (the last row of both is the travel point high over the sphere)
+    far = np.linalg.norm(found[:-1] - c, axis=1).max()
+    assert far > np.linalg.norm(plain[:-1] - c, axis=1).max() + 4.0

@@ -108,3 +108,27 @@ def test_pausing_without_anyone_at_the_keyboard_stops_cleanly(tmp_path):
     assert r.exit_code == 2 and "stopped before position 2" in r.stderr, r.stderr
     assert "1 of 2 positions measured" in r.stderr
     assert len(np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2)) == 1
+
+
+def test_find_copes_with_positions_a_few_millimetres_off(tmp_path):
+    """Positions typed by hand, each ball 4.5 mm off in some direction: the plain test misses
+    (and says to add --find); with --find the length errors meet the same bound."""
+    bars = BARS[[5, 14]]  # mid-volume: find's longer searches reach farther than the pattern
+    rng = np.random.default_rng(4)
+    off = bars + rng.normal(size=(2, 2, 3))
+    off = bars + 4.5 * (off - bars) / np.linalg.norm(off - bars, axis=2)[..., None]
+    rough = tmp_path / "rough.csv"
+    rough.write_text("".join(",".join(f"{v:.3f}" for v in row) + "\n" for row in off.reshape(2, 6)))
+    args = [*ARGS[:3], str(rough), *ARGS[4:], "--mpe", "0.5", "--port", "sim://?world=ballbar"]
+    r = CliRunner().invoke(main_group, args)
+    assert r.exit_code == 2 and "add --find" in r.stderr and "the positions file" in r.stderr
+    r = CliRunner().invoke(main_group, [*args, "--find", "--json"])
+    assert r.exit_code == 0, r.stderr
+    for row, (a, b) in zip(json.loads(r.stdout)["positions"], bars, strict=True):
+        room = 0.0
+        for key, true in (("a", a), ("b", b)):
+            rot = tf.approach_poses(true[None], (0, 0, -1))[0, :3, :3]
+            beta = centre_error_bound(KIN, rot, row[f"touches_{key}"], true, FACETING)
+            assert np.all(np.abs(np.array(row[key]) - true) <= beta + 1e-3)
+            room += float(np.linalg.norm(beta))
+        assert abs(row["error"]) <= room + 1e-3

@@ -15,12 +15,14 @@ from aracmm.cli.kin import config_option
 from aracmm.cli.link import port_option
 from aracmm.config import load_model
 from aracmm.errors import AracmmError
+from aracmm.link.errors import ProbeNoContactError
 from aracmm.machine import ArmMachine, ensure_ready, open_arm
 from aracmm.metrology import (
     METHOD_NOTE,
     evaluate_ballbar,
     evaluate_point,
     evaluate_sphere,
+    find_sphere,
     fit_tool_offset,
     joint_path_clearance,
     locate_sphere,
@@ -37,7 +39,25 @@ from aracmm.metrology import (
 DOWN = (0.0, 0.0, -1.0)
 
 
+def _find_option(f: Any) -> Any:
+    return click.option(
+        "--find",
+        is_flag=True,
+        help="Find the sphere first (5 long searches: it may be up to its radius, at most 8 mm,"
+        " from where it is said to be), then measure around what was found.",
+    )(f)
+
+
+def _missed(exc: Exception, where: str = "--center") -> AracmmError:
+    """A search that found nothing: most likely the sphere is not where it was said to be."""
+    return AracmmError(
+        f"{exc}: the sphere is not where {where} says (the searches reach 3 mm past its"
+        " nominal surface); give its centre more closely, or add --find"
+    )
+
+
 def _sphere_options(f: Any) -> Any:
+    f = _find_option(f)
     f = click.option("--diameter", type=float, required=True, help="Calibrated diameter (mm).")(f)
     return click.option(
         "--center",
@@ -59,10 +79,12 @@ def _touch_sphere(
     azimuth_deg: float,
     touch_speed: float,
     then: Any = None,
+    find: bool = False,
 ) -> tuple[list[Any], np.ndarray, Any]:
-    """Check every place the ball will go (probe pointing down), then touch the pattern:
-    ``(points, ball centres, then(machine))``; ``then`` (optional) runs in the same session
-    after the pattern. Bad input is an AracmmError before any motion."""
+    """Check every place the ball will go (probe pointing down), then touch the pattern
+    (around the centre :func:`find_sphere` finds first, with ``find``):
+    ``(points, ball centres, then(machine, centre))``; ``then`` (optional) runs in the same
+    session after the pattern. Bad input is an AracmmError before any motion."""
     c = np.asarray(center, dtype=float)
     pts = sphere_pattern(c, diameter, tip_radius, pattern, azimuth_deg=azimuth_deg)
     if not touch_speed > 0:
@@ -82,12 +104,22 @@ def _touch_sphere(
     if bad:
         more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
         raise AracmmError(f"the pattern cannot be probed: {bad[0]}{more}")
+    if find:
+        route = sphere_route(sphere_pattern(c, diameter, tip_radius, "5"), c, diameter,
+                             tip_radius, find=True)  # fmt: skip
+        _check_route(kin, route, "the search for the sphere (--find)")
     with open_arm(port, model) as arm:
         ensure_ready(arm)
         m = ArmMachine(arm, DOWN)
         m.travel(ways[0][0], 60.0)
-        centres = run_sphere_pattern(m, pts, c, diameter, tip_radius, touch_speed=touch_speed)
-        extra = then(m) if then is not None else None
+        try:
+            if find:
+                c = find_sphere(m, c, diameter, tip_radius)
+                pts = sphere_pattern(c, diameter, tip_radius, pattern, azimuth_deg=azimuth_deg)
+            centres = run_sphere_pattern(m, pts, c, diameter, tip_radius, touch_speed=touch_speed)
+            extra = then(m, c) if then is not None else None
+        except ProbeNoContactError as exc:
+            raise _missed(exc) from None
     return pts, centres, extra
 
 
@@ -138,7 +170,7 @@ def asme_sphere_cmd(**o: Any) -> None:
     r = model.probe.effective_tip_radius_mm
     pts, centres, _ = _touch_sphere(
         model, o["port"], o["center"], o["diameter"], r, o["pattern"], o["azimuth"],
-        o["touch_speed"],
+        o["touch_speed"], find=o["find"],
     )  # fmt: skip
     res = evaluate_sphere(centres, o["diameter"], r)
     table = [
@@ -249,11 +281,11 @@ def qualify_cmd(**o: Any) -> None:
                     f"spin {spin:g}: the sphere cannot be probed: "
                     + K.explain_failure(kin, ik, i, list(map(float, route[i])))
                 )
-    top = travel_top(c, d, r_nom)
     to_flange = kin.flange_T_tool[:3, :3].T
 
-    def spun(m: ArmMachine) -> tuple[np.ndarray, np.ndarray]:
+    def spun(m: ArmMachine, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         found, flange = [], []
+        top = travel_top(c, d, r_nom)
         for rot in rots:
             here = m.position()
             m.move(np.array([here[0], here[1], top[2]]), 60.0)
@@ -264,7 +296,7 @@ def qualify_cmd(**o: Any) -> None:
         return np.array(found), np.array(flange)
 
     _, centres, (spin_centres, flange_rots) = _touch_sphere(
-        model, o["port"], c, d, r_nom, o["pattern"], 0.0, o["touch_speed"], spun
+        model, o["port"], c, d, r_nom, o["pattern"], 0.0, o["touch_speed"], spun, o["find"]
     )
     fit = fit_sphere(centres)
     r_eff = fit.radius - d / 2.0
@@ -377,6 +409,9 @@ def asme_point_cmd(**o: Any) -> None:
     if not o["touch_speed"] > 0:
         raise AracmmError(f"--touch-speed must be positive, got {o['touch_speed']:g}")
     configs, why = point_test_configurations(kin, c, d, r, o["n_configs"])
+    if o["find"]:
+        route = sphere_route(sphere_pattern(c, d, r, "5"), c, d, r, find=True)
+        _check_route(kin, route, "the search for the sphere (--find)")
     if len(configs) < 2:
         reason = f": {why[0]}" if why else ""
         raise AracmmError(
@@ -402,6 +437,7 @@ def asme_point_cmd(**o: Any) -> None:
     with open_arm(o["port"], model) as arm:
         ensure_ready(arm)
         m = ArmMachine(arm, DOWN)
+        found = c
         for k, cfg in enumerate(configs):
             if k:
                 here = m.position()
@@ -409,7 +445,13 @@ def asme_point_cmd(**o: Any) -> None:
             m.set_orientation(cfg.rotation, cfg.branch)
             m.travel(top, 60.0)
             q = np.degrees(m._q())
-            centre, balls = locate_sphere(m, c, d, r, touch_speed=o["touch_speed"])
+            try:
+                if o["find"] and not k:
+                    found = find_sphere(m, c, d, r)
+                    top = travel_top(found, d, r)
+                centre, balls = locate_sphere(m, found, d, r, touch_speed=o["touch_speed"])
+            except ProbeNoContactError as exc:
+                raise _missed(exc) from None
             centres.append(centre)
             rows.append({"configuration": cfg.name, "branch": K.BRANCH_NAMES[cfg.branch],
                          "joints_deg": q, "rotation": cfg.rotation, "centre": centre,
@@ -492,6 +534,7 @@ def asme_point_cmd(**o: Any) -> None:
     " the simulator, whose world holds every position at once).",
 )
 @click.option("--touch-speed", type=float, default=5.0, show_default=True, help="mm/s.")
+@_find_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @port_option
 @config_option
@@ -531,7 +574,8 @@ def asme_volumetric_cmd(**o: Any) -> None:
     balls = bars.reshape(-1, 3)
     for i, c in enumerate(balls):
         pts = sphere_pattern(c, d, r, "5")
-        _check_route(kin, sphere_route(pts, c, d, r), f"position {i // 2 + 1} ball {'ab'[i % 2]}")
+        route = sphere_route(pts, c, d, r, find=o["find"])
+        _check_route(kin, route, f"position {i // 2 + 1} ball {'ab'[i % 2]}")
     # between balls: up to a height clear of them all, across, down
     safe_z = float(balls[:, 2].max()) + d / 2 + r + 30.0
     over = np.column_stack([balls[:, :2], np.full(len(balls), safe_z)])
@@ -586,7 +630,12 @@ def asme_volumetric_cmd(**o: Any) -> None:
                     if here[2] < safe_z:
                         m.move(np.array([here[0], here[1], safe_z]), 60.0)
                     m.travel(np.array([c[0], c[1], safe_z]), 60.0)
-                    centre, balls_touched = locate_sphere(m, c, d, r, touch_speed=o["touch_speed"])
+                    try:
+                        centre, balls_touched = locate_sphere(
+                            m, c, d, r, touch_speed=o["touch_speed"], find=o["find"]
+                        )
+                    except ProbeNoContactError as exc:
+                        raise _missed(exc, "the positions file") from None
                     pair.append(centre)
                     touched.append(balls_touched)
                 measured.append(np.array(pair))
