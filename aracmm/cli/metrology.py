@@ -409,15 +409,15 @@ def asme_point_cmd(**o: Any) -> None:
     if not o["touch_speed"] > 0:
         raise AracmmError(f"--touch-speed must be positive, got {o['touch_speed']:g}")
     configs, why = point_test_configurations(kin, c, d, r, o["n_configs"])
-    if o["find"]:
-        route = sphere_route(sphere_pattern(c, d, r, "5"), c, d, r, find=True)
-        _check_route(kin, route, "the search for the sphere (--find)")
     if len(configs) < 2:
         reason = f": {why[0]}" if why else ""
         raise AracmmError(
             f"the sphere at {c[0]:g} {c[1]:g} {c[2]:g} can be probed from {len(configs)}"
             f" configuration(s), the test needs 2{reason}"
         )
+    if o["find"]:
+        route = sphere_route(sphere_pattern(c, d, r, "5"), c, d, r, find=True)
+        _check_route(kin, route, "the search for the sphere (--find)")
     # the orientation changes happen high over the sphere: check they keep clear of it
     top = travel_top(c, d, r)
     q_top = []
