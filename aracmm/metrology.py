@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from aracmm import transforms as tf
 from aracmm.errors import AracmmError
 from aracmm.fitting import fit_sphere, min_enclosing_sphere
 
@@ -323,8 +324,6 @@ def orientation_rotation(
     position: ArrayLike, tilt_axis: int, tilt_deg: float, spin_deg: float
 ) -> F64:
     """The tool rotation (base frame) for an :data:`ORIENTATIONS` entry at ``position``."""
-    from aracmm import transforms as tf
-
     base = tf.approach_poses(np.asarray(position, dtype=float)[None], (0.0, 0.0, -1.0))[0, :3, :3]
     tilt = np.eye(3) if tilt_axis < 0 else _rot(tilt_axis, tilt_deg)
     return base @ tilt @ _rot(2, spin_deg)
@@ -405,9 +404,7 @@ def point_test_configurations(
     why: list[str] = []
     for name, axis, tilt, spin in ORIENTATIONS:
         rot = orientation_rotation(c, axis, tilt, spin)
-        poses = np.broadcast_to(np.eye(4), (len(where), 4, 4)).copy()
-        poses[:, :3, :3] = rot
-        poses[:, :3, 3] = where
+        poses = tf.oriented_poses(where, rot)
         res = K.ik(kin, poses)
         valid = np.asarray(res.valid.all(axis=0), dtype=bool)
         if not valid.any():

@@ -126,6 +126,15 @@ def rotation_angle_between(rot_a: ArrayLike, rot_b: ArrayLike) -> F64:
     return np.arctan2(s, c)
 
 
+def oriented_poses(points: ArrayLike, rotation: ArrayLike) -> F64:
+    """Tool poses ``(N, 4, 4)`` at ``(N, 3)`` points (mm), all with one ``(3, 3)`` rotation."""
+    p = np.atleast_2d(np.asarray(points, dtype=float))
+    out = np.broadcast_to(np.eye(4), (p.shape[0], 4, 4)).copy()
+    out[:, :3, :3] = np.asarray(rotation, dtype=float).reshape(3, 3)
+    out[:, :3, 3] = p
+    return out
+
+
 def approach_poses(points: ArrayLike, directions: ArrayLike) -> F64:
     """Tool poses ``(N, 4, 4)`` at ``(N, 3)`` points (mm) with the tool z axis along
     ``(N, 3)`` approach directions (normalised here).

@@ -272,15 +272,7 @@ def qualify_cmd(**o: Any) -> None:
     if spins:
         route = sphere_route(sphere_pattern(c, d, r_nom, "5"), c, d, r_nom)
         for spin, rot in zip(spins, rots, strict=True):
-            poses = np.broadcast_to(np.eye(4), (len(route), 4, 4)).copy()
-            poses[:, :3, :3], poses[:, :3, 3] = rot, route
-            ik = K.ik(kin, poses)
-            if not ik.ok.all():
-                i = int(np.argmin(ik.ok))
-                raise AracmmError(
-                    f"spin {spin:g}: the sphere cannot be probed: "
-                    + K.explain_failure(kin, ik, i, list(map(float, route[i])))
-                )
+            _check_route(kin, route, f"spin {spin:g}: the sphere", rot)
     to_flange = kin.flange_T_tool[:3, :3].T
 
     def spun(m: ArmMachine, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -361,9 +353,13 @@ def _progress(msg: str) -> None:
     click.echo(msg, err=True)
 
 
-def _check_route(kin: Any, where: np.ndarray, what: str) -> None:
-    """Every ball position of ``where`` reachable with the probe pointing down, or an error."""
-    ik = K.ik(kin, tf.approach_poses(where, DOWN))
+def _check_route(kin: Any, where: np.ndarray, what: str, rotation: Any = None) -> None:
+    """Every ball position of ``where`` reachable with the probe pointing down (or held at
+    ``rotation``), or an error."""
+    poses = (
+        tf.approach_poses(where, DOWN) if rotation is None else tf.oriented_poses(where, rotation)
+    )
+    ik = K.ik(kin, poses)
     if not ik.ok.all():
         i = int(np.argmin(ik.ok))
         raise AracmmError(
@@ -422,9 +418,8 @@ def asme_point_cmd(**o: Any) -> None:
     top = travel_top(c, d, r)
     q_top = []
     for cfg in configs:
-        pose = np.eye(4)
-        pose[:3, :3], pose[:3, 3] = cfg.rotation, top
-        q_top.append(K.ik(kin, pose[None], branch=cfg.branch).joints[0])
+        pose = tf.oriented_poses(top, cfg.rotation)
+        q_top.append(K.ik(kin, pose, branch=cfg.branch).joints[0])
     for a, b, cfg in zip(q_top, q_top[1:], configs[1:], strict=False):
         room = joint_path_clearance(kin, a, b, [[*c, d / 2]])
         if room < r + 1.0:
