@@ -189,7 +189,7 @@ class ArmModel:
 # loading and validation
 
 
-class _Table:
+class TomlTable:
     """A TOML table being validated: takes keys one by one, then refuses what is left."""
 
     def __init__(self, data: dict[str, Any], path: str, where: str) -> None:
@@ -277,7 +277,7 @@ def _parse_joint(data: Any, path: str, index: int) -> Joint:
     where = f"joint[{index}]"
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: {where}: must be a table")
-    t = _Table(data, path, where)
+    t = TomlTable(data, path, where)
     name = t.string("name")
     theta = t.number("theta_offset_deg", -360.0, 360.0)
     alpha = t.number("alpha_deg", -360.0, 360.0)
@@ -306,7 +306,7 @@ def _parse_joint(data: Any, path: str, index: int) -> Joint:
 
 
 def _parse_probe(data: dict[str, Any], path: str) -> Probe:
-    t = _Table(data, path, "probe")
+    t = TomlTable(data, path, "probe")
     length = t.number("length_mm", 0.0, 1000.0)
     tip = t.number("tip_diameter_mm", 0.0, 50.0, lo_open=True)
     offset = t.vector3("offset_mm", 100.0, (0.0, 0.0, 0.0))
@@ -327,7 +327,7 @@ def _parse_probe(data: dict[str, Any], path: str) -> Probe:
 def _parse_motion(data: Any, path: str) -> MotionLimits:
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: motion: must be a table, got {type(data).__name__}")
-    t = _Table(data, path, "motion")
+    t = TomlTable(data, path, "motion")
     d = MotionLimits()
     out = MotionLimits(
         tool_max_speed_mm_s=t.number(
@@ -369,7 +369,7 @@ def _parse_motion(data: Any, path: str) -> MotionLimits:
 
 def parse_model(data: dict[str, Any], path: str = "<memory>") -> ArmModel:
     """Validate a parsed TOML document and build the :class:`ArmModel`."""
-    top = _Table(data, path, "")
+    top = TomlTable(data, path, "")
     name = top.string("name")
     raw_joints = top._raw("joint", _REQUIRED)
     if not isinstance(raw_joints, list) or len(raw_joints) != N_JOINTS:
@@ -394,15 +394,24 @@ def _check_structure(model: ArmModel, path: str) -> None:
         raise ConfigError(f"{path}: {key}: {problem}")
 
 
+def data_path(*parts: str) -> Path:
+    """A file shipped inside the package (``aracmm/data``): the default arm model, the
+    simulator's worlds (``sim/*.toml``) and their meshes (``sim/meshes``)."""
+    from importlib.resources import files
+
+    return Path(str(files("aracmm.data").joinpath(*parts)))
+
+
 def default_config_path() -> Path:
-    """``$ARACMM_CONFIG``, else ``./configs/ar3.toml``, else the one in the source checkout."""
+    """``$ARACMM_CONFIG``, else ``./configs/ar3.toml``, else the default shipped in the
+    package (``aracmm config show`` prints it, to copy and edit)."""
     env = os.environ.get("ARACMM_CONFIG")
     if env:
         return Path(env)
     here = Path.cwd() / "configs" / DEFAULT_CONFIG_NAME
     if here.is_file():
         return here
-    return Path(__file__).resolve().parent.parent / "configs" / DEFAULT_CONFIG_NAME
+    return data_path(DEFAULT_CONFIG_NAME)
 
 
 def load_model(path: str | os.PathLike[str] | None = None) -> ArmModel:

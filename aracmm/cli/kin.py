@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import click
@@ -24,7 +25,8 @@ def config_option(f: Any) -> Any:
         type=click.Path(dir_okay=False),
         envvar="ARACMM_CONFIG",
         default=None,
-        help="Arm model (TOML). Default: $ARACMM_CONFIG, else configs/ar3.toml.",
+        help="Arm model (TOML). Default: $ARACMM_CONFIG, else ./configs/ar3.toml, else the"
+        " default that ships with aracmm (`aracmm config show`).",
     )(f)
 
 
@@ -37,14 +39,29 @@ def config_group() -> None:
     """Inspect and check arm model files."""
 
 
+@config_group.command("show")
+@click.argument("file", required=False, type=click.Path(dir_okay=False))
+def config_show(file: str | None) -> None:
+    """Print an arm model file as it is (default: the one aracmm would use).
+
+    To edit the model, copy it out first and point aracmm at the copy:
+
+    Example: aracmm config show > my-ar3.toml && aracmm config check my-ar3.toml
+    """
+    path = Path(file) if file is not None else default_config_path()
+    load_model(path)  # a file that does not load is an error, not something to copy
+    click.echo(path.read_text(encoding="utf-8"), nl=False)
+
+
 @config_group.command("check")
 @click.argument("file", required=False, type=click.Path(dir_okay=False))
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def config_check(file: str | None, as_json: bool) -> None:
     """Validate an arm model and print a summary of it.
 
-    FILE defaults to $ARACMM_CONFIG, else configs/ar3.toml. A problem is reported as one line
-    naming the file, the key and what is wrong, with exit code 2.
+    FILE defaults to $ARACMM_CONFIG, else ./configs/ar3.toml, else the packaged default. A
+    problem is reported as one line naming the file, the key and what is wrong, with exit
+    code 2.
 
     Example: aracmm config check configs/ar3.toml
     """

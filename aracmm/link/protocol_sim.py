@@ -37,7 +37,6 @@ from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
 from aracmm.errors import AracmmError
 
-SIM_DIR = Path(__file__).resolve().parent.parent.parent / "configs" / "sim"
 DEFAULT_WORLD = "wing"
 
 
@@ -308,7 +307,9 @@ def world_path(name: str) -> Path:
     p = Path(name)
     if p.suffix == ".toml" or os.sep in name or "/" in name:
         return p
-    return SIM_DIR / f"{name}.toml"
+    from aracmm.config import data_path
+
+    return data_path("sim", f"{name}.toml")
 
 
 def make_link(opts: SimOptions) -> SimLink:

@@ -48,7 +48,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from aracmm import transforms as tf
-from aracmm.config import _Table
+from aracmm.config import TomlTable
 from aracmm.errors import ConfigError
 from aracmm.sim.contact import ContactWorld
 from aracmm.sim.physics import PRESETS, ErrorModel
@@ -152,7 +152,7 @@ def load_world(path: str | Path) -> World:
         raise ConfigError(f"{shown}: cannot read: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{shown}: TOML syntax error: {exc}") from None
-    top = _Table(data, shown, "")
+    top = TomlTable(data, shown, "")
     name = top.string("name")
     table_z = top.number("table_z_mm", -2000.0, 2000.0, default=0.0)
     preset = top.string("errors", tuple(PRESETS))
@@ -169,7 +169,7 @@ def load_world(path: str | Path) -> World:
     for i, raw in enumerate(raw_objects):
         if not isinstance(raw, dict):
             raise ConfigError(f"{shown}: object[{i + 1}]: must be a table")
-        t = _Table(raw, shown, f"object[{i + 1}]")
+        t = TomlTable(raw, shown, f"object[{i + 1}]")
         oname = t.string("name")
         mesh_rel = t.string("mesh")
         pos = t.vector3("position_mm", 5000.0, (0.0, 0.0, 0.0))
@@ -202,7 +202,7 @@ def _parse_sphere(raw: Any, path: str, index: int) -> WorldObject:
     where = f"sphere[{index}]"
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: {where}: must be a table")
-    t = _Table(raw, path, where)
+    t = TomlTable(raw, path, where)
     name = t.string("name")
     if "center_mm" not in t.data:
         raise t.fail("center_mm", "missing (required)")
