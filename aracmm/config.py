@@ -192,10 +192,14 @@ class ArmModel:
 class TomlTable:
     """A TOML table being validated: takes keys one by one, then refuses what is left."""
 
-    def __init__(self, data: dict[str, Any], path: str, where: str) -> None:
+    def __init__(
+        self, data: dict[str, Any], path: str, where: str, doc: str = "configs/ar3.toml"
+    ) -> None:
         self.data = dict(data)
         self.path = path
         self.where = where
+        #: where the known keys are documented (named when a key is unknown)
+        self.doc = doc
 
     def key(self, name: str) -> str:
         return f"{self.where}.{name}" if self.where else name
@@ -238,6 +242,12 @@ class TomlTable:
             raise self.fail(name, f"must be between {lo} and {hi}, got {v}")
         return v
 
+    def boolean(self, name: str, default: bool) -> bool:
+        v = self._raw(name, default)
+        if not isinstance(v, bool):
+            raise self.fail(name, f"must be true or false, got {v!r}")
+        return v
+
     def string(self, name: str, choices: tuple[str, ...] | None = None) -> str:
         v = self._raw(name, _REQUIRED)
         if not isinstance(v, str) or not v:
@@ -267,7 +277,7 @@ class TomlTable:
     def finish(self) -> None:
         if self.data:
             name = sorted(self.data)[0]
-            raise self.fail(name, "unknown key (check the spelling; see configs/ar3.toml)")
+            raise self.fail(name, f"unknown key (check the spelling; see {self.doc})")
 
 
 _REQUIRED = object()
