@@ -27,7 +27,7 @@ from aracmm import kinematics as K
 from aracmm import motion
 from aracmm import transforms as tf
 from aracmm.link.arm import Arm
-from aracmm.link.protocol_sim import make_link, parse_sim_url
+from aracmm.sim.port import make_link, parse_sim_url, register
 from aracmm.sim.pty import PtyServer
 
 DOWN = np.array([0.0, 0.0, -1.0])
@@ -45,6 +45,7 @@ def ready(arm: Arm) -> None:
 
 
 def bench_probes(n: int = 30) -> tuple[float, float, int]:
+    register()  # pyserial learns sim://
     arm = Arm("sim://?world=table")
     ready(arm)
     link_s = plan_s = 0.0

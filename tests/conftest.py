@@ -3,7 +3,8 @@
 ``transport`` is parametrised over :data:`TRANSPORTS`; each entry opens a connected
 :class:`~aracmm.link.arm.Arm` to a board:
 
-- ``sim``: ``sim://`` in-process (pyserial URL handler);
+- ``sim``: ``sim://`` in-process (the pyserial URL handler :mod:`aracmm.sim.port`, registered
+  once for the whole suite when this file is imported);
 - ``pty``: the same simulator served on a real pseudo-terminal, opened with pyserial's real
   ``serial.Serial(path)``.
 
@@ -32,8 +33,12 @@ import pytest
 import serial
 
 from aracmm.link.arm import Arm
-from aracmm.link.protocol_sim import make_link, parse_sim_url
+from aracmm.sim.port import make_link, parse_sim_url, register
 from aracmm.sim.pty import PtyServer
+
+# pyserial learns ``sim://`` once for the whole suite (the link itself knows nothing of the
+# simulator): every test that opens ``Arm("sim://...")`` relies on this.
+register()
 
 Opener = Callable[[dict[str, Any], dict[str, Any]], tuple[Arm, Any, Callable[[], None]]]
 

@@ -76,7 +76,7 @@ class Link:
             if data:
                 for item in self.dec.feed(data):
                     assert isinstance(item, P.Frame), "the board never sends STOP"
-                    msg = item.message()
+                    msg = P.decode_message(item)
                     st = getattr(msg, "status", None)
                     if st is not None:
                         self.last_status = st

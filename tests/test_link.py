@@ -91,6 +91,23 @@ def loose_bound_mm(kin, steps) -> float:
     return float(np.sum(np.linalg.norm(j, axis=0) / kin.steps_per_rad))
 
 
+def contact_geometry(arm: Arm, plan, c):
+    """What a probe contact means (the link returns only the latched steps): the ball centre
+    (nominal FK of ``c.steps``), the unit approach direction of the plan's probing segments
+    (FK of their planned ends) and the estimated touched point, the centre moved by the
+    effective tip radius along that direction."""
+    kin = arm.kin
+    centre = K.fk(kin, K.steps_to_angles(kin, np.asarray(c.steps, dtype=np.int64)[None]))[0]
+    centre = centre[:3, 3].copy()
+    probing = (np.asarray(plan.flags) & int(SegFlags.PROBE)) != 0
+    i0 = int(np.argmax(probing))
+    i1 = int(np.nonzero(probing)[0][-1]) + 1
+    ends = K.fk(kin, np.stack([np.asarray(plan.ends_q[i0]), np.asarray(plan.ends_q[i1])]))
+    d = ends[1, :3, 3] - ends[0, :3, 3]
+    direction = d / max(float(np.linalg.norm(d)), 1e-12)
+    return centre, centre + arm.model.probe.effective_tip_radius_mm * direction, direction
+
+
 def probe_line(arm: Arm, target, d=DOWN, speed=5.0):
     plan = motion.plan_line(
         arm.model, arm.joints_rad(), pose(target, d), probe=True, speed_mm_s=speed
@@ -250,13 +267,14 @@ def test_probe_plane_within_quantization_bound(transport):
         hop(arm, (x, y, 40.0))
         line(arm, (x, y, 10.0))
         plan, c = probe_line(arm, (x, y, -4.0))
+        centre, point, direction = contact_geometry(arm, plan, c)
         bound = step_bound_mm(arm.kin, c.steps, plan, (0.0, 0.0, 1.0))
         loose = max(loose, loose_bound_mm(arm.kin, c.steps))
-        pen = r - c.center_mm[2]  # the table is z = 0: ball inside the offset plane by pen
+        pen = r - centre[2]  # the table is z = 0: ball inside the offset plane by pen
         assert -1e-9 <= pen <= bound, (pen, bound)
-        assert abs(c.point_mm[2]) <= bound  # the touched point: within the bound of z = 0
+        assert abs(point[2]) <= bound  # the touched point: within the bound of z = 0
         # the line starts at the (quantized) position, so it leans by up to ~bound / 14 mm
-        assert np.allclose(c.direction, DOWN, atol=2 * bound / 14.0)
+        assert np.allclose(direction, DOWN, atol=2 * bound / 14.0)
         worst = max(worst, pen)
         ratio = max(ratio, pen / bound)
         line(arm, (x, y, 40.0))
@@ -286,15 +304,16 @@ def test_probe_sphere_within_quantization_bound(transport):
         plan, c = probe_line(arm, ctr - (R + r - 3.0) * u, d=u)
         # the normal of the true surface at the touch: radial (the mesh's faceting is far
         # below a step's angle)
+        centre, point, _ = contact_geometry(arm, plan, c)
         bound = step_bound_mm(arm.kin, c.steps, plan, -u)
         # brute-force distance from the ball centre to the true surface (the world's mesh)
-        q = _closest_points(np.broadcast_to(c.center_mm, (len(tri), 3)), tri)
-        dist = float(np.sqrt(np.min(np.sum((q - c.center_mm) ** 2, axis=1))))
+        q = _closest_points(np.broadcast_to(centre, (len(tri), 3)), tri)
+        dist = float(np.sqrt(np.min(np.sum((q - centre) ** 2, axis=1))))
         pen = r - dist
         assert -1e-9 <= pen <= bound, (u, pen, bound)
         # the touched point estimated along the approach is on the sphere within the bound
         # plus the mesh's faceting (this icosphere: 0.014 mm)
-        assert abs(np.linalg.norm(c.point_mm - ctr) - R) <= bound + 0.015
+        assert abs(np.linalg.norm(point - ctr) - R) <= bound + 0.015
         worst = max(worst, pen)
         ratio = max(ratio, pen / bound)
         line(arm, ctr - (R + r + 30.0) * u, d=u)
@@ -388,8 +407,8 @@ def test_command_errors(transport):
     check_message(ei.value, Code.SEGMENT_INDEX)
     assert ei.value.detail == nxt & 0xFF
     big = [P.Segments.from_arrays(nxt + 4 * k, np.zeros((4, 6), int), 60_000) for k in range(3)]
-    pend = [arm._send(m) for m in big]
-    replies = [arm._wait_reply(p) for p in pend]
+    pend = [arm.transport.send(m) for m in big]
+    replies = [arm.transport.wait_reply(p) for p in pend]
     codes = [r.code for r in replies]  # type: ignore[attr-defined]
     assert codes[:2] == [Code.OK, Code.OK] and codes[2] is Code.QUEUE_FULL
     check_message(E.error_for(codes[2], replies[2].detail), Code.QUEUE_FULL)  # type: ignore[attr-defined]
@@ -473,7 +492,7 @@ def test_watchdog(transport):
     sent0 = arm.stats.frames_sent
     t_end = time.monotonic() + 0.2
     while time.monotonic() < t_end:
-        arm._service()
+        arm.transport.service()
     assert arm.stats.frames_sent - sent0 >= 10
     # but the simulator's watchdog runs on simulated time: a long simulated move fires it
     plan = random_plan(arm.position(), 40, amp=2, dur=50_000)  # 2 s with no host frame
@@ -487,7 +506,7 @@ def test_no_session_and_protocol_mismatch(transport):
     arm.open()
     arm._wait_boot(0.2)
     # before any HELLO the board answers NO_SESSION
-    arm._write(P.encode(P.QueryStatus(), 0))
+    arm.transport.write(P.encode(P.QueryStatus(), 0))
     raw = b""
     for _ in range(100):
         raw += arm.port.read(64)
@@ -526,7 +545,7 @@ def test_delayed_replies_are_resent_and_late_ones_ignored(transport):
     arm.ping()
     assert arm.stats.timeouts >= 1 and arm.stats.resends >= 1
     for _ in range(30):
-        arm._pump()
+        arm.transport.pump()
     assert arm.stats.late_replies >= 1
     assert arm.status().state is State.IDLE
 

@@ -1,4 +1,4 @@
-"""Tests of the link protocol codec (aracmm/link/protocol.py) against docs/protocol.md.
+"""Tests of the link protocol codec (aracmm/link/protocol/) against docs/protocol.md.
 
 - the document's hex vectors and worked example, byte for byte, and its code and message tables;
 - CRC parameters and the detection guarantees the document claims (and the residual risk);
@@ -40,6 +40,8 @@ from aracmm.link.protocol import (
     encode,
     encode_frame,
 )
+from aracmm.link.protocol.messages import bool01, parse_field_spec
+from aracmm.link.protocol.wire import INT_RANGES
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "protocol.md"
 DOC_TEXT = DOC.read_text(encoding="utf-8")
@@ -195,7 +197,9 @@ def test_worked_example_decodes_as_documented() -> None:
         for i in range(0, len(stream), 7):
             items += dec.feed(stream[i : i + 7])
         want = [(seq, m) for name, d, m, seq, _ in ex if d == direction and name != "clear_corrupt"]
-        got = [(it.seq, it.message()) if isinstance(it, Frame) else (-1, None) for it in items]
+        got = [
+            (it.seq, P.decode_message(it)) if isinstance(it, Frame) else (-1, None) for it in items
+        ]
         assert got == want
         if direction == "H>B":
             assert dec.stats.crc_errors == 1 and dec.stats.stop_bytes == 1
@@ -367,21 +371,21 @@ def test_residual_risk_of_random_payload_damage_is_about_2_to_the_minus_16() -> 
 
 
 def _int_for(kind: str) -> st.SearchStrategy[int]:
-    lo, hi = P._RANGES[kind]
+    lo, hi = INT_RANGES[kind]
     return st.integers(lo, hi)
 
 
 def _field_strategy(spec: tuple[Any, ...]) -> st.SearchStrategy[Any]:
     code = spec[1]
     conv = spec[2] if len(spec) > 2 else None
-    count, kind = P._parse_spec(code)
+    count, kind = parse_field_spec(code)
     if kind == "s":
         return st.binary(min_size=count, max_size=count)
     if count:
         return st.tuples(*[_int_for(kind)] * count)
     if conv is Code:
         return st.sampled_from(list(Code))
-    if conv is P._bool01:
+    if conv is bool01:
         return st.booleans()
     return _int_for(kind)
 
@@ -427,7 +431,7 @@ def test_every_message_type_round_trips(cls: type[P.Message], data: st.DataObjec
     assert len(items) == 1 and isinstance(items[0], Frame)
     frame = items[0]
     assert (frame.seq, frame.msg_type, frame.wire_size) == (seq, cls.TYPE, len(wire))
-    back = frame.message()
+    back = P.decode_message(frame)
     assert type(back) is cls and back == msg
     assert encode(back, seq) == wire
 
@@ -451,7 +455,7 @@ def test_stream_round_trip_with_random_chunking_and_stop_bytes(
     for a, b in itertools.pairwise(points):
         items += dec.feed(bytes(stream[a:b]))
     frames = [i for i in items if isinstance(i, Frame)]
-    assert [(f.seq, f.message()) for f in frames] == [(s, m) for m, s in msgs]
+    assert [(f.seq, P.decode_message(f)) for f in frames] == [(s, m) for m, s in msgs]
     assert sum(i is P.STOP_BYTE for i in items) == len(at)
     assert dec.stats.crc_errors == dec.stats.frame_errors == dec.stats.dropped_bytes == 0
 
@@ -469,10 +473,10 @@ def test_wrong_payload_length_is_bad_length(cls: type[P.Message]) -> None:
         frame = Frame(0, cls.TYPE, bytes(n))
         if n in good:
             if cls._HAS_STATUS or cls is P.Segments or not cls._FIELDS:
-                frame.message()  # all-zero payloads are valid for these
+                P.decode_message(frame)  # all-zero payloads are valid for these
             continue
         with pytest.raises(DecodeError) as info:
-            frame.message()
+            P.decode_message(frame)
         assert info.value.code is Code.BAD_LENGTH
 
 
@@ -598,7 +602,7 @@ def test_decoder_resynchronises_after_garbage() -> None:
     stream = garbage + good[0] + garbage + good[1] + good[2] + b"\x7d" + good[3] + good[4]
     dec = Decoder()
     items = dec.feed(stream)
-    got = [f.message() for f in items if isinstance(f, Frame)]
+    got = [P.decode_message(f) for f in items if isinstance(f, Frame)]
     # a FLAG always ends the frame in progress, so the stray ESC cannot swallow good[3]'s flag
     assert got == [P.Ping(i) for i in range(5)]
     assert dec.stats.frames == 5
@@ -622,7 +626,9 @@ def test_decoder_rules() -> None:
     for name, (stream, frames, frame_errors, crc_errors) in cases.items():
         dec = Decoder()
         items = dec.feed(stream)
-        assert [i.message() for i in items if isinstance(i, Frame)] == [P.Ping(7)] * frames, name
+        assert [P.decode_message(i) for i in items if isinstance(i, Frame)] == [
+            P.Ping(7)
+        ] * frames, name
         assert dec.stats.frame_errors == frame_errors, name
         assert dec.stats.crc_errors == crc_errors, name
 
@@ -636,7 +642,9 @@ def test_stop_byte_inside_a_frame_and_inside_an_escape() -> None:
         items = dec.feed(stream)
         assert items.count(P.STOP_BYTE) == 1
         frames = [i for i in items if isinstance(i, Frame)]
-        assert len(frames) == 1 and frames[0].message() == P.Configure(5, EXAMPLE_CONFIG.parts()[5])
+        assert len(frames) == 1 and P.decode_message(frames[0]) == P.Configure(
+            5, EXAMPLE_CONFIG.parts()[5]
+        )
         assert items.index(P.STOP_BYTE) == (1 if pos == len(wire) else 0)
         assert dec.stats.stop_bytes == 1
 

@@ -24,8 +24,8 @@ from aracmm.link import errors as E
 from aracmm.link import protocol as P
 from aracmm.link.arm import Arm
 from aracmm.link.protocol import Code, State
-from aracmm.link.protocol_sim import SimPortError, parse_sim_url
 from aracmm.sim.board import SimBoard
+from aracmm.sim.port import SimPortError, parse_sim_url, register
 from aracmm.sim.world import empty_world
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -255,6 +255,28 @@ def test_url_options_and_serial_for_url():
     port.close()
 
 
+def test_register_is_idempotent_and_the_link_imports_no_simulator():
+    register()
+    register()  # conftest registered already: still one entry
+    assert serial.protocol_handler_packages.count("aracmm.sim") == 1
+    code = (
+        "import sys, aracmm.link, aracmm.link.arm, aracmm.link.transport\n"
+        "print(sorted(m for m in sys.modules if m.startswith('aracmm.sim')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_an_unregistered_sim_url_says_how_to_register():
+    code = (
+        "from aracmm.link.arm import Arm, PortOpenError\n"
+        "try:\n    Arm('sim://?world=table')\n"
+        "except PortOpenError as exc:\n    print(exc)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "aracmm.sim.port.register()" in out.stdout
+
+
 def test_unknown_device_is_one_line():
     result = CliRunner().invoke(main_group, ["status", "--port", "/dev/nonexistent-tty"])
     assert result.exit_code == 2
@@ -280,7 +302,7 @@ def test_cli_status_and_home_json():
 
 
 def test_spy_url_traces_a_pty(tmp_path):
-    from aracmm.link.protocol_sim import make_link
+    from aracmm.sim.port import make_link
     from aracmm.sim.pty import PtyServer
 
     trace = tmp_path / "spy.txt"

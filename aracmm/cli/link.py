@@ -173,7 +173,7 @@ def sim_cmd(
 
     Example: aracmm sim --pty --world sphere --errors realistic
     """
-    from aracmm.link.protocol_sim import make_link, parse_sim_url
+    from aracmm.sim.port import make_link, parse_sim_url
     from aracmm.sim.pty import PtyServer
 
     params = {"world": world}

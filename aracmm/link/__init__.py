@@ -1,8 +1,17 @@
-"""The link between the host and the board: the protocol codec (pure) and its errors.
+"""The link between the host and the board.
 
-``protocol`` encodes and decodes frames and messages (docs/protocol.md); ``errors`` holds the
-exceptions, one per board error code plus the link's own (timeout, link lost, board reset,
-protocol or configuration mismatch).
+- :mod:`~aracmm.link.protocol`: the codec (pure, no I/O): framing, codes, messages, segments,
+  the board configuration (docs/protocol.md);
+- :mod:`~aracmm.link.transport`: the frames on a pyserial port: sequence numbers, resends, the
+  frame window, dispatching what the board sends;
+- :mod:`~aracmm.link.arm`: the driver :class:`~aracmm.link.arm.Arm`: handshake, commands,
+  streaming plans, probing (a contact is the latched step counts: the link does no FK);
+- :mod:`~aracmm.link.errors`: one exception per board error code plus the link's own
+  (timeout, link lost, board reset, protocol or configuration mismatch).
+
+The link knows nothing of the simulator: ``sim://`` is :mod:`aracmm.sim.port`'s, registered
+with pyserial by :func:`aracmm.sim.port.register`. The protocol names most used are
+re-exported here.
 """
 
 from aracmm.link.protocol import (

@@ -2,7 +2,7 @@
 
 :class:`PtyServer` opens a pty pair, puts the slave side in raw mode (and keeps it open, so the
 line settings survive hosts coming and going) and serves a
-:class:`~aracmm.link.protocol_sim.SimLink` on the master side. Any program that opens the
+:class:`~aracmm.sim.port.SimLink` on the master side. Any program that opens the
 slave path (pyserial's real ``Serial``, a terminal program) talks to the simulated board as to
 a Mega on ``/dev/ttyACM0``.
 

@@ -157,9 +157,9 @@ def load_world(path: str | Path) -> World:
     table_z = top.number("table_z_mm", -2000.0, 2000.0, default=0.0)
     preset = top.string("errors", tuple(PRESETS))
     seed = int(top.number("seed", 0, 2**32 - 1, default=0))
-    raw_objects = top._raw("object", [])
-    raw_spheres = top._raw("sphere", [])
-    overrides_raw = top._raw("error_overrides", {})
+    raw_objects = top.data.pop("object", [])
+    raw_spheres = top.data.pop("sphere", [])
+    overrides_raw = top.data.pop("error_overrides", {})
     top.finish()
     if not isinstance(raw_objects, list):
         raise ConfigError(f"{shown}: object: must be an array of [[object]] tables")

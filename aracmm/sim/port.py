@@ -1,14 +1,16 @@
 """``sim://``: the simulated board as a pyserial port (and the fault-injecting link under it).
 
 pyserial finds URL handlers as modules named ``protocol_<scheme>`` in the packages listed in
-``serial.protocol_handler_packages``; importing :mod:`aracmm.link.arm` (or calling
-:func:`register`) appends ``"aracmm.link"`` there, after which
-``serial.serial_for_url("sim://?world=configs/sim/wing.toml&seed=1")`` returns a :class:`Serial`
-whose other end is a :class:`~aracmm.sim.board.SimBoard`.
+``serial.protocol_handler_packages``. :func:`register` (called where a port is opened:
+:func:`aracmm.machine.open_arm`, the ``aracmm sim`` command, the test suite's conftest) appends
+``"aracmm.sim"`` there, whose :mod:`~aracmm.sim.protocol_sim` is this module's :class:`Serial`;
+after that ``serial.serial_for_url("sim://?world=wing&seed=1")`` (or
+``aracmm.link.arm.Arm("sim://...")``) returns a :class:`Serial` whose other end is a
+:class:`~aracmm.sim.board.SimBoard`. The link itself knows nothing of the simulator.
 
 URL parameters (all optional)::
 
-    world=PATH|NAME   world file, or a name in configs/sim (wing, table, sphere); default wing
+    world=PATH|NAME   world file, or a name in aracmm/data/sim (wing, table, sphere); default wing
     errors=PRESET     override the world's error preset (ideal, realistic)
     seed=N            override the world's seed
     config=PATH       the arm model the board drives (default: the host's default model)
@@ -29,13 +31,15 @@ import time
 import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import serial
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
+from aracmm.config import data_path, load_model
 from aracmm.errors import AracmmError
+from aracmm.sim.board import SimBoard
+from aracmm.sim.world import load_world
 
 DEFAULT_WORLD = "wing"
 
@@ -80,7 +84,7 @@ class SimLink:
     board's frames to the host side (with their wall-clock release time).
     """
 
-    def __init__(self, board: Any, faults: Faults | None = None) -> None:
+    def __init__(self, board: SimBoard, faults: Faults | None = None) -> None:
         self.board = board
         self.faults = faults or Faults()
         self.rng = np.random.default_rng(self.faults.seed)
@@ -303,21 +307,16 @@ def parse_sim_url(url: str) -> SimOptions:
 
 
 def world_path(name: str) -> Path:
-    """A world file: a path, or a name in ``configs/sim`` (``wing``: ``configs/sim/wing.toml``)."""
+    """A world file: a path, or a name in the package's worlds (``wing``:
+    ``aracmm/data/sim/wing.toml``, also reachable as ``configs/sim/wing.toml``)."""
     p = Path(name)
     if p.suffix == ".toml" or os.sep in name or "/" in name:
         return p
-    from aracmm.config import data_path
-
     return data_path("sim", f"{name}.toml")
 
 
 def make_link(opts: SimOptions) -> SimLink:
     """Build the world, the board and the link of a set of options."""
-    from aracmm.config import load_model
-    from aracmm.sim.board import SimBoard
-    from aracmm.sim.world import load_world
-
     world = load_world(world_path(opts.world))
     if opts.errors is not None or opts.seed is not None:
         world = world.with_errors(opts.errors, opts.seed)
@@ -359,7 +358,7 @@ class Serial(SerialBase):
         self.is_open = True
 
     @property
-    def board(self) -> Any:
+    def board(self) -> SimBoard:
         return self.link.board
 
     def from_url(self, url: str) -> str:  # pragma: no cover - parse_sim_url does the work
@@ -455,6 +454,6 @@ class Serial(SerialBase):
 
 
 def register() -> None:
-    """Make ``serial.serial_for_url`` know ``sim://``."""
-    if "aracmm.link" not in serial.protocol_handler_packages:
-        serial.protocol_handler_packages.append("aracmm.link")
+    """Make ``serial.serial_for_url`` know ``sim://`` (idempotent)."""
+    if "aracmm.sim" not in serial.protocol_handler_packages:
+        serial.protocol_handler_packages.append("aracmm.sim")
