@@ -1,5 +1,5 @@
 // aracmm_mega firmware: link protocol v1 (docs/protocol.md), segment queue, step generation,
-// probe latch, homing, limits, E-stop. Ported from the Python reference aracmm/link/protocol.py
+// probe latch, homing, limits, E-stop. Ported from the Python reference aracmm/link/protocol/
 // (Decoder, classify_seq, validate_segments, validate_config_part, bresenham_offsets).
 //
 // Interrupts (highest priority first):

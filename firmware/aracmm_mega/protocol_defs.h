@@ -1,4 +1,5 @@
-// aracmm link protocol v1: constants (docs/protocol.md; mirrors aracmm/link/protocol.py).
+// aracmm link protocol v1: constants (docs/protocol.md; mirrors aracmm/link/protocol/, and
+// tests/test_protocol_defs.py checks every value against it).
 #ifndef ARACMM_PROTOCOL_DEFS_H
 #define ARACMM_PROTOCOL_DEFS_H
 
