@@ -19,3 +19,8 @@ class UnreachableError(AracmmError):
 
     def __str__(self) -> str:
         return f"unreachable: {self.args[0]}" if self.args else "unreachable"
+
+
+class PlanError(AracmmError):
+    """A plan that cannot be made or run: bad parameters for a scan or probe plan, or a motion
+    plan that does not fit the arm's state (it starts elsewhere, or it is empty)."""

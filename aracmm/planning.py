@@ -26,13 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from aracmm.errors import AracmmError
+from aracmm.errors import PlanError
 
 F64 = NDArray[np.float64]
-
-
-class PlanError(AracmmError):
-    """A scan or probe plan that cannot be made (bad parameters)."""
 
 
 def _unit(v: ArrayLike, what: str) -> F64:
