@@ -176,8 +176,10 @@ _MAX_MOVE_S = 600.0
 
 
 def _refuse_too_slow(
-    model: ArmModel, path: MovePath, line: Line | None, duration_s: float, u_s: F64, dq: F64
+    model: ArmModel, path: MovePath, line: Line | None, duration_s: float, dq: F64
 ) -> None:
+    """Refuse a move whose time law would take longer than :data:`_MAX_MOVE_S`, naming the
+    joint with the largest dq/du ``(K, 6)`` and, on a line, about where it peaks."""
     j = int(np.argmax(np.abs(dq).max(axis=0)))
     i = int(np.argmax(np.abs(dq[:, j])))
     reason = (
@@ -231,7 +233,7 @@ def plan_path(
             scale *= t_min / shortest * (1.0 + 1e-6)
             law = base.scaled(scale)
         if law.duration_s > _MAX_MOVE_S:
-            _refuse_too_slow(model, path, line, law.duration_s, u_s, dq)
+            _refuse_too_slow(model, path, line, law.duration_s, dq)
         u_all, t_all = _temporal_split(law, u_s, t_min, t_ramp)
         q_all = joints(u_all)
         # geometry of the final segments: tolerance and joint step
