@@ -7,7 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from aracmm.sim.contact import ContactWorld, _closest_points, closest_point_on_triangle
+from aracmm.geometry import closest_point_on_triangle, closest_points
+from aracmm.sim.contact import ContactWorld
 
 TRI = np.array([[[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 10.0, 0.0]]])
 
@@ -77,7 +78,7 @@ def test_sweep_matches_dense_sampling(seed):
     c = ContactWorld(tri).first_contact([a, b], radius=r)
     ts = np.linspace(0.0, 1.0, 20001)
     pts = a + ts[:, None] * (b - a)
-    d = np.linalg.norm(pts - _closest_points(pts, np.repeat(tri, len(ts), axis=0)), axis=1)
+    d = np.linalg.norm(pts - closest_points(pts, np.repeat(tri, len(ts), axis=0)), axis=1)
     hit = np.nonzero(d <= r)[0]
     if hit.size == 0:
         # no sample within r: any contact must be a graze between samples

@@ -10,7 +10,8 @@ r). A ball that already touches at the start is reported with ``piece = 0, t = 0
 
 Candidates are pruned with axis-aligned boxes (the path's box, then each piece's box against each
 triangle's box, both grown by r), which is exact: a triangle outside a piece's grown box cannot
-be touched during that piece.
+be touched during that piece. Closest points on triangles and the Z-order of the stored
+triangles come from :mod:`aracmm.geometry` (shared with the mesh comparison).
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from aracmm.geometry import closest_point_on_triangle, closest_points, morton_order
+
 F64 = NDArray[np.float64]
 
 #: Pieces examined per vectorised batch (bounds memory for long paths).
@@ -29,19 +32,6 @@ _BATCH_PIECES = 256
 #: Triangles per block of the broad phase (blocks of spatially sorted triangles, each with its
 #: box: a path's box is tested against the blocks first, then against their triangles).
 _BLOCK = 128
-
-
-def _morton_order(points: F64) -> NDArray[np.intp]:
-    """An order of ``(M, 3)`` points along a Z-order curve (10 bits per axis): neighbours in
-    the order are near in space, so consecutive blocks have small boxes."""
-    lo = points.min(axis=0)
-    span = np.maximum(points.max(axis=0) - lo, 1e-9)
-    q = np.minimum((points - lo) / span * 1023.0, 1023.0).astype(np.uint64)
-    code = np.zeros(len(points), dtype=np.uint64)
-    for bit in range(10):
-        for axis in range(3):
-            code |= ((q[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
-    return np.argsort(code, kind="stable")
 
 
 @dataclass(frozen=True)
@@ -86,7 +76,7 @@ class ContactWorld:
         keep = area2 > 1e-12  # drop degenerate triangles: their edges are other triangles' too
         index = np.nonzero(keep)[0]
         if index.size:
-            index = index[_morton_order(tri[index].mean(axis=1))]
+            index = index[morton_order(tri[index].mean(axis=1), bits=10, per_axis=True)]
         self.triangles = tri[index]
         self.index = index  # the caller's triangle index of each stored triangle
         self.normals = n[index] / area2[index, None]
@@ -207,7 +197,7 @@ def _sweep_sphere_triangles(a: F64, d: F64, r: float, tri: F64, n: F64) -> F64:
     best = np.full(len(a), np.inf)
 
     # already touching at t = 0?
-    q0 = _closest_points(a, tri)
+    q0 = closest_points(a, tri)
     touching = np.sum((a - q0) ** 2, axis=1) <= r * r
     best[touching] = 0.0
 
@@ -258,43 +248,7 @@ def _inside_triangle(x: F64, p0: F64, p1: F64, p2: F64, n: F64) -> NDArray[np.bo
     return (c0 >= tol * scale) & (c1 >= tol * scale) & (c2 >= tol * scale)
 
 
-def _closest_points(x: F64, tri: F64) -> F64:
-    """Closest point of each triangle to each point (rows pair up), after Ericson (2005)."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    ab, ac, ap = b - a, c - a, x - a
-    d1 = np.sum(ab * ap, axis=1)
-    d2 = np.sum(ac * ap, axis=1)
-    bp = x - b
-    d3 = np.sum(ab * bp, axis=1)
-    d4 = np.sum(ac * bp, axis=1)
-    cp = x - c
-    d5 = np.sum(ab * cp, axis=1)
-    d6 = np.sum(ac * cp, axis=1)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    denom = va + vb + vc
-    with np.errstate(divide="ignore", invalid="ignore"):
-        v = vb / denom
-        w = vc / denom
-        out = a + v[:, None] * ab + w[:, None] * ac  # interior
-        # edge regions
-        t_ab = d1 / (d1 - d3)
-        t_ac = d2 / (d2 - d6)
-        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-    m_bc = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
-    out = np.where(m_bc[:, None], b + t_bc[:, None] * (c - b), out)
-    m_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-    out = np.where(m_ac[:, None], a + t_ac[:, None] * ac, out)
-    m_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-    out = np.where(m_ab[:, None], a + t_ab[:, None] * ab, out)
-    # vertex regions last (they win)
-    out = np.where(((d6 >= 0) & (d5 <= d6))[:, None], c, out)
-    out = np.where(((d3 >= 0) & (d4 <= d3))[:, None], b, out)
-    out = np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, out)
-    return out
+#: The old private name of :func:`aracmm.geometry.closest_points`, kept while callers move to it.
+_closest_points = closest_points
 
-
-def closest_point_on_triangle(x: ArrayLike, tri: ArrayLike) -> F64:
-    """Closest point of one triangle ``(3, 3)`` to one point ``(3,)``."""
-    return _closest_points(np.asarray(x, dtype=float)[None], np.asarray(tri, dtype=float)[None])[0]
+__all__ = ["Contact", "ContactWorld", "closest_point_on_triangle", "closest_points"]
