@@ -94,7 +94,9 @@ def main() -> None:
     for n in (10_000, 100_000, 1_000_000):
         pts = scan_points(ref, n, seed=n)
         t_exact, r = median_time(lambda p=pts: C.compare_scan(p, ref), rep)
-        t_points, rp = median_time(lambda p=pts: C.compare_scan(p, ref, mode="points"), rep)
+        t_points, rp = median_time(
+            lambda p=pts: C.compare_scan(p, ref, options=C.CompareOptions(mode="points")), rep
+        )
         t_kd, cd_kd = median_time(lambda p=pts: sum(C.point_set_chamfer(p, ref_cloud)), rep)
         line = (
             f"n={n:>9,}: aracmm default {t_exact:7.3f} s (CD {r.chamfer:.4f} mm, "
@@ -114,7 +116,9 @@ def main() -> None:
             )
             assert abs(cd_tm - r.chamfer) < 1e-9, "trimesh and aracmm disagree"
         if args.fallback and n <= 100_000:
-            t_np, rn = median_time(lambda p=pts: C.compare_scan(p, ref, backend="numpy"), 1)
+            t_np, rn = median_time(
+                lambda p=pts: C.compare_scan(p, ref, options=C.CompareOptions(backend="numpy")), 1
+            )
             results[n]["numpy_backend"] = t_np
             line += f"\n{'':13}numpy backend  {t_np:7.3f} s (CD {rn.chamfer:.4f} mm)"
             assert abs(rn.chamfer - r.chamfer) < 1e-9

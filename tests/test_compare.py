@@ -15,6 +15,7 @@ from aracmm import compare as C
 from aracmm import io
 from aracmm import shapes as S
 from aracmm.cli import main_group
+from aracmm.geometry import closest_points_on_triangles
 
 BACKENDS = ["numpy"] + (["igl"] if C.default_backend() == "igl" else [])
 
@@ -93,7 +94,7 @@ def test_closest_points_regions_against_trimesh() -> None:
     rng = np.random.default_rng(7)
     tri = rng.normal(size=(2000, 3, 3))
     p = rng.normal(size=(2000, 3)) * 2
-    cp, bary = C.closest_points_on_triangles(p, tri[:, 0], tri[:, 1], tri[:, 2])
+    cp, bary = closest_points_on_triangles(p, tri[:, 0], tri[:, 1], tri[:, 2])
     ref = trimesh.triangles.closest_point(tri, p)
     np.testing.assert_allclose(cp, ref, atol=1e-9)
     assert (bary >= -1e-12).all() and np.allclose(bary.sum(axis=1), 1.0)
@@ -120,7 +121,9 @@ def test_parallel_planes_give_exactly_d_each_way(backend: str, d: float) -> None
     ref = S.plane_mesh(100, 80, 20, 16)
     scan = S.plane_mesh(100, 80, 37, 23, z=d)  # a different triangulation, the same extent
     for crop in ("auto", "none"):
-        r = C.compare_scan(scan.vertices, ref, scan.faces, crop=crop, backend=backend)
+        r = C.compare_scan(
+            scan.vertices, ref, scan.faces, C.CompareOptions(crop=crop, backend=backend)
+        )
         assert abs(r.scan_to_ref.mean - d) < 1e-12
         assert abs(r.ref_to_scan.mean - d) < 1e-12
         assert abs(r.chamfer - 2 * d) < 1e-12
@@ -134,7 +137,7 @@ def test_sampled_sphere_against_a_fine_sphere_mesh() -> None:
     rng = np.random.default_rng(11)
     u = rng.normal(size=(n, 3))
     pts = radius * u / np.linalg.norm(u, axis=1)[:, None]
-    r = C.compare_scan(pts, ref, crop="none", density=2.0, seed=5)
+    r = C.compare_scan(pts, ref, options=C.CompareOptions(crop="none", density=2.0, seed=5))
     # scan -> reference: the chordal gap between the sphere and its inscribed polyhedron
     h = np.abs(np.einsum("ij,ij->i", ref.face_normals, ref.triangles[:, 0]))
     sagitta = radius - float(h.min())
@@ -156,7 +159,7 @@ def test_sampled_sphere_against_a_fine_sphere_mesh() -> None:
 def test_identical_scan_gives_zero() -> None:
     wing = S.naca4_wing(n_chord=40, n_span=5)
     for crop in ("auto", "none"):
-        r = C.compare_scan(wing.vertices, wing, wing.faces, crop=crop)
+        r = C.compare_scan(wing.vertices, wing, wing.faces, C.CompareOptions(crop=crop))
         assert r.chamfer < 1e-9 and r.hausdorff < 1e-9
     # the same surface, tessellated differently: about zero, up to the tessellation
     fine = S.naca4_wing(n_chord=160, n_span=20)
@@ -180,7 +183,8 @@ def test_dent_is_visible_in_the_default_mode_and_not_in_point_mode() -> None:
     for mode in ("exact", "points"):
         for name, scan in (("clean", clean), ("dented", dented)):
             runs = [
-                C.compare_scan(scan.vertices, ref, scan.faces, mode=mode, seed=s) for s in range(5)
+                C.compare_scan(scan.vertices, ref, scan.faces, C.CompareOptions(mode=mode, seed=s))
+                for s in range(5)
             ]
             out[mode, name] = (
                 np.array([r.chamfer for r in runs]),
@@ -214,7 +218,9 @@ def test_point_mode_floor_matches_the_derivation() -> None:
     pitch, density = 2.0, 3.0
     ref = S.plane_mesh(120, 120, 10, 10, center=(60, 60))
     scan = grid_scan(61, 61, pitch)
-    r = C.compare_scan(scan.vertices, ref, mode="points", density=density, seed=1)
+    r = C.compare_scan(
+        scan.vertices, ref, options=C.CompareOptions(mode="points", density=density, seed=1)
+    )
     square = (math.sqrt(2) + math.log(1 + math.sqrt(2))) / 6  # 0.38260
     assert r.ref_to_scan.mean == pytest.approx(square * pitch, rel=0.01)
     assert r.scan_to_ref.mean == pytest.approx(0.5 / math.sqrt(density), rel=0.04)
@@ -228,7 +234,7 @@ def test_crop_keeps_only_what_a_top_scan_could_see() -> None:
     box = S.box_mesh((40, 30, 10), center=(0, 0, 5))
     scan = grid_scan(41, 31, 1.0, z=lambda x, y: np.full_like(x, 10.0), x0=-20, y0=-15)
     auto = C.compare_scan(scan.vertices, box, scan.faces)
-    none = C.compare_scan(scan.vertices, box, scan.faces, crop="none")
+    none = C.compare_scan(scan.vertices, box, scan.faces, C.CompareOptions(crop="none"))
     assert auto.chamfer < 1e-12  # only the top face is expected to be covered
     assert auto.n_ref_samples == pytest.approx(C.DEFAULT_DENSITY * 40 * 30, rel=0.03)
     assert auto.n_ref_faces_facing == 2
@@ -238,7 +244,7 @@ def test_crop_keeps_only_what_a_top_scan_could_see() -> None:
 def test_footprint_limits_the_compared_reference() -> None:
     ref = S.plane_mesh(100, 100, 10, 10, center=(50, 50))
     half = grid_scan(51, 101, 1.0)  # x from 0 to 50 only
-    r = C.compare_scan(half.vertices, ref, half.faces, density=2.0)
+    r = C.compare_scan(half.vertices, ref, half.faces, C.CompareOptions(density=2.0))
     assert r.footprint_area_mm2 == pytest.approx(50 * 100)
     assert r.n_ref_samples == pytest.approx(2.0 * 50 * 100, rel=0.03)
     assert r.n_samples_outside_footprint > 0 and r.chamfer < 1e-12
@@ -264,7 +270,7 @@ def test_occluded_reference_under_an_overhang_is_cropped(backend: str) -> None:
         np.concatenate([base.faces, shelf.faces + len(base.vertices)]),
     )
     scan = grid_scan(61, 21, 1.0, z=lambda x, y: np.where(x < -10, 12.0, 4.0), x0=-30, y0=-10)
-    r = C.compare_scan(scan.vertices, ref, density=4.0, backend=backend)
+    r = C.compare_scan(scan.vertices, ref, options=C.CompareOptions(density=4.0, backend=backend))
     # the base's top under the shelf (20 x 20 mm) is hidden: about density * 400 samples
     assert r.n_samples_occluded == pytest.approx(4.0 * 400, rel=0.08)
     assert r.ref_to_scan.max < 1.5  # not the 8 mm to the hidden base top
@@ -276,10 +282,10 @@ def test_no_overlap_is_an_error() -> None:
     with pytest.raises(C.NoOverlapError, match="does not overlap"):
         C.compare_scan(far.vertices, ref)
     with pytest.raises(C.NoOverlapError, match="bounding boxes"):
-        C.compare_scan(far.vertices, ref, crop="none")
+        C.compare_scan(far.vertices, ref, options=C.CompareOptions(crop="none"))
     below = grid_scan(5, 5, 1.0, x0=-2, y0=-2)  # overlaps, but the probe comes from below
     with pytest.raises(C.NoOverlapError):
-        C.compare_scan(below.vertices, ref, approach=(0, 0, 1))
+        C.compare_scan(below.vertices, ref, options=C.CompareOptions(approach=(0, 0, 1)))
     with pytest.raises(C.CompareInputError, match="collinear"):
         C.compare_scan(np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]]), ref)
 
@@ -356,7 +362,7 @@ def test_icp_from_principal_axes_aligns_a_full_scan() -> None:
     t[:3, :3] = rot
     t[:3, 3] = [300.0, -20.0, 5.0]
     moved = C.apply_transform(t, pts)
-    r = C.compare_scan(moved, wing, align="icp", crop="none")
+    r = C.compare_scan(moved, wing, options=C.CompareOptions(align="icp", crop="none"))
     assert r.alignment is not None and r.alignment.start == "principal-axes"
     assert r.alignment.rms < 1e-3 and r.scan_to_ref.mean < 1e-3
 

@@ -1,4 +1,9 @@
-"""``aracmm chamfer``: compare a scan with its reference (Chamfer distance, deviations)."""
+"""``aracmm chamfer``: compare a scan with its reference (Chamfer distance, deviations).
+
+Parses the options into one :class:`aracmm.compare.CompareOptions`, calls
+:func:`aracmm.compare.compare_scan`, prints the report and draws the optional outputs; the
+numbers (deviation colours, plot axes, grid columns, sections) come from
+:mod:`aracmm.compare`."""
 
 from __future__ import annotations
 
@@ -15,6 +20,7 @@ from aracmm import compare as cmp
 from aracmm import io
 from aracmm import transforms as tf
 from aracmm.cli._common import NUMBERS, echo_json, main_group, usage_error
+from aracmm.compare.options import Align, Crop, Mode
 from aracmm.shapes import Mesh
 
 PLOT_HINT = "pip install 'aracmm[plot]' (matplotlib)"
@@ -60,19 +66,6 @@ def parse_transform(text: str) -> np.ndarray:
         f"--init-transform: got {len(vals)} numbers; give 6 (X,Y,Z,RX,RY,RZ in mm and deg) "
         "or 16 (a 4x4 matrix row by row)"
     )
-
-
-def deviation_colors(signed: np.ndarray, limit: float | None = None) -> np.ndarray:
-    """``(N, 3)`` uint8 RGB: blue (inside the material, -limit) through white (0) to red
-    (outside, +limit). ``limit`` defaults to the largest absolute deviation."""
-    s = np.asarray(signed, dtype=np.float64)
-    lim = float(np.abs(s).max()) if limit is None and len(s) else (limit or 0.0)
-    t = np.clip(s / lim, -1.0, 1.0) if lim > 0 else np.zeros_like(s)
-    pos, neg = np.clip(t, 0, 1), np.clip(-t, 0, 1)
-    r = 1.0 - neg
-    g = 1.0 - np.maximum(pos, neg)
-    b = 1.0 - pos
-    return np.rint(np.column_stack([r, g, b]) * 255).astype(np.uint8)
 
 
 def _read_scan(path: str) -> tuple[np.ndarray, np.ndarray | None, str]:
@@ -151,9 +144,9 @@ def _read_scan(path: str) -> tuple[np.ndarray, np.ndarray | None, str]:
 def chamfer_cmd(
     scan: str,
     ref: str,
-    mode: str,
-    crop: str,
-    align: str,
+    mode: Mode,
+    crop: Crop,
+    align: Align,
     init_transform: str | None,
     approach: tuple[float, float, float],
     density: float,
@@ -185,27 +178,24 @@ def chamfer_cmd(
     points, faces, scan_format = _read_scan(scan)
     ref_data = io.read_mesh(ref, merge=False)
     reference = Mesh(ref_data.vertices, ref_data.faces)
-    signed = ply_out is not None or png_out is not None
-    report = cmp.compare_scan(
-        points,
-        reference,
-        faces,
-        mode=mode,  # type: ignore[arg-type]
-        crop=crop,  # type: ignore[arg-type]
+    options = cmp.CompareOptions(
+        mode=mode,
+        crop=crop,
         approach=approach,
         density=density,
         seed=seed,
-        align=align,  # type: ignore[arg-type]
+        align=align,
         init_transform=init,
-        signed=signed,
+        signed=ply_out is not None or png_out is not None,
     )
+    report = cmp.compare_scan(points, reference, faces, options)
     if ply_out is not None:
         assert report.scan_signed is not None
         io.write_ply(
             ply_out,
             report.scan_points,
             faces,
-            colors=deviation_colors(report.scan_signed),
+            colors=cmp.deviation_colors(report.scan_signed),
             scalars={"deviation": report.scan_signed},
             comment="aracmm chamfer: scan in the reference frame, coloured by signed deviation "
             "(mm; red outside the material, blue inside)",
@@ -265,42 +255,15 @@ def _print_human(r: cmp.ChamferReport, scan: str, ref: str) -> None:
         )
 
 
-def _plot_axes(approach: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray, str, str]:
-    """Horizontal plot axes seen against the approach: x and y for a vertical approach."""
-    a = np.asarray(approach, dtype=np.float64)
-    if abs(abs(a[2]) - 1.0) < 1e-9:
-        return np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), "x (mm)", "y (mm)"
-    e1, e2 = cmp._plane_basis(-a)
-    return e1, e2, "e1 (mm)", "e2 (mm)"
-
-
-def grid_columns(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Masks of the first and last grid column (the points at the smallest and the largest
-    second coordinate, within half the grid pitch) of 2D points ``q``, and the pitch (the
-    median nearest-neighbour distance)."""
-    from scipy.spatial import cKDTree
-
-    if len(q) < 2:
-        ones = np.ones(len(q), dtype=bool)
-        return ones, ones, 0.0
-    d, _ = cKDTree(q).query(q, k=2)
-    pitch = float(np.median(d[:, 1]))
-    y = q[:, 1]
-    return y <= y.min() + 0.5 * pitch, y >= y.max() - 0.5 * pitch, pitch
-
-
 def write_png(path: str, report: cmp.ChamferReport, reference: Mesh) -> None:
     """The deviation map seen along the approach direction and the cross-sections of the first
     and last grid column against the reference's section (like the paper's Fig. 8)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    assert report.scan_signed is not None
-    p, s = report.scan_points, report.scan_signed
-    e1, e2, l1, l2 = _plot_axes(report.approach)
-    up = -np.asarray(report.approach)
-    q = np.column_stack([p @ e1, p @ e2])
-    lim = float(np.abs(s).max()) or 1e-3
+    plot = cmp.deviation_plot(report, reference)
+    q, s, lim = plot.q, plot.signed, plot.limit
+    l1, l2 = plot.labels
     fig = Figure(figsize=(13, 5.5), constrained_layout=True)
     FigureCanvasAgg(fig)
     grid = fig.add_gridspec(2, 2, width_ratios=[1.15, 1.0])
@@ -313,23 +276,15 @@ def write_png(path: str, report: cmp.ChamferReport, reference: Mesh) -> None:
         f"signed deviation, CD {report.chamfer:.3f} mm ({report.mode}), RMS {report.rms:.3f} mm"
     )
     fig.colorbar(sc, ax=ax, label="deviation (mm), + outside the material")
-    first, last, _pitch = grid_columns(q)
-    for row, (mask, name) in enumerate(((first, "first"), (last, "last"))):
+    for row, col in enumerate(plot.columns):
         axs = fig.add_subplot(grid[row, 1])
-        level = float(np.median(q[mask, 1]))
-        origin = e2 * level
-        segs = cmp.section_polylines(reference, origin, e2)
-        for seg in segs:
-            axs.plot(seg[:, :] @ e1, seg[:, :] @ up, color="0.3", lw=1.0)
-        order = np.argsort(q[mask, 0])
-        axs.plot(
-            q[mask, 0][order], (p[mask] @ up)[order], "o-", color="tab:red", ms=3, lw=0.8,
-            label="scan",
-        )  # fmt: skip
+        for seg in col.segments:
+            axs.plot(seg[:, 0], seg[:, 1], color="0.3", lw=1.0)
+        axs.plot(col.along, col.height, "o-", color="tab:red", ms=3, lw=0.8, label="scan")
         axs.plot([], [], color="0.3", label="reference section")
         axs.set_xlabel(l1)
         axs.set_ylabel("height (mm)")
-        axs.set_title(f"{name} column ({l2[0]} = {level:.2f} mm)")
+        axs.set_title(f"{col.name} column ({l2[0]} = {col.level:.2f} mm)")
         axs.legend(loc="best", fontsize="small")
     buf = BytesIO()
     fig.savefig(buf, format="png", dpi=110)
