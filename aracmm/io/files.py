@@ -1,0 +1,84 @@
+"""The one place that touches the file system for :mod:`aracmm.io`: reading a whole file,
+writing one atomically, and turning every problem into a one-line :class:`FileFormatError`.
+
+The format modules (:mod:`~aracmm.io.stl`, :mod:`~aracmm.io.ply`, :mod:`~aracmm.io.points`,
+:mod:`~aracmm.io.ds`) convert between bytes and arrays; their ``read_*`` / ``write_*`` wrappers
+call :func:`read_bytes` and :func:`write_bytes` here.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO
+
+from aracmm.errors import AracmmError
+
+#: A file's path, or the name shown in error messages for bytes that came from elsewhere.
+Source = str | os.PathLike[str]
+
+
+class FileFormatError(AracmmError):
+    """A file is missing, empty, truncated, malformed or of the wrong kind (names the file)."""
+
+
+def fail(source: Source, problem: str) -> FileFormatError:
+    """The error for ``problem`` with the file: ``"<path>: <problem>"`` (to raise)."""
+    return FileFormatError(f"{os.fspath(source)}: {problem}")
+
+
+def read_bytes(path: Source) -> bytes:
+    """The whole content of the file at ``path``; a :class:`FileFormatError` when it is a
+    directory, missing, unreadable or empty."""
+    p = Path(path)
+    try:
+        if p.is_dir():
+            raise fail(path, "is a directory, not a file")
+        data = p.read_bytes()
+    except FileNotFoundError:
+        raise fail(path, "no such file") from None
+    except PermissionError:
+        raise fail(path, "permission denied") from None
+    except OSError as exc:
+        raise fail(path, f"cannot read ({exc.strerror or exc})") from None
+    if not data:
+        raise fail(path, "file is empty")
+    return data
+
+
+def atomic_write(path: Source, write: Callable[[IO[bytes]], None]) -> None:
+    """Call ``write(f)`` on a temporary file beside ``path``, fsync it, then rename it over
+    ``path``. On any error the temporary file is removed and ``path`` is left untouched."""
+    target = Path(path)
+    directory = target.parent if str(target.parent) else Path(".")
+    if not directory.is_dir():
+        raise fail(path, f"cannot write: directory {os.fspath(directory)!r} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    with contextlib.suppress(OSError):  # make the rename itself durable (not on every OS)
+        dfd = os.open(directory, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+
+
+def write_bytes(path: Source, payload: bytes) -> None:
+    """Write ``payload`` to ``path`` atomically (see :func:`atomic_write`)."""
+
+    def write(f: IO[bytes]) -> None:
+        f.write(payload)
+
+    atomic_write(path, write)
