@@ -97,15 +97,6 @@ class Mesh:
         object.__setattr__(self, "vertices", v)
         object.__setattr__(self, "faces", f)
 
-    @classmethod
-    def from_triangles(cls, triangles: ArrayLike, *, merge: bool = True) -> Mesh:
-        """A mesh from ``(F, 3, 3)`` triangles (a soup), welding identical vertices."""
-        t = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
-        if merge:
-            v, inv = weld(t.reshape(-1, 3))
-            return cls(v, inv.reshape(-1, 3))
-        return cls(t.reshape(-1, 3), np.arange(3 * len(t), dtype=np.int64).reshape(-1, 3))
-
     @cached_property
     def triangles(self) -> F64:
         """``(F, 3, 3)`` corner coordinates (computed once; do not modify)."""
@@ -150,17 +141,6 @@ class Mesh:
         if len(uk) != len(key):
             return False
         return bool(np.isin(rkey, uk, assume_unique=False).all())
-
-    def transformed(self, t: ArrayLike) -> Mesh:
-        """The mesh moved by a ``(4, 4)`` rigid transform (``new = T @ old``)."""
-        m = np.asarray(t, dtype=np.float64).reshape(4, 4)
-        v = self.vertices @ m[:3, :3].T + m[:3, 3]
-        f = self.faces if np.linalg.det(m[:3, :3]) > 0 else self.faces[:, ::-1]
-        return Mesh(v, f.copy())
-
-    def translated(self, offset: ArrayLike) -> Mesh:
-        """The mesh moved by ``offset`` (mm)."""
-        return Mesh(self.vertices + np.asarray(offset, dtype=np.float64), self.faces)
 
 
 # --------------------------------------------------------------------------------------------
@@ -335,36 +315,6 @@ def naca4_chordal_error(code: str = "6409", chord: float = 140.0, n_chord: int =
 
 # --------------------------------------------------------------------------------------------
 # Spheres, planes, boxes
-
-
-def uv_sphere(
-    radius: float = 10.0, n_lat: int = 32, n_lon: int = 64, center: ArrayLike = (0, 0, 0)
-) -> Mesh:
-    """A closed latitude/longitude sphere (vertices on the sphere, two poles)."""
-    if radius <= 0 or n_lat < 2 or n_lon < 3:
-        raise ValueError("need radius > 0, n_lat >= 2, n_lon >= 3")
-    theta = np.linspace(0.0, np.pi, n_lat + 1)[1:-1]  # polar angle of the rings
-    phi = np.linspace(0.0, 2 * np.pi, n_lon, endpoint=False)
-    st, ct = np.sin(theta)[:, None], np.cos(theta)[:, None]
-    ring = np.stack(
-        [
-            st * np.cos(phi)[None, :],
-            st * np.sin(phi)[None, :],
-            np.broadcast_to(ct, (len(theta), n_lon)),
-        ],
-        axis=-1,
-    ).reshape(-1, 3)
-    v = np.concatenate([[[0.0, 0.0, 1.0]], ring, [[0.0, 0.0, -1.0]]]) * radius
-    north, south = 0, len(v) - 1
-    r = n_lat - 1  # rings
-    idx = 1 + np.arange(r * n_lon).reshape(r, n_lon)
-    nxt = np.roll(idx, -1, axis=1)
-    cap_n = np.column_stack([np.full(n_lon, north), idx[0], nxt[0]])
-    cap_s = np.column_stack([np.full(n_lon, south), nxt[-1], idx[-1]])
-    a, b = idx[:-1].reshape(-1), nxt[:-1].reshape(-1)
-    c, d = nxt[1:].reshape(-1), idx[1:].reshape(-1)
-    body = np.concatenate([np.column_stack([a, d, c]), np.column_stack([a, c, b])])
-    return Mesh(v + np.asarray(center, dtype=np.float64), np.concatenate([cap_n, body, cap_s]))
 
 
 def icosphere(radius: float = 10.0, subdivisions: int = 3, center: ArrayLike = (0, 0, 0)) -> Mesh:

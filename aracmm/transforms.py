@@ -101,17 +101,6 @@ def pose_to_xyz_rpy(poses: ArrayLike) -> tuple[F64, F64]:
     return t[:, :3, 3].copy(), matrix_to_euler_xyz(t[:, :3, :3])
 
 
-def invert(poses: ArrayLike) -> F64:
-    """Inverse of rigid ``(..., 4, 4)`` transforms."""
-    t = np.asarray(poses, dtype=float)
-    rot_t = np.swapaxes(t[..., :3, :3], -1, -2)
-    out = np.zeros_like(t)
-    out[..., :3, :3] = rot_t
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", rot_t, t[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
-
-
 def rotation_angle_between(rot_a: ArrayLike, rot_b: ArrayLike) -> F64:
     """Angle (rad) of ``rot_a.T @ rot_b`` for ``(N, 3, 3)`` rotations, accurate near zero."""
     a = np.asarray(rot_a, dtype=float).reshape(-1, 3, 3)
