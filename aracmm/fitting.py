@@ -57,6 +57,16 @@ class SphereFit(_Residuals):
     def diameter(self) -> float:
         return 2.0 * self.radius
 
+    @property
+    def sigma_center(self) -> F64:
+        """``(3,)`` standard uncertainties of the centre coordinates (mm), from the covariance."""
+        return np.sqrt(np.diag(self.covariance)[:3])
+
+    @property
+    def sigma_diameter(self) -> float:
+        """Standard uncertainty of the diameter (mm), from the covariance."""
+        return 2 * float(np.sqrt(self.covariance[3, 3]))
+
 
 @dataclass(frozen=True)
 class PlaneFit(_Residuals):
@@ -219,7 +229,9 @@ def fit_plane(points: ArrayLike) -> PlaneFit:
 # -------------------------------------------------------------------------------- 3D circle
 
 
-def _perp_basis(n: F64) -> tuple[F64, F64]:
+def perp_basis(n: F64) -> tuple[F64, F64]:
+    """Two unit vectors ``(u, v)`` perpendicular to the unit normal ``n`` ``(3,)``, with
+    ``v = n x u``: the in-plane axes of the circle fit."""
     helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u = np.cross(n, helper)
     u /= np.linalg.norm(u)
@@ -238,7 +250,7 @@ def fit_circle(points: ArrayLike) -> CircleFit:
     plane = fit_plane(p)
     mean = plane.point
     q = p - mean
-    u, w = _perp_basis(plane.normal)
+    u, w = perp_basis(plane.normal)
     xy = np.column_stack([q @ u, q @ w])
     a = np.column_stack([2.0 * xy, np.ones(len(xy))])
     b = np.sum(xy * xy, axis=1)

@@ -130,7 +130,7 @@ def test_plane_fit_exact_and_noisy():
 def test_circle_fit_exact(seed, radius, arc_deg):
     rng = np.random.default_rng(seed)
     n = Rotation.random(random_state=seed).as_matrix()[:, 2]
-    u, w = F._perp_basis(n)
+    u, w = F.perp_basis(n)
     t = np.radians(rng.uniform(0, arc_deg, 12))
     c = rng.uniform(-300, 300, 3)
     pts = c + radius * (np.cos(t)[:, None] * u + np.sin(t)[:, None] * w)

@@ -48,8 +48,8 @@ def fit_sphere_cmd(file: str, as_json: bool) -> None:
         "rms": r.rms,
         "form": r.form,
         "n": len(r.residuals),
-        "sigma_center": np.sqrt(np.diag(r.covariance)[:3]),
-        "sigma_diameter": 2 * float(np.sqrt(r.covariance[3, 3])),
+        "sigma_center": r.sigma_center,
+        "sigma_diameter": r.sigma_diameter,
     }
     if as_json:
         echo_json(out)
