@@ -136,7 +136,13 @@ def crop_samples(
     seed: int,
     facing_min_cos: float,
 ) -> tuple[F64, dict[str, Any]]:
-    """The reference samples the scan is compared against, and counts for the report."""
+    """The reference samples ``(M, 3)`` the scan is compared against, and counts for the report
+    (``facing``, ``facing_area``, ``footprint_area``, ``outside``, ``occluded``).
+
+    ``scan`` ``(N, 3)`` are the scan's points in the reference frame, ``approach`` the unit
+    direction of travel of the probe; ``crop`` is ``"auto"`` (facing, inside the footprint, not
+    occluded: see :mod:`aracmm.compare`) or ``"none"`` (the whole reference). Raises
+    :class:`NoOverlapError` when nothing is left."""
     info: dict[str, Any] = {"outside": 0, "occluded": 0, "footprint_area": None}
     if crop == "none":
         lo_r, hi_r = ref.bounds
