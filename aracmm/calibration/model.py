@@ -1,0 +1,668 @@
+"""The identifiable kinematic error model: parameters, forward kinematics, Jacobians and IK.
+
+Pure math, no I/O. Angles in radians, lengths in mm; batched (joint angles ``(N, 6)``, poses
+``(N, 4, 4)``). A calibrated arm is the nominal :class:`aracmm.kinematics.Kinematics` plus a
+:class:`CalibrationParams` of small corrections::
+
+    base_T_tool(q) = B · A_1(q_1) · ... · A_6(q_6) · flange_T_tool'
+    B   = Trans(tx, ty, tz) · Rz(rz) · Ry(ry) · Rx(rx)        (base correction, before J1)
+    A_i = Rz(theta_off_i + dtheta_i + q_i) · Tz(d_i + dd_i) · Tx(a_i + da_i)
+          · Rx(alpha_i + dalpha_i) · Ry(dbeta_i)
+    flange_T_tool' = the nominal tool frame with its origin (the probe's ball centre) moved by
+                     ``tool`` (mm, flange frame)
+
+``Ry(dbeta)`` is Hayati's extra rotation: for consecutive parallel axes (the AR3's J2 and J3,
+alpha2 = 0) the common normal of standard DH is not unique, so a small tilt of J3 about the
+upper arm's y axis would need a huge change of d2; ``dbeta2`` describes that tilt with a small
+number. Elsewhere ``dbeta`` is redundant and the identification leaves it at zero.
+
+The flattened parameter vector (:data:`PARAM_NAMES`, ``P = 39``) is the base (6), the joints
+row by row (6 x 5: dtheta, dd, da, dalpha, dbeta) and the tool (3). With every parameter zero,
+:func:`fk` equals :func:`aracmm.kinematics.fk` exactly (same operations, same order).
+
+IK on a calibrated model (:func:`ik`, :func:`refine_ik`): the nominal closed form gives a start
+on every branch, damped Newton on the calibrated chain takes it to ``tol_mm`` (1e-9 mm, rotation
+at the characteristic length), batched and threaded like :func:`aracmm.kinematics.ik`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from aracmm import kinematics as K
+
+F64 = NDArray[np.float64]
+
+JOINT_TERMS: tuple[str, ...] = ("dtheta", "dd", "da", "dalpha", "dbeta")
+BASE_TERMS: tuple[str, ...] = ("tx", "ty", "tz", "rx", "ry", "rz")
+TOOL_TERMS: tuple[str, ...] = ("x", "y", "z")
+#: Names of the flattened parameters, in order: ``base.tx`` .. ``J1.dtheta`` .. ``tool.z``.
+PARAM_NAMES: tuple[str, ...] = (
+    tuple(f"base.{t}" for t in BASE_TERMS)
+    + tuple(f"J{i + 1}.{t}" for i in range(6) for t in JOINT_TERMS)
+    + tuple(f"tool.{t}" for t in TOOL_TERMS)
+)
+N_PARAMS = len(PARAM_NAMES)
+#: True where a flattened parameter is an angle (rad), False where it is a length (mm).
+IS_ANGLE: NDArray[np.bool_] = np.array(
+    [n.split(".")[1] in ("rx", "ry", "rz", "dtheta", "dalpha", "dbeta") for n in PARAM_NAMES]
+)
+
+
+@dataclass(frozen=True)
+class CalibrationParams:
+    """Small corrections to the nominal arm (see the module docstring for the chain).
+
+    ``base`` ``(6,)``: tx, ty, tz (mm) and rx, ry, rz (rad, fixed-axis X-Y-Z as in
+    :mod:`aracmm.transforms`), the base frame's pose in the world. ``joints`` ``(6, 5)``: per
+    joint dtheta (the joint zero, rad), dd, da (mm), dalpha, dbeta (rad). ``tool`` ``(3,)``: the
+    ball centre's correction in the flange frame (mm).
+    """
+
+    base: F64 = field(default_factory=lambda: np.zeros(6))
+    joints: F64 = field(default_factory=lambda: np.zeros((6, 5)))
+    tool: F64 = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        for name, shape in (("base", (6,)), ("joints", (6, 5)), ("tool", (3,))):
+            v = np.array(getattr(self, name), dtype=float)
+            if v.shape != shape:
+                raise ValueError(f"CalibrationParams.{name} must have shape {shape}, got {v.shape}")
+            if not np.all(np.isfinite(v)):
+                raise ValueError(f"CalibrationParams.{name} contains NaN or infinite values")
+            v.setflags(write=False)
+            object.__setattr__(self, name, v)
+
+    @classmethod
+    def nominal(cls) -> CalibrationParams:
+        """All corrections zero: the nominal arm."""
+        return cls()
+
+    @classmethod
+    def from_vector(cls, x: ArrayLike) -> CalibrationParams:
+        """From the flattened ``(39,)`` vector (order :data:`PARAM_NAMES`; mm and rad)."""
+        v = np.asarray(x, dtype=float)
+        if v.shape != (N_PARAMS,):
+            raise ValueError(f"parameter vector must have shape ({N_PARAMS},), got {v.shape}")
+        return cls(v[:6].copy(), v[6:36].reshape(6, 5).copy(), v[36:].copy())
+
+    def vector(self) -> F64:
+        """The flattened ``(39,)`` vector (order :data:`PARAM_NAMES`; mm and rad)."""
+        return np.concatenate([self.base, self.joints.ravel(), self.tool])
+
+    @property
+    def is_nominal(self) -> bool:
+        return not np.any(self.vector())
+
+    def replace(self, **values: float) -> CalibrationParams:
+        """A copy with some flattened parameters set, by name (``{"J2.dbeta": 1e-3}``, mm/rad)."""
+        v = self.vector()
+        for k, val in values.items():
+            v[param_index(k.replace("__", "."))] = val
+        return CalibrationParams.from_vector(v)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain lists of floats for TOML/JSON: lengths in mm, angles in degrees."""
+        b = self.base.tolist()
+        return {
+            "base_mm": b[:3],
+            "base_deg": np.degrees(self.base[3:]).tolist(),
+            "joints": [
+                {
+                    "dtheta_deg": math.degrees(j[0]),
+                    "dd_mm": float(j[1]),
+                    "da_mm": float(j[2]),
+                    "dalpha_deg": math.degrees(j[3]),
+                    "dbeta_deg": math.degrees(j[4]),
+                }
+                for j in self.joints
+            ],
+            "tool_mm": self.tool.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> CalibrationParams:
+        """Inverse of :meth:`to_dict`; missing keys are zero."""
+        base = np.zeros(6)
+        base[:3] = np.asarray(data.get("base_mm", [0.0, 0.0, 0.0]), dtype=float)
+        base[3:] = np.radians(np.asarray(data.get("base_deg", [0.0, 0.0, 0.0]), dtype=float))
+        joints = np.zeros((6, 5))
+        rows = data.get("joints", [])
+        if len(rows) not in (0, 6):
+            raise ValueError(f"calibration 'joints' must list 6 joints, got {len(rows)}")
+        for i, row in enumerate(rows):
+            joints[i] = [
+                math.radians(float(row.get("dtheta_deg", 0.0))),
+                float(row.get("dd_mm", 0.0)),
+                float(row.get("da_mm", 0.0)),
+                math.radians(float(row.get("dalpha_deg", 0.0))),
+                math.radians(float(row.get("dbeta_deg", 0.0))),
+            ]
+        tool = np.asarray(data.get("tool_mm", [0.0, 0.0, 0.0]), dtype=float)
+        return cls(base, joints, tool)
+
+
+def param_index(name: str) -> int:
+    """Index of a flattened parameter by name (``"J3.dd"``, ``"tool.z"``, ``"base.rz"``)."""
+    try:
+        return PARAM_NAMES.index(name)
+    except ValueError:
+        raise ValueError(f"unknown calibration parameter {name!r}") from None
+
+
+def nominal(kin: K.Kinematics) -> CalibrationParams:
+    """The zero correction for ``kin`` (the parameters are relative to the nominal model)."""
+    del kin
+    return CalibrationParams.nominal()
+
+
+# --------------------------------------------------------------------------------------------
+# forward kinematics
+
+
+def base_transform(params: CalibrationParams) -> F64:
+    """``(4, 4)`` world_T_base: ``Trans(tx, ty, tz) · Rz(rz) · Ry(ry) · Rx(rx)``."""
+    tx, ty, tz, rx, ry, rz = params.base.tolist()
+    cx, sx, cy, sy, cz, sz = (
+        math.cos(rx),
+        math.sin(rx),
+        math.cos(ry),
+        math.sin(ry),
+        math.cos(rz),
+        math.sin(rz),
+    )
+    return np.array(
+        [
+            [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx, tx],
+            [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx, ty],
+            [-sy, cy * sx, cy * cx, tz],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
+
+
+def base_params_from_transform(world_T_base: ArrayLike) -> F64:
+    """``(6,)`` base parameters (mm, rad) of a ``(4, 4)`` rigid transform (inverse of
+    :func:`base_transform`; ``ry`` in (-90, 90) deg)."""
+    t = np.asarray(world_T_base, dtype=float)
+    r = t[:3, :3]
+    ry = math.atan2(-r[2, 0], math.hypot(r[0, 0], r[1, 0]))
+    rz = math.atan2(r[1, 0], r[0, 0])
+    rx = math.atan2(r[2, 1], r[2, 2])
+    return np.array([t[0, 3], t[1, 3], t[2, 3], rx, ry, rz])
+
+
+def tool_transform(kin: K.Kinematics, params: CalibrationParams) -> F64:
+    """``(4, 4)`` flange_T_tool of the calibrated model (the ball centre moved by ``tool``)."""
+    t = np.array(kin.flange_T_tool, dtype=float)
+    t[:3, 3] = t[:3, 3] + params.tool
+    return t
+
+
+def link_transforms(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike) -> F64:
+    """``(N, 6, 4, 4)`` calibrated link transforms ``A_i`` for ``(N, 6)`` joint angles (rad).
+
+    Entry by entry the same expressions as :func:`aracmm.kinematics.link_transforms` when the
+    corrections are zero (``cos 0 = 1`` and ``sin 0 = 0`` leave every product exact).
+    """
+    qa = np.atleast_2d(np.asarray(q, dtype=float))
+    if qa.shape[-1] != 6:
+        raise ValueError(f"joint angles must have shape (N, 6), got {qa.shape}")
+    dj = params.joints
+    th = qa + kin.theta_offset + dj[:, 0]
+    d = kin.d + dj[:, 1]
+    a = kin.a + dj[:, 2]
+    al = kin.alpha + dj[:, 3]
+    be = dj[:, 4]
+    ct, st = np.cos(th), np.sin(th)
+    ca, sa = np.cos(al), np.sin(al)
+    cb, sb = np.cos(be), np.sin(be)
+    # Rx(alpha) Ry(beta) = [[cb, 0, sb], [sa sb, ca, -sa cb], [-ca sb, sa, ca cb]]
+    out = np.zeros((*qa.shape, 4, 4))
+    out[..., 0, 0] = ct * cb - st * (sa * sb)
+    out[..., 0, 1] = -st * ca
+    out[..., 0, 2] = ct * sb + st * (sa * cb)
+    out[..., 0, 3] = a * ct
+    out[..., 1, 0] = st * cb + ct * (sa * sb)
+    out[..., 1, 1] = ct * ca
+    out[..., 1, 2] = st * sb - ct * (sa * cb)
+    out[..., 1, 3] = a * st
+    out[..., 2, 0] = -ca * sb
+    out[..., 2, 1] = sa
+    out[..., 2, 2] = ca * cb
+    out[..., 2, 3] = d
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def fk_frames(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike) -> F64:
+    """``(N, 8, 4, 4)`` world frames: base (after the base correction), frames 1..6 (6 is the
+    flange) and the calibrated tool frame (its origin is the ball centre)."""
+    a = link_transforms(kin, params, q)
+    n = a.shape[0]
+    out = np.empty((n, 8, 4, 4))
+    out[:, 0] = base_transform(params)
+    for i in range(6):
+        out[:, i + 1] = out[:, i] @ a[:, i]
+    out[:, 7] = out[:, 6] @ tool_transform(kin, params)
+    return out
+
+
+def fk(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike, *, tool: bool = True) -> F64:
+    """``(N, 4, 4)`` world_T_tool (``tool=False``: world_T_flange) of the calibrated arm at
+    ``(N, 6)`` joint angles (rad). Equal to :func:`aracmm.kinematics.fk` bit for bit when every
+    parameter is zero."""
+    a = link_transforms(kin, params, q)
+    if params.base.any():
+        t = base_transform(params) @ a[:, 0]
+    else:
+        t = a[:, 0]
+    for i in range(1, 6):
+        t = t @ a[:, i]
+    if tool:
+        t = t @ tool_transform(kin, params)
+    return t
+
+
+def ball(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike) -> F64:
+    """``(N, 3)`` ball centre (mm, world frame) at ``(N, 6)`` joint angles (rad)."""
+    return fk(kin, params, q)[:, :3, 3]
+
+
+def ball_jacobian(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike) -> F64:
+    """``(N, 3, 39)``: derivative of the ball centre (mm, world) w.r.t. the flattened parameters
+    (per mm or per rad, order :data:`PARAM_NAMES`), analytic.
+
+    Every parameter is one elementary motion of the chain: a translation along a unit axis u
+    (column u) or a rotation about an axis u through a point o (column ``u x (p - o)``).
+    """
+    fr = fk_frames(kin, params, q)
+    n = fr.shape[0]
+    p = fr[:, 7, :3, 3]
+    out = np.zeros((n, 3, N_PARAMS))
+    # base: Trans(t) Rz Ry Rx; the rotations are about axes through t
+    tx, ty, tz, rx, ry, rz = params.base.tolist()
+    del rx
+    t0 = np.array([tx, ty, tz])
+    ez = np.array([0.0, 0.0, 1.0])
+    ey = np.array([-math.sin(rz), math.cos(rz), 0.0])
+    ex = fr[0, 0, :3, 0]
+    out[:, :, 0:3] = np.eye(3)
+    rel = p - t0
+    out[:, :, 3] = np.cross(ex, rel)
+    out[:, :, 4] = np.cross(ey, rel)
+    out[:, :, 5] = np.cross(ez, rel)
+    del ty, tz, ry
+    th = np.atleast_2d(np.asarray(q, dtype=float)) + kin.theta_offset + params.joints[:, 0]
+    ct, st = np.cos(th), np.sin(th)
+    for i in range(6):
+        f, g = fr[:, i], fr[:, i + 1]
+        zf, of = f[:, :3, 2], f[:, :3, 3]
+        xg = ct[:, i, None] * f[:, :3, 0] + st[:, i, None] * f[:, :3, 1]
+        og, yg = g[:, :3, 3], g[:, :3, 1]
+        c = 6 + 5 * i
+        out[:, :, c] = np.cross(zf, p - of)
+        out[:, :, c + 1] = zf
+        out[:, :, c + 2] = xg
+        out[:, :, c + 3] = np.cross(xg, p - og)
+        out[:, :, c + 4] = np.cross(yg, p - og)
+    out[:, :, 36:39] = fr[:, 6, :3, :3]
+    return out
+
+
+def jacobian(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike, *, tool: bool = True) -> F64:
+    """Geometric joint Jacobian ``(N, 6, 6)`` of the calibrated arm in the world frame: rows vx,
+    vy, vz (mm/rad), wx, wy, wz; like :func:`aracmm.kinematics.jacobian`."""
+    fr = fk_frames(kin, params, q)
+    p = fr[:, 7 if tool else 6, :3, 3]
+    z = fr[:, :6, :3, 2]
+    o = fr[:, :6, :3, 3]
+    jv = np.cross(z, p[:, None, :] - o)
+    return np.concatenate([np.swapaxes(jv, 1, 2), np.swapaxes(z, 1, 2)], axis=1)
+
+
+# --------------------------------------------------------------------------------------------
+# IK on the calibrated model
+
+
+@dataclass(frozen=True)
+class _Chain:
+    """The calibrated chain without base and tool, split for speed: ``A_i = Rz(t_i) · C_i``
+    with ``C_i = Tz(d) Tx(a) Rx(alpha) Ry(beta)`` constant; ``t_i = q_i + off_i``."""
+
+    off: F64  # (6,)
+    c: F64  # (6, 4, 4)
+
+    @classmethod
+    def of(cls, kin: K.Kinematics, params: CalibrationParams) -> _Chain:
+        a = link_transforms(kin, params, -(kin.theta_offset + params.joints[:, 0])[None])[0]
+        return cls(kin.theta_offset + params.joints[:, 0], a)
+
+
+def _chain_frames(ch: _Chain, q: F64) -> tuple[F64, F64, F64]:
+    """Flange pose and joint axes of the chain (base at the identity) at ``(M, 6)`` joints.
+
+    Returns the flange's columns ``(4, 3, M)`` (x, y, z axes and origin, component-major so
+    that every operation streams), the joint axes ``z`` and their origins ``o`` ``(6, 3, M)``.
+    Each link is a column rotation by the joint angle then one small gemm by the constant
+    ``C_i``.
+    """
+    m = q.shape[0]
+    th = (q + ch.off).T
+    c, s = np.cos(th), np.sin(th)
+    z = np.empty((6, 3, m))
+    o = np.empty((6, 3, m))
+    cols = np.zeros((4, 3, m))
+    cols[0, 0] = cols[1, 1] = cols[2, 2] = 1.0
+    rot = np.empty((4, 3, m))
+    for i in range(6):
+        z[i] = cols[2]
+        o[i] = cols[3]
+        ci, si = c[i], s[i]
+        np.multiply(cols[0], ci, out=rot[0])
+        rot[0] += si * cols[1]
+        np.multiply(cols[1], ci, out=rot[1])
+        rot[1] -= si * cols[0]
+        rot[2:] = cols[2:]
+        # columns of (T Rz) C: new_j = sum_k C[k, j] col_k
+        cols = (ch.c[i].T @ rot.reshape(4, -1)).reshape(4, 3, m)
+    return cols, z, o
+
+
+def _rot_err(r: F64, rd: F64) -> F64:
+    """``(3, M)`` rotation vector of ``rd r^T`` (rad) for column stacks ``(3 axes, 3, M)``,
+    exact (axis times angle) below 180 deg."""
+    # e = rd r^T = sum_k rd_k r_k^T (outer products of matching columns)
+    e = np.einsum("kim,kjm->ijm", rd, r)
+    v = 0.5 * np.stack([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])
+    sn = np.sqrt(np.sum(v * v, axis=0))
+    cs = 0.5 * (e[0, 0] + e[1, 1] + e[2, 2] - 1.0)
+    ang = np.arctan2(sn, cs)
+    scale = np.where(sn > 1e-12, ang / np.maximum(sn, 1e-300), 1.0)
+    return v * scale
+
+
+def _newton(
+    ch: _Chain,
+    target: F64,
+    q0: F64,
+    length: float,
+    tol_mm: float,
+    max_iter: int,
+) -> tuple[F64, NDArray[np.bool_], F64]:
+    """Newton with Levenberg-Marquardt fallback on flange poses ``target`` ``(M, 4, 4)`` from
+    ``q0`` ``(M, 6)``; returns joints, the converged mask and the final error (position plus
+    rotation at the characteristic ``length``, mm).
+
+    Errors and steps are in mm (rotation rows times ``length``). A step that lowers the error
+    is kept and the next one is a plain Newton step (``J dq = e``: quadratic convergence); a
+    step that raises it is undone and retried with damping ``(J^T J + lam I) dq = J^T e``,
+    ``lam`` growing tenfold each time (singular or far starts).
+    """
+    m = q0.shape[0]
+    tg = np.ascontiguousarray(np.transpose(target[:, :3, :], (2, 1, 0)))  # (4, 3, M)
+    q = q0.copy()
+    err = np.full(m, np.inf)
+    best_q = q0.copy()
+    lam = np.zeros(m)
+    jac_s = np.zeros((m, 6, 6))
+    rhs_s = np.zeros((m, 6))
+    active = np.arange(m)
+    eye = np.eye(6)
+    for it in range(max_iter + 1):
+        cols, z, o = _chain_frames(ch, q[active])
+        t_a = tg[:, :, active]
+        ep = t_a[3] - cols[3]
+        er = _rot_err(cols[:3], t_a[:3]) * length
+        e = np.sqrt(np.sum(ep * ep, axis=0)) + np.sqrt(np.sum(er * er, axis=0))
+        better = e < err[active]
+        acc = active[better]
+        err[acc] = e[better]
+        best_q[acc] = q[acc]
+        lam[acc] = 0.0
+        rej = active[~better]
+        lam[rej] = np.maximum(lam[rej] * 10.0, 1e-6)
+        keep = err[active] > tol_mm
+        if it == max_iter or not keep.any():
+            break
+        fresh = better & keep
+        if fresh.any():
+            zb, ob, pb = z[:, :, fresh], o[:, :, fresh], cols[3][:, fresh]
+            jv = np.cross(zb, pb[None] - ob, axis=1)  # (6, 3, Mb): joint, row
+            jac_s[active[fresh]] = np.concatenate([jv, zb * length], axis=1).transpose(2, 1, 0)
+            rhs_s[active[fresh]] = np.concatenate([ep[:, fresh], er[:, fresh]], axis=0).T
+        active = active[keep]
+        dq = np.empty((active.size, 6))
+        plain = lam[active] == 0.0
+        if plain.any():
+            rows = active[plain]
+            try:
+                dq[plain] = np.linalg.solve(jac_s[rows], rhs_s[rows][..., None])[..., 0]
+            except np.linalg.LinAlgError:  # an exactly singular Jacobian: damp these rows
+                lam[rows] = 1e-9
+                plain[:] = False
+        if not plain.all():
+            rows = active[~plain]
+            jac = jac_s[rows]
+            jt = np.swapaxes(jac, 1, 2)
+            jtj = jt @ jac
+            scale = np.trace(jtj, axis1=1, axis2=2)[:, None, None] / 6.0
+            g = np.einsum("mij,mj->mi", jt, rhs_s[rows])
+            a_ = jtj + (lam[rows, None, None] * scale) * eye
+            dq[~plain] = np.linalg.solve(a_, g[..., None])[..., 0]
+        big = np.max(np.abs(dq), axis=1)
+        dq *= np.minimum(1.0, 0.5 / np.maximum(big, 1e-300))[:, None]
+        q[active] = best_q[active] + dq
+    return best_q, err <= tol_mm, err
+
+
+def _threads() -> int:
+    """Worker threads: ``$ARACMM_THREADS``, else the usable cores (max 8); as the nominal IK."""
+    env = os.environ.get("ARACMM_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        return max(1, min(8, len(os.sched_getaffinity(0))))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, min(8, os.cpu_count() or 1))
+
+
+def _chunked(n: int, chunk: int, work: Callable[[int, int], None]) -> None:
+    starts = range(0, n, chunk)
+    workers = min(_threads(), len(starts))
+    if workers > 1:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            list(pool.map(lambda s: work(s, min(n, s + chunk)), starts))
+    else:
+        for s in starts:
+            work(s, min(n, s + chunk))
+
+
+def _flange_targets(kin: K.Kinematics, params: CalibrationParams, poses: F64, tool: bool) -> F64:
+    """Tool (or flange) poses in the world to flange poses in the calibrated base frame."""
+    left = np.linalg.inv(base_transform(params))
+    right = np.linalg.inv(tool_transform(kin, params)) if tool else np.eye(4)
+    return left @ poses @ right
+
+
+def _wrap(kin: K.Kinematics, q: F64) -> F64:
+    lo = kin.wrap_low
+    return lo + np.mod(q - lo, 2.0 * math.pi)
+
+
+def _within(kin: K.Kinematics, q: F64) -> NDArray[np.bool_]:
+    return np.all(
+        (q >= kin.q_min - K.LIMIT_EPS_RAD) & (q <= kin.q_max + K.LIMIT_EPS_RAD), axis=-1
+    )
+
+
+@dataclass(frozen=True)
+class Refined:
+    """Result of :func:`refine_ik`: ``joints`` ``(N, 6)`` rad (wrapped into each joint's window
+    like the nominal IK), ``ok`` ``(N,)`` where the pose is met to ``tol_mm``, and ``error_mm``
+    ``(N,)``: position error plus rotation error at the characteristic length (mm)."""
+
+    joints: F64
+    ok: NDArray[np.bool_]
+    error_mm: F64
+
+
+def refine_ik(
+    kin: K.Kinematics,
+    params: CalibrationParams,
+    poses: ArrayLike,
+    q0: ArrayLike,
+    *,
+    tol_mm: float = 1e-9,
+    tool: bool = True,
+    max_iter: int = 12,
+    chunk: int = 2048,
+) -> Refined:
+    """Batched damped Newton: joints that put the calibrated arm at ``(N, 4, 4)`` world poses
+    (``tool=False``: flange poses), starting from ``(N, 6)`` ``q0`` (rad), e.g. the nominal
+    closed form's solution on the wanted branch. Converges quadratically from the nominal
+    solution (a few iterations); ``ok`` is False where it did not reach ``tol_mm`` in
+    ``max_iter`` iterations (out of reach, or a start on another branch's basin)."""
+    t = np.asarray(poses, dtype=float)
+    if t.shape == (4, 4):
+        t = t[None]
+    qs = np.atleast_2d(np.asarray(q0, dtype=float))
+    if t.ndim != 3 or t.shape[1:] != (4, 4) or qs.shape != (t.shape[0], 6):
+        raise ValueError(f"poses (N, 4, 4) and q0 (N, 6) expected, got {t.shape}, {qs.shape}")
+    target = _flange_targets(kin, params, t, tool)
+    ch = _Chain.of(kin, params)
+    length = kin.characteristic_length_mm
+    n = t.shape[0]
+    q = np.empty((n, 6))
+    ok = np.empty(n, dtype=bool)
+    err = np.empty(n)
+
+    def work(s: int, e: int) -> None:
+        q[s:e], ok[s:e], err[s:e] = _newton(ch, target[s:e], qs[s:e], length, tol_mm, max_iter)
+
+    _chunked(n, chunk, work)
+    return Refined(_wrap(kin, q), ok, err)
+
+
+def ik(
+    kin: K.Kinematics,
+    params: CalibrationParams,
+    poses: ArrayLike,
+    *,
+    near: ArrayLike | None = None,
+    branch: int | str | None = None,
+    tool: bool = True,
+    all_branches: bool = True,
+    tol_mm: float = 1e-9,
+) -> K.IKResult:
+    """IK of the calibrated arm with the semantics of :func:`aracmm.kinematics.ik`.
+
+    ``near`` ``(6,)`` or ``(N, 6)`` rad (default the rest pose) picks the valid branch nearest
+    to it, ``branch`` (index or name) picks that branch; ``tool=False`` takes flange poses.
+    Returns an :class:`aracmm.kinematics.IKResult` whose ``reachable`` means "Newton met the
+    pose to ``tol_mm``" and ``within_limits`` is checked on the refined angles.
+
+    The start of every branch is the nominal closed form on the pose with the base and tool
+    corrections taken off exactly (they are a fixed left and right factor). With
+    ``all_branches=False`` only the branch picked on those starts is refined (about 8 times
+    faster): the other rows of ``solutions`` are then the unrefined starts (off by the joint
+    corrections' effect, up to a few mm) with the nominal masks, and where the refined pick
+    falls outside the limits the pose's other branches are refined too. The pick can then
+    differ from ``all_branches=True`` only for poses whose nearest branches tie to within the
+    calibration's effect on the joint angles (a few mrad).
+    """
+    t = np.asarray(poses, dtype=float)
+    if t.shape == (4, 4):
+        t = t[None]
+    if t.ndim != 3 or t.shape[1:] != (4, 4):
+        raise ValueError(f"poses must have shape (N, 4, 4), got {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("poses contain NaN or infinite values")
+    n = t.shape[0]
+    b_fixed = -1
+    if branch is not None:
+        b_fixed = K.branch_index(branch) if isinstance(branch, str) else int(branch)
+        if not 0 <= b_fixed < K.N_BRANCHES:
+            raise ValueError(f"branch index must be 0..7, got {b_fixed}")
+    ref = np.broadcast_to(kin.q_rest if near is None else np.asarray(near, float), (n, 6))
+    flange = _flange_targets(kin, params, t, tool)
+    start = K.ik(kin, flange, near=ref, branch=branch, tool=False)
+    sol = np.array(start.solutions)
+    reach = np.array(start.reachable)
+    lim = np.array(start.within_limits)
+    _nudge_stretched(kin, sol, reach)
+    if all_branches:
+        rows = np.ones((n, K.N_BRANCHES), dtype=bool)
+    else:
+        rows = np.zeros((n, K.N_BRANCHES), dtype=bool)
+        pick0 = np.where(start.ok, start.branch, max(b_fixed, 0)).astype(np.intp)
+        rows[np.arange(n), pick0] = True
+    _refine_rows(kin, params, flange, sol, reach, lim, rows, tol_mm)
+    if not all_branches:
+        bad = ~(reach & lim)[rows.nonzero()]
+        more = np.zeros_like(rows)
+        more[np.nonzero(rows)[0][bad]] = True
+        more &= ~rows
+        _refine_rows(kin, params, flange, sol, reach, lim, more, tol_mm)
+        rows |= more
+    valid = reach & lim
+    if not all_branches:
+        valid &= rows
+    if b_fixed >= 0:
+        best = np.full(n, b_fixed)
+        ok = valid[:, b_fixed]
+    else:
+        cost = np.sum((sol - ref[:, None, :]) ** 2, axis=2)
+        cost[~valid] = np.inf
+        best = np.argmin(cost, axis=1)
+        ok = valid.any(axis=1)
+    joints = np.where(ok[:, None], sol[np.arange(n), best], ref)
+    return K.IKResult(sol, reach, lim, joints, ok, np.where(ok, best, -1).astype(np.int8))
+
+
+#: How far (rad) a start at the nominal edge of reach is bent off the stretched elbow.
+STRETCH_NUDGE_RAD = 0.05
+
+
+def _nudge_stretched(kin: K.Kinematics, sol: F64, reach: NDArray[np.bool_]) -> None:
+    """Where the nominal closed form found a branch out of reach (its angles are the arm
+    stretched towards the point: the elbow singularity), bend the start's elbow by
+    :data:`STRETCH_NUDGE_RAD` towards the branch's side, so that Newton starts from a regular
+    Jacobian; the calibrated arm may reach a little further than the nominal one."""
+    if reach.all():
+        return
+    sg = 1.0 if kin.a[1] * -kin.d[3] > 0 else -1.0
+    side = np.array(
+        [sg if (b // 2 % 2 == 0) == (b // 4 == 0) else -sg for b in range(K.N_BRANCHES)]
+    )
+    far = ~reach
+    sol[..., 2] += np.where(far, side * STRETCH_NUDGE_RAD, 0.0)
+
+
+def _refine_rows(
+    kin: K.Kinematics,
+    params: CalibrationParams,
+    flange: F64,
+    sol: F64,
+    reach: NDArray[np.bool_],
+    lim: NDArray[np.bool_],
+    rows: NDArray[np.bool_],
+    tol_mm: float,
+) -> None:
+    """Refine ``sol[rows]`` in place (flange targets, base already off) and update the masks."""
+    idx = np.nonzero(rows)
+    if idx[0].size == 0:
+        return
+    no_base = CalibrationParams(np.zeros(6), params.joints, params.tool)
+    r = refine_ik(kin, no_base, flange[idx[0]], sol[idx], tool=False, tol_mm=tol_mm)
+    sol[idx] = r.joints
+    reach[idx] = r.ok
+    lim[idx] = _within(kin, r.joints)

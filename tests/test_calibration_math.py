@@ -1,0 +1,412 @@
+"""The kinematic calibration math (aracmm.calibration), checked synthetically.
+
+A "true" arm is drawn (seeded) with realistic errors (0.15 mm on every length, 0.03 deg on every
+angle and joint zero) or as-built ones (1 mm, 0.15 deg, a 0.1 deg J2/J3 tilt, d3 = 7 mm); touches
+are made on the TRUE model (refine_ik puts the true ball centre at c + (R + r) n), with probe
+noise along the normal and optionally the joint angles rounded to the AR3's steps; the model is
+identified from the nominal start and compared with the truth on held-out configurations after
+the datum (stage-2 base) fit.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from aracmm import kinematics as K
+from aracmm.calibration import identify as I
+from aracmm.calibration import model as M
+from aracmm.calibration import plan as PL
+from aracmm.config import load_model
+
+KIN = load_model().kinematics
+R_SPHERE = 12.7  # mm, a 1" reference ball
+R_PROBE = 2.0  # mm
+BAR_MM = 300.0
+
+
+def true_params(seed: int, *, as_built: bool = False) -> M.CalibrationParams:
+    rng = np.random.default_rng(seed)
+    sl, sa = (1.0, 0.15) if as_built else (0.15, 0.03)
+    v = np.where(M.IS_ANGLE, math.radians(sa), sl) * rng.normal(size=M.N_PARAMS)
+    v[:6] = 0.0  # the base: the world is the artefacts' (datum fit)
+    for j in (1, 3, 4, 5, 6):
+        v[M.param_index(f"J{j}.dbeta")] = 0.0
+    beta = math.radians(0.1) if as_built else math.radians(0.03) * rng.normal()
+    v[M.param_index("J2.dbeta")] = beta
+    if as_built:
+        v[M.param_index("J3.dd")] = 7.0
+    return M.CalibrationParams.from_vector(v)
+
+
+def ballbar_layout() -> tuple[np.ndarray, tuple[tuple[int, int, float], ...]]:
+    """Five placements of a 300 mm ball bar across the workspace: 10 spheres, 5 distances."""
+    mids = [(350, 0, 80), (300, -150, 250), (300, 150, 250), (350, 0, 220), (330, 0, 250)]
+    dirs = [(0, 1, 0), (1, 0, 0.3), (1, 0.5, -0.3), (0, 1, -0.5), (0.3, 0.3, 0.9)]
+    centres, bars = [], []
+    for k, (m, d) in enumerate(zip(mids, dirs, strict=True)):
+        dv = np.array(d, float) / np.linalg.norm(d)
+        centres += [np.array(m, float) - dv * BAR_MM / 2, np.array(m, float) + dv * BAR_MM / 2]
+        bars.append((2 * k, 2 * k + 1, BAR_MM))
+    return np.array(centres), tuple(bars)
+
+
+@pytest.fixture(scope="module")
+def layout():
+    centres, bars = ballbar_layout()
+    cands = PL.Poses.concat(
+        [
+            PL.candidate_poses(KIN, c, R_SPHERE, R_PROBE, artefact=k)
+            for k, c in enumerate(centres)
+        ]
+    )
+    return centres, bars, cands
+
+
+@pytest.fixture(scope="module")
+def selection(layout):
+    _, _, cands = layout
+    return PL.select_poses(KIN, cands, 60)
+
+
+def make_touches(
+    true: M.CalibrationParams,
+    poses: PL.Poses,
+    seed: int,
+    *,
+    noise_mm: float = 0.003,
+    quantize: bool = False,
+) -> I.Touches:
+    """Touches of the TRUE arm: ball centre at c + (R + r + noise) n, joints from refine_ik."""
+    rng = np.random.default_rng(seed)
+    targets = poses.ball_poses.reshape(-1, 4, 4).copy()
+    targets[:, :3, 3] += (noise_mm * rng.normal(size=len(targets)))[:, None] * (
+        poses.normals.reshape(-1, 3)
+    )
+    r = M.refine_ik(KIN, true, targets, poses.joints.reshape(-1, 6))
+    assert r.ok.all()
+    q = r.joints
+    if quantize:
+        q = K.steps_to_angles(KIN, K.angles_to_steps(KIN, q))
+    return I.Touches(poses.touch_artefacts(), q)
+
+
+def heldout(true, params, *, volume=None, n=200, seed=5):
+    if volume is None:
+        q = I.random_configurations(KIN, n, seed)
+    else:
+        lo, hi = volume
+        qq = I.random_configurations(KIN, 40 * n, seed)
+        p = M.ball(KIN, M.CalibrationParams(), qq)
+        q = qq[np.all((p > lo) & (p < hi), axis=1)][:n]
+        assert q.shape[0] == n
+    e = I.heldout_errors(KIN, params, true, q)
+    return float(np.sqrt(np.mean(e**2))), float(e.max())
+
+
+# --------------------------------------------------------------------------------------------
+# the model
+
+
+def test_zero_params_fk_equals_nominal_exactly():
+    q = np.random.default_rng(0).uniform(KIN.q_min, KIN.q_max, (500, 6))
+    p0 = M.nominal(KIN)
+    assert np.array_equal(M.fk(KIN, p0, q), K.fk(KIN, q))
+    assert np.array_equal(M.fk(KIN, p0, q, tool=False), K.fk(KIN, q, tool=False))
+    assert np.allclose(M.jacobian(KIN, p0, q), K.jacobian(KIN, q), atol=1e-12)
+
+
+def test_params_round_trip():
+    p = true_params(3, as_built=True).replace(**{"base.rz": 1e-3, "base.tx": 0.5})
+    assert np.array_equal(M.CalibrationParams.from_vector(p.vector()).vector(), p.vector())
+    back = M.CalibrationParams.from_dict(p.to_dict())
+    assert np.allclose(back.vector(), p.vector(), rtol=0, atol=1e-15)
+    d = p.to_dict()
+    assert math.isclose(d["joints"][1]["dbeta_deg"], 0.1)
+    assert math.isclose(d["joints"][2]["dd_mm"], 7.0)
+    g = M.base_transform(p)
+    assert np.allclose(M.base_params_from_transform(g), p.base, atol=1e-15)
+
+
+def test_ball_jacobian_matches_finite_differences():
+    p = true_params(4, as_built=True).replace(**{"base.rx": 0.01, "base.ry": -0.02, "base.rz": 0.3})
+    q = np.random.default_rng(1).uniform(KIN.q_min, KIN.q_max, (30, 6))
+    jac = M.ball_jacobian(KIN, p, q)
+    v = p.vector()
+    h = 1e-6
+    num = np.empty_like(jac)
+    for k in range(M.N_PARAMS):
+        e = np.zeros(M.N_PARAMS)
+        e[k] = h
+        num[:, :, k] = (
+            M.ball(KIN, M.CalibrationParams.from_vector(v + e), q)
+            - M.ball(KIN, M.CalibrationParams.from_vector(v - e), q)
+        ) / (2 * h)
+    assert np.abs(jac - num).max() < 1e-5
+    jq = M.jacobian(KIN, p, q)
+    for j in range(6):
+        e = np.zeros(6)
+        e[j] = h
+        fd = (M.ball(KIN, p, q + e) - M.ball(KIN, p, q - e)) / (2 * h)
+        assert np.abs(jq[:, :3, j] - fd).max() < 1e-5
+
+
+# --------------------------------------------------------------------------------------------
+# IK on the calibrated model
+
+
+def _check_roundtrip(params, q, *, tol_mm=1e-9):
+    poses = M.fk(KIN, params, q)
+    res = M.ik(KIN, params, poses, near=q)
+    n = q.shape[0]
+    sols = res.solutions.reshape(-1, 6)
+    back = M.fk(KIN, params, sols).reshape(n, K.N_BRANCHES, 4, 4)
+    dp = np.linalg.norm(back[..., :3, 3] - poses[:, None, :3, 3], axis=-1)
+    dr = np.linalg.norm(back[..., :3, :3] - poses[:, None, :3, :3], axis=(-1, -2))
+    ok = res.valid
+    assert np.all(dp[ok] <= tol_mm)
+    assert np.all(dr[ok] * KIN.characteristic_length_mm <= 1e-8)
+    # away from singularities and limits the configuration itself is found, on its branch
+    s = K.singularity(KIN, q)
+    margin = np.min(np.minimum(q - KIN.q_min, KIN.q_max - q), axis=1)
+    regular = (s.wrist > 0.05) & (s.elbow > 0.05) & (s.shoulder_mm > 20) & (margin > 0.02)
+    assert res.ok[regular].all()
+    dq = np.abs(res.joints - q)[regular]
+    assert np.all(dq < 1e-9)
+    return res
+
+
+def test_ik_every_branch_seeded_batch():
+    params = true_params(7, as_built=True)
+    q = np.random.default_rng(2).uniform(KIN.q_min, KIN.q_max, (400, 6))
+    res = _check_roundtrip(params, q)
+    assert res.valid.sum() > 400  # several branches per pose on average
+    # every branch index appears among the valid solutions of the batch
+    assert set(np.nonzero(res.valid)[1].tolist()) >= {0, 1, 6, 7}
+    # a named branch: the same solution as in the all-branch answer
+    poses = M.fk(KIN, params, q[:50])
+    for b in (0, 7):
+        rb = M.ik(KIN, params, poses, branch=K.BRANCH_NAMES[b])
+        full = M.ik(KIN, params, poses)
+        both = rb.ok & full.valid[:, b]
+        assert np.array_equal(rb.ok, full.valid[:, b])
+        assert np.allclose(rb.joints[both], full.solutions[both, b], atol=1e-9)
+    # the fast path refines only the pick; where it picks the same branch it agrees
+    fast = M.ik(KIN, params, M.fk(KIN, params, q), near=KIN.q_rest, all_branches=False)
+    full = M.ik(KIN, params, M.fk(KIN, params, q), near=KIN.q_rest)
+    same = fast.branch == full.branch
+    assert same.mean() > 0.97
+    assert np.allclose(fast.joints[same], full.joints[same], atol=1e-9)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    u=st.lists(st.floats(0.0, 1.0), min_size=6, max_size=6),
+    as_built=st.booleans(),
+)
+def test_ik_roundtrip_property(seed, u, as_built):
+    params = true_params(seed, as_built=as_built)
+    q = (KIN.q_min + np.array(u) * (KIN.q_max - KIN.q_min))[None]
+    _check_roundtrip(params, q)
+
+
+def test_refine_ik_reports_failure():
+    params = true_params(1)
+    far = np.eye(4)
+    far[:3, 3] = (2000.0, 0.0, 0.0)
+    r = M.refine_ik(KIN, params, far[None], KIN.q_rest[None])
+    assert not r.ok[0] and r.error_mm[0] > 1.0
+    res = M.ik(KIN, params, far[None])
+    assert not res.ok[0] and res.branch[0] == -1
+
+
+# --------------------------------------------------------------------------------------------
+# planning and subset selection
+
+
+def test_candidates_are_reachable_touch_poses(layout):
+    centres, _, cands = layout
+    assert len(cands) > 500
+    q = cands.joints.reshape(-1, 6)
+    assert np.all((q >= KIN.q_min) & (q <= KIN.q_max))
+    t = K.fk(KIN, q).reshape(-1, 5, 4, 4)
+    assert np.allclose(t, cands.ball_poses, atol=1e-9)
+    c = centres[cands.artefact][:, None, :]
+    dist = np.linalg.norm(cands.ball_poses[..., :3, 3] - c, axis=-1)
+    assert np.allclose(dist, R_SPHERE + R_PROBE)
+    assert np.allclose(np.linalg.norm(cands.touch_mm - c, axis=-1), R_SPHERE)
+    # tilt 0..35 deg: the probe axis (tool z) is within 35 deg of straight down
+    z = cands.ball_poses[:, 0, :3, 2]
+    assert np.all(-z[:, 2] >= math.cos(math.radians(35.0)) - 1e-12)
+
+
+def test_subset_drops_the_unidentifiable_combinations(layout):
+    _, _, cands = layout
+    kept, dropped = PL.observable_parameters(KIN, cands)
+    why = dict(dropped)
+    assert {"J1.dtheta", "J1.dd"} <= set(why)  # the base gauge
+    assert "gauge" in why["J1.dtheta"]
+    assert ("J2.dd" in why) != ("J3.dd" in why)  # exactly one of the parallel pair
+    assert "parallel" in why.get("J2.dd", why.get("J3.dd", ""))
+    assert {"tool.x", "tool.y", "tool.z", "J2.dbeta"} <= set(kept)
+    for t in M.JOINT_TERMS:
+        assert f"J6.{t}" in why  # the probe is on the J6 axis: the tool offset absorbs link 6
+    for j in (1, 3, 4, 5):
+        assert f"J{j}.dbeta" in why
+    # the probe on the J6 axis: 5 revolute joints for a point, 4 * 5 + 3 - 6 (gauge) = 17,
+    # plus the scale the ball bars add on top of the free-centre problem
+    assert len(kept) in (17, 18, 19)
+
+
+def test_selection_is_greedy_d_optimal(layout, selection):
+    _, _, cands = layout
+    sel = selection
+    assert len(sel.poses) == 60 and len(set(sel.index.tolist())) == 60
+    assert np.all(np.diff(sel.log_det) > -1e-9)  # information only grows
+    assert np.all(np.bincount(sel.poses.artefact, minlength=10) >= 3)
+    assert np.isfinite(sel.condition) and sel.o1 > 0
+    # better than a random choice of the same size
+    rng = np.random.default_rng(0)
+    rand = PL.select_poses(
+        KIN, cands, 60, names=sel.names, first=rng.choice(len(cands), 60, replace=False)
+    )
+    assert sel.log_det[-1] > rand.log_det[-1]
+
+
+# --------------------------------------------------------------------------------------------
+# identification
+
+
+@pytest.mark.parametrize("as_built", [False, True])
+def test_identification_meets_the_heldout_target(layout, selection, as_built):
+    centres, bars, _ = layout
+    true = true_params(11, as_built=as_built)
+    touches = make_touches(true, selection.poses, 21, noise_mm=0.004)
+    arts = I.Artefacts(np.full(len(centres), R_SPHERE), centres, bars)
+    res = I.identify(KIN, touches, arts, probe_radius_mm=R_PROBE, noise_mm=0.004)
+    assert res.outliers.size == 0
+    assert res.rms_mm < 0.006
+    rms, mx = heldout(true, res.params)
+    assert rms <= 0.03 and mx <= 0.08, (rms, mx)
+    rms0, _ = heldout(true, M.CalibrationParams())
+    assert rms0 > 10 * rms
+    assert np.all(np.abs(res.bar_errors_mm) < 0.01)
+    assert res.condition > 1 and np.all(res.std > 0)
+    d = res.to_dict()
+    assert d["touches"] == len(touches) and len(d["identified"]) == len(res.identified)
+
+
+def test_identification_with_step_quantization(layout):
+    """The joint readings rounded to whole steps (about 0.03 mm RMS at the tip along the
+    normal, ten times the probe's noise): 150 poses bring the working volume within 0.06 mm RMS
+    (the 0.03 mm target needs more touches: see docs/calibration.md)."""
+    centres, bars, cands = layout
+    sel = PL.select_poses(KIN, cands, 150)
+    true = true_params(12)
+    touches = make_touches(true, sel.poses, 22, noise_mm=0.003, quantize=True)
+    arts = I.Artefacts(np.full(len(centres), R_SPHERE), centres, bars)
+    res = I.identify(KIN, touches, arts, probe_radius_mm=R_PROBE, noise_mm=0.03)
+    volume = (centres.min(axis=0) - 50.0, centres.max(axis=0) + 50.0)
+    rms, mx = heldout(true, res.params, volume=volume)
+    rms0, _ = heldout(true, M.CalibrationParams(), volume=volume)
+    assert rms <= 0.06 and mx <= 0.15, (rms, mx)
+    assert rms0 > 5 * rms
+
+
+def test_covariance_matches_an_independent_computation(layout, selection):
+    centres, bars, _ = layout
+    true = true_params(13)
+    touches = make_touches(true, selection.poses, 23)
+    arts = I.Artefacts(np.full(len(centres), R_SPHERE), None, bars)  # no datum: base kept
+    res = I.identify(KIN, touches, arts, probe_radius_mm=R_PROBE, noise_mm=0.003)
+    # residuals as functions of (identified parameters, centres) by central differences
+    idx = [M.param_index(n) for n in res.identified]
+    x0 = np.concatenate([res.params.vector()[idx], res.centres_mm.ravel()])
+    w = 0.003 / 0.002
+
+    def resid(x):
+        v = res.params.vector()
+        v[idx] = x[: len(idx)]
+        c = x[len(idx) :].reshape(-1, 3)
+        p = M.ball(KIN, M.CalibrationParams.from_vector(v), touches.q)
+        d = np.linalg.norm(p - c[touches.artefact], axis=1) - (R_SPHERE + R_PROBE)
+        b = [w * (np.linalg.norm(c[i] - c[j]) - length) for i, j, length in bars]
+        return np.concatenate([d, b])
+
+    r0 = resid(x0)
+    jac = np.empty((r0.size, x0.size))
+    for k in range(x0.size):
+        h = 1e-7 if k < len(idx) and M.IS_ANGLE[idx[k]] else 1e-5
+        e = np.zeros(x0.size)
+        e[k] = h
+        jac[:, k] = (resid(x0 + e) - resid(x0 - e)) / (2 * h)
+    dof = r0.size - x0.size
+    assert dof == res.dof
+    sigma2 = float(r0 @ r0) / dof
+    assert math.isclose(math.sqrt(sigma2), res.sigma_mm, rel_tol=1e-6)
+    cov = sigma2 * np.linalg.pinv(jac.T @ jac, rcond=1e-15, hermitian=True)
+    std = np.sqrt(np.diag(cov))[: len(idx)]
+    assert np.allclose(std, res.std, rtol=2e-3)
+    assert np.allclose(cov[: len(idx), : len(idx)], res.covariance, rtol=2e-2, atol=1e-3 * std.max() ** 2)
+
+
+def test_refuses_too_few_touches(layout, selection):
+    centres, bars, _ = layout
+    touches = make_touches(true_params(1), selection.poses, 1)
+    arts = I.Artefacts(np.full(len(centres), R_SPHERE), centres, bars)
+    few = I.Touches(touches.artefact[:3], touches.q[:3])
+    with pytest.raises(I.CalibrationError, match="too few touches"):
+        I.identify(KIN, few, arts, probe_radius_mm=R_PROBE)
+    one_pose = selection.poses.take(np.arange(10))
+    t1 = make_touches(true_params(1), one_pose, 1)
+    arts1 = I.Artefacts(np.full(len(centres), R_SPHERE))
+    with pytest.raises(I.CalibrationError):
+        I.identify(KIN, t1, arts1, probe_radius_mm=R_PROBE)
+
+
+def test_refuses_when_an_artefact_moved(layout, selection):
+    centres, bars, _ = layout
+    true = true_params(2)
+    poses = selection.poses
+    touches = make_touches(true, poses, 2)
+    # sphere 4 is knocked 0.3 mm sideways half way through its touches
+    moved = poses.ball_poses.reshape(-1, 4, 4).copy()
+    art = poses.touch_artefacts()
+    mine = np.nonzero(art == 4)[0]
+    late = mine[mine.size // 2 :]
+    moved[late, :3, 3] += (0.3, 0.0, 0.0)
+    q = touches.q.copy()
+    q[late] = M.refine_ik(KIN, true, moved[late], poses.joints.reshape(-1, 6)[late]).joints
+    arts = I.Artefacts(np.full(len(centres), R_SPHERE), centres, bars)
+    with pytest.raises(I.CalibrationError, match="sphere 4"):
+        I.identify(KIN, I.Touches(art, q), arts, probe_radius_mm=R_PROBE, noise_mm=0.003)
+
+
+def test_rezero_recovers_the_joint_zeros(layout, selection):
+    centres, _, cands = layout
+    calibrated = true_params(5)
+    shift = np.radians([0.05, -0.04, 0.03, 0.08, -0.06, 0.1])
+    v = calibrated.vector()
+    for j in range(6):
+        v[M.param_index(f"J{j + 1}.dtheta")] += shift[j]
+    after_homing = M.CalibrationParams.from_vector(v)
+    # a handful of poses on the reference sphere (sphere 0 of the layout), its centre known
+    on_ref = np.nonzero(cands.artefact == 0)[0]
+    sel = PL.select_poses(KIN, cands.take(on_ref), 6, min_per_artefact=0)
+    touches = make_touches(after_homing, sel.poses, 3, noise_mm=0.002)
+    r = I.rezero(
+        KIN, calibrated, touches, centres[:1], R_SPHERE, probe_radius_mm=R_PROBE
+    )
+    assert np.all(np.abs(r.delta_rad - shift) < np.maximum(4 * r.std_rad, 2e-5))
+    assert r.rms_mm < 0.005 < r.rms_before_mm
+    assert r.to_dict()["joints"] == [1, 2, 3, 4, 5, 6]
+    with pytest.raises(I.CalibrationError, match="too few touches"):
+        I.rezero(
+            KIN, calibrated, I.Touches(touches.artefact[:4], touches.q[:4]), centres[:1],
+            R_SPHERE, probe_radius_mm=R_PROBE,
+        )
