@@ -59,10 +59,7 @@ def ballbar_layout() -> tuple[np.ndarray, tuple[tuple[int, int, float], ...]]:
 def layout():
     centres, bars = ballbar_layout()
     cands = PL.Poses.concat(
-        [
-            PL.candidate_poses(KIN, c, R_SPHERE, R_PROBE, artefact=k)
-            for k, c in enumerate(centres)
-        ]
+        [PL.candidate_poses(KIN, c, R_SPHERE, R_PROBE, artefact=k) for k, c in enumerate(centres)]
     )
     return centres, bars, cands
 
@@ -352,7 +349,9 @@ def test_covariance_matches_an_independent_computation(layout, selection):
     cov = sigma2 * np.linalg.pinv(jac.T @ jac, rcond=1e-15, hermitian=True)
     std = np.sqrt(np.diag(cov))[: len(idx)]
     assert np.allclose(std, res.std, rtol=2e-3)
-    assert np.allclose(cov[: len(idx), : len(idx)], res.covariance, rtol=2e-2, atol=1e-3 * std.max() ** 2)
+    assert np.allclose(
+        cov[: len(idx), : len(idx)], res.covariance, rtol=2e-2, atol=1e-3 * std.max() ** 2
+    )
 
 
 def test_refuses_too_few_touches(layout, selection):
@@ -399,14 +398,16 @@ def test_rezero_recovers_the_joint_zeros(layout, selection):
     on_ref = np.nonzero(cands.artefact == 0)[0]
     sel = PL.select_poses(KIN, cands.take(on_ref), 6, min_per_artefact=0)
     touches = make_touches(after_homing, sel.poses, 3, noise_mm=0.002)
-    r = I.rezero(
-        KIN, calibrated, touches, centres[:1], R_SPHERE, probe_radius_mm=R_PROBE
-    )
+    r = I.rezero(KIN, calibrated, touches, centres[:1], R_SPHERE, probe_radius_mm=R_PROBE)
     assert np.all(np.abs(r.delta_rad - shift) < np.maximum(4 * r.std_rad, 2e-5))
     assert r.rms_mm < 0.005 < r.rms_before_mm
     assert r.to_dict()["joints"] == [1, 2, 3, 4, 5, 6]
     with pytest.raises(I.CalibrationError, match="too few touches"):
         I.rezero(
-            KIN, calibrated, I.Touches(touches.artefact[:4], touches.q[:4]), centres[:1],
-            R_SPHERE, probe_radius_mm=R_PROBE,
+            KIN,
+            calibrated,
+            I.Touches(touches.artefact[:4], touches.q[:4]),
+            centres[:1],
+            R_SPHERE,
+            probe_radius_mm=R_PROBE,
         )

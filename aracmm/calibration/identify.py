@@ -209,7 +209,7 @@ def select_subset(
     names: Sequence[str],
     *,
     nuisance: F64 | None = None,
-    rel_tol: float = 1e-6,
+    rel_tol: float = 1e-9,
 ) -> tuple[list[int], list[tuple[str, str]]]:
     """Identifiable columns of a column-scaled Jacobian ``jac`` ``(n, P)``, after removing the
     ``nuisance`` columns' span (the artefact centres: they are always estimated).
@@ -223,7 +223,9 @@ def select_subset(
     names the kept parameters it acts like.
     """
     a = _project_out(jac, nuisance if nuisance is not None else np.zeros((jac.shape[0], 0)))
-    pref = {n: i for i, n in enumerate(PREFERENCE)}
+    pref: dict[str, int] = {}
+    for i, n in enumerate(PREFERENCE):
+        pref.setdefault(n, i)
     order = sorted(range(len(names)), key=lambda c: (pref.get(names[c], len(pref)), c))
     norms = np.linalg.norm(a, axis=0)
     top = float(norms.max()) if norms.size else 0.0
@@ -373,8 +375,8 @@ def identify(
     fit_probe_radius: bool = False,
     noise_mm: float = 0.03,
     bar_sigma_mm: float = 0.002,
-    rel_tol: float = 1e-6,
-    max_condition: float = 1e6,
+    rel_tol: float = 1e-9,
+    max_condition: float = 1e9,
     max_noise_factor: float = 4.0,
     outlier_sigmas: float = 5.0,
     max_outlier_fraction: float = 0.05,
@@ -412,7 +414,14 @@ def identify(
     names_all = tuple(candidates)
     idx_all = np.array([M.param_index(n) for n in names_all], dtype=np.intp)
     prob = _Problem(
-        kin, p0, names_all, idx_all, touches, artefacts, fit_probe_radius, probe_radius_mm,
+        kin,
+        p0,
+        names_all,
+        idx_all,
+        touches,
+        artefacts,
+        fit_probe_radius,
+        probe_radius_mm,
         noise_mm / bar_sigma_mm,
     )
     c0 = _start_centres(kin, p0, touches, n_k)
@@ -421,10 +430,19 @@ def identify(
     )
     jac0 = prob.jacobian(x0) * prob.scales()
     k_all = len(names_all)
-    kept, dropped = select_subset(jac0[:, :k_all], names_all, nuisance=jac0[:, k_all:], rel_tol=rel_tol)
+    kept, dropped = select_subset(
+        jac0[:, :k_all], names_all, nuisance=jac0[:, k_all:], rel_tol=rel_tol
+    )
     names = tuple(names_all[i] for i in kept)
     prob = _Problem(
-        kin, p0, names, idx_all[kept], touches, artefacts, fit_probe_radius, probe_radius_mm,
+        kin,
+        p0,
+        names,
+        idx_all[kept],
+        touches,
+        artefacts,
+        fit_probe_radius,
+        probe_radius_mm,
         noise_mm / bar_sigma_mm,
     )
     n_unknown = len(names) + 3 * n_k + int(fit_probe_radius)
@@ -445,6 +463,43 @@ def identify(
         )
     kw: dict[str, Any] = {"jac": prob.jacobian, "x_scale": 1.0 / scales, "method": "trf"}
     sol = least_squares(prob.residuals, x0, xtol=1e-12, ftol=1e-12, gtol=1e-12, **kw)
+    # the redundancies of the nominal geometry can weaken at the estimate (e.g. the ball off
+    # the J6 axis makes J5's offsets observable): select again there and refit if it changed
+    x_all = np.concatenate([np.zeros(k_all), sol.x[len(names) :]])
+    x_all[np.asarray(kept, dtype=np.intp)] = sol.x[: len(names)]
+    prob_all = _Problem(
+        kin,
+        p0,
+        names_all,
+        idx_all,
+        touches,
+        artefacts,
+        fit_probe_radius,
+        probe_radius_mm,
+        noise_mm / bar_sigma_mm,
+    )
+    jac1 = prob_all.jacobian(x_all) * prob_all.scales()
+    kept2, dropped2 = select_subset(
+        jac1[:, :k_all], names_all, nuisance=jac1[:, k_all:], rel_tol=rel_tol
+    )
+    if kept2 != kept:
+        kept, dropped = kept2, dropped2
+        names = tuple(names_all[i] for i in kept)
+        prob = _Problem(
+            kin,
+            p0,
+            names,
+            idx_all[kept],
+            touches,
+            artefacts,
+            fit_probe_radius,
+            probe_radius_mm,
+            noise_mm / bar_sigma_mm,
+        )
+        scales = prob.scales()
+        x1 = np.concatenate([x_all[np.asarray(kept, dtype=np.intp)], x_all[k_all:]])
+        kw = {"jac": prob.jacobian, "x_scale": 1.0 / scales, "method": "trf"}
+        sol = least_squares(prob.residuals, x1, xtol=1e-12, ftol=1e-12, gtol=1e-12, **kw)
     r = sol.fun[: len(touches)]
     mad = 1.4826 * float(np.median(np.abs(r - np.median(r))))
     scale = max(mad, 1e-6)
@@ -470,9 +525,15 @@ def identify(
         keep = np.ones(len(touches), dtype=bool)
         keep[outliers] = False
         prob_in = _Problem(
-            kin, p0, names, idx_all[kept],
+            kin,
+            p0,
+            names,
+            idx_all[kept],
             Touches(touches.artefact[keep], touches.q[keep]),
-            artefacts, fit_probe_radius, probe_radius_mm, noise_mm / bar_sigma_mm,
+            artefacts,
+            fit_probe_radius,
+            probe_radius_mm,
+            noise_mm / bar_sigma_mm,
         )
     else:
         prob_in = prob
@@ -482,7 +543,7 @@ def identify(
     dof = res_in.shape[0] - x.shape[0]
     sigma = float(np.sqrt(np.sum(res_in**2) / dof))
     js = prob_in.jacobian(x) * scales
-    u_, s_, vt = np.linalg.svd(js, full_matrices=False)
+    _, s_, vt = np.linalg.svd(js, full_matrices=False)
     cond = float(s_[0] / s_[-1])
     cov_s = (vt.T / s_**2) @ vt * sigma**2
     cov = cov_s * np.outer(scales, scales)

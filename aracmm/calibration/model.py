@@ -318,7 +318,9 @@ def ball_jacobian(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike) ->
     return out
 
 
-def jacobian(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike, *, tool: bool = True) -> F64:
+def jacobian(
+    kin: K.Kinematics, params: CalibrationParams, q: ArrayLike, *, tool: bool = True
+) -> F64:
     """Geometric joint Jacobian ``(N, 6, 6)`` of the calibrated arm in the world frame: rows vx,
     vy, vz (mm/rad), wx, wy, wz; like :func:`aracmm.kinematics.jacobian`."""
     fr = fk_frames(kin, params, q)
@@ -499,9 +501,7 @@ def _wrap(kin: K.Kinematics, q: F64) -> F64:
 
 
 def _within(kin: K.Kinematics, q: F64) -> NDArray[np.bool_]:
-    return np.all(
-        (q >= kin.q_min - K.LIMIT_EPS_RAD) & (q <= kin.q_max + K.LIMIT_EPS_RAD), axis=-1
-    )
+    return np.all((q >= kin.q_min - K.LIMIT_EPS_RAD) & (q <= kin.q_max + K.LIMIT_EPS_RAD), axis=-1)
 
 
 @dataclass(frozen=True)
@@ -618,12 +618,12 @@ def ik(
         valid &= rows
     if b_fixed >= 0:
         best = np.full(n, b_fixed)
-        ok = valid[:, b_fixed]
+        ok = np.asarray(valid[:, b_fixed])
     else:
         cost = np.sum((sol - ref[:, None, :]) ** 2, axis=2)
         cost[~valid] = np.inf
         best = np.argmin(cost, axis=1)
-        ok = valid.any(axis=1)
+        ok = np.asarray(valid.any(axis=1))
     joints = np.where(ok[:, None], sol[np.arange(n), best], ref)
     return K.IKResult(sol, reach, lim, joints, ok, np.where(ok, best, -1).astype(np.int8))
 

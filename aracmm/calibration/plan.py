@@ -99,11 +99,13 @@ def candidate_poses(
     c = np.asarray(centre_mm, dtype=float).reshape(3)
     reach = radius_mm + probe_radius_mm
     orient = []
-    for tilt in tilts_deg:
-        n_az = 1 if tilt == 0 else azimuths
+    for tilt_deg in tilts_deg:
+        n_az = 1 if tilt_deg == 0 else azimuths
         for k in range(n_az):
-            for spin in spins_deg:
-                orient.append((math.radians(tilt), 2 * math.pi * k / n_az, math.radians(spin)))
+            for spin_deg in spins_deg:
+                orient.append(
+                    (math.radians(tilt_deg), 2 * math.pi * k / n_az, math.radians(spin_deg))
+                )
     o = np.array(orient)
     tilt, az, spin = o[:, 0], o[:, 1], o[:, 2]
     axis = np.stack(
@@ -115,11 +117,7 @@ def candidate_poses(
     ring = math.radians(ring_deg)
     pole = -axis
     normals = np.stack(
-        [pole]
-        + [
-            math.cos(ring) * pole + math.sin(ring) * d
-            for d in (x_t, y_t, -x_t, -y_t)
-        ],
+        [pole] + [math.cos(ring) * pole + math.sin(ring) * d for d in (x_t, y_t, -x_t, -y_t)],
         axis=1,
     )  # (O, 5, 3)
     n_o = o.shape[0]
@@ -130,9 +128,7 @@ def candidate_poses(
     sol = res.solutions.reshape(n_o, TOUCHES_PER_POSE, K.N_BRANCHES, 6)
     valid = res.valid.reshape(n_o, TOUCHES_PER_POSE, K.N_BRANCHES)
     margin = math.radians(margin_deg)
-    inside = np.all(
-        (sol >= kin.q_min + margin) & (sol <= kin.q_max - margin), axis=-1
-    )  # (O, 5, 8)
+    inside = np.all((sol >= kin.q_min + margin) & (sol <= kin.q_max - margin), axis=-1)  # (O, 5, 8)
     ok = np.all(valid & inside, axis=1)  # (O, 8)
     oi, bi = np.nonzero(ok)
     joints = sol[oi, :, bi]  # (P, 5, 6)
@@ -192,7 +188,7 @@ def observable_parameters(
     *,
     params: M.CalibrationParams | None = None,
     candidates: Sequence[str] = ident.DEFAULT_CANDIDATES,
-    rel_tol: float = 1e-6,
+    rel_tol: float = 1e-9,
 ) -> tuple[tuple[str, ...], list[tuple[str, str]]]:
     """The parameters that the candidate poses can identify (all of them together), by
     :func:`aracmm.calibration.identify.select_subset`, and the dropped ones with reasons."""
