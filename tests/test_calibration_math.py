@@ -411,3 +411,16 @@ def test_rezero_recovers_the_joint_zeros(layout, selection):
             R_SPHERE,
             probe_radius_mm=R_PROBE,
         )
+
+
+def test_probe_radius_can_be_fitted_with_ball_bars(layout, selection):
+    centres, bars, _ = layout
+    true = true_params(11)
+    touches = make_touches(true, selection.poses, 21, noise_mm=0.003)
+    arts = I.Artefacts(np.full(len(centres), R_SPHERE), centres, bars)
+    res = I.identify(
+        KIN, touches, arts, probe_radius_mm=R_PROBE + 0.01, fit_probe_radius=True, noise_mm=0.003
+    )
+    assert abs(res.probe_radius_mm - R_PROBE) < max(4 * res.probe_radius_std_mm, 0.002)
+    rms, mx = heldout(true, res.params)
+    assert rms <= 0.03 and mx <= 0.08
