@@ -156,14 +156,57 @@ class MotionLimits:
 
 
 @dataclass(frozen=True)
+class Calibration:
+    """The ``[calibration]`` table ``aracmm calibrate --write`` writes: small corrections to
+    the nominal arm (docs/calibration.md has the chain), with lengths in mm and angles in
+    degrees; ``joints`` is ``(6, 5)``: per joint dtheta (its zero), dd, da, dalpha, dbeta.
+    ``reference_*``: the reference sphere as the calibration measured it (its centre in the
+    calibrated frame), for ``aracmm calibrate --rezero``. The rest is what the calibration
+    reported, kept for the record."""
+
+    base_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    base_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    joints: tuple[tuple[float, ...], ...] = ((0.0,) * 5,) * 6
+    tool_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    date: str = ""
+    reference_center_mm: tuple[float, float, float] | None = None
+    reference_diameter_mm: float | None = None
+    heldout_rms_mm: float | None = None
+    heldout_max_mm: float | None = None
+    condition_number: float | None = None
+
+    def params_dict(self) -> dict[str, Any]:
+        """The corrections in the layout of ``CalibrationParams.from_dict``."""
+        terms = ("dtheta_deg", "dd_mm", "da_mm", "dalpha_deg", "dbeta_deg")
+        return {
+            "base_mm": list(self.base_mm),
+            "base_deg": list(self.base_deg),
+            "joints": [dict(zip(terms, row, strict=True)) for row in self.joints],
+            "tool_mm": list(self.tool_mm),
+        }
+
+
+#: ``[calibration]`` per-joint keys, their unit and bound.
+CALIBRATION_JOINT_KEYS: tuple[tuple[str, float], ...] = (
+    ("dtheta_deg", 10.0),
+    ("dd_mm", 20.0),
+    ("da_mm", 20.0),
+    ("dalpha_deg", 5.0),
+    ("dbeta_deg", 5.0),
+)
+
+
+@dataclass(frozen=True)
 class ArmModel:
-    """The whole arm: joints J1..J6, the probe, motion limits, and where it was loaded from."""
+    """The whole arm: joints J1..J6, the probe, motion limits, its calibration (None: the
+    nominal arm), and where it was loaded from."""
 
     name: str
     joints: tuple[Joint, ...]
     probe: Probe
     source: str = field(default="<memory>", compare=False)
     motion: MotionLimits = field(default_factory=MotionLimits)
+    calibration: Calibration | None = None
 
     @property
     def rest_deg(self) -> np.ndarray:
@@ -388,10 +431,134 @@ def parse_model(data: dict[str, Any], path: str = "<memory>") -> ArmModel:
     joints = tuple(_parse_joint(j, path, i + 1) for i, j in enumerate(raw_joints))
     probe = _parse_probe(top.subtable("probe"), path)
     motion = _parse_motion(top._raw("motion", {}), path)
+    calibration = None
+    if "calibration" in top.data:
+        calibration = _parse_calibration(top.subtable("calibration"), path)
     top.finish()
-    model = ArmModel(name, joints, probe, source=path, motion=motion)
+    model = ArmModel(name, joints, probe, source=path, motion=motion, calibration=calibration)
     _check_structure(model, path)
     return model
+
+
+def _vector(t: TomlTable, name: str, n: int, bound: float) -> tuple[float, ...]:
+    v = t._raw(name, [0.0] * n)
+    if (
+        not isinstance(v, list)
+        or len(v) != n
+        or any(isinstance(x, bool) or not isinstance(x, int | float) for x in v)
+    ):
+        raise t.fail(name, f"must be a list of {n} numbers, got {v!r}")
+    if any(not math.isfinite(x) or abs(x) > bound for x in v):
+        raise t.fail(name, f"each value must be finite and within +-{bound:g}")
+    return tuple(float(x) for x in v)
+
+
+def _parse_calibration(raw: dict[str, Any], path: str) -> Calibration:
+    t = TomlTable(raw, path, "calibration", "docs/calibration.md")
+    cols = [_vector(t, key, N_JOINTS, bound) for key, bound in CALIBRATION_JOINT_KEYS]
+    date = t.data.pop("date", "")
+    if not isinstance(date, str):
+        raise t.fail("date", "must be a string")
+    ref = None
+    if "reference_center_mm" in t.data:
+        ref = t.vector3("reference_center_mm", 5000.0, (0.0, 0.0, 0.0))
+    ref_d = (
+        t.number("reference_diameter_mm", 0.0, 500.0, lo_open=True)
+        if "reference_diameter_mm" in t.data
+        else None
+    )
+    info = {
+        k: (t.number(k, 0.0, 1e12) if k in t.data else None)
+        for k in ("heldout_rms_mm", "heldout_max_mm", "condition_number")
+    }
+    out = Calibration(
+        base_mm=_vector(t, "base_mm", 3, 50.0),  # type: ignore[arg-type]
+        base_deg=_vector(t, "base_deg", 3, 10.0),  # type: ignore[arg-type]
+        joints=tuple(tuple(c[i] for c in cols) for i in range(N_JOINTS)),
+        tool_mm=_vector(t, "tool_mm", 3, 20.0),  # type: ignore[arg-type]
+        date=date,
+        reference_center_mm=ref,
+        reference_diameter_mm=ref_d,
+        **info,
+    )
+    t.finish()
+    return out
+
+
+def calibration_toml(cal: Calibration) -> str:
+    """The ``[calibration]`` table of ``cal`` as TOML text (what ``--write`` puts in a file)."""
+
+    def vec(v: Any) -> str:
+        return "[" + ", ".join(f"{float(x):.9g}" for x in v) + "]"
+
+    lines = [
+        "[calibration]              # written by aracmm calibrate (docs/calibration.md)",
+        f'date = "{cal.date}"',
+        f"base_mm = {vec(cal.base_mm)}",
+        f"base_deg = {vec(cal.base_deg)}",
+    ]
+    for j, (key, _bound) in enumerate(CALIBRATION_JOINT_KEYS):
+        lines.append(f"{key} = {vec(row[j] for row in cal.joints)}")
+    lines.append(f"tool_mm = {vec(cal.tool_mm)}")
+    if cal.reference_center_mm is not None:
+        lines.append(f"reference_center_mm = {vec(cal.reference_center_mm)}")
+    for key in ("reference_diameter_mm", "heldout_rms_mm", "heldout_max_mm", "condition_number"):
+        v = getattr(cal, key)
+        if v is not None:
+            lines.append(f"{key} = {float(v):.9g}")
+    return "\n".join(lines) + "\n"
+
+
+def _backup(p: Path) -> Path:
+    """Copy ``p`` to a timestamped backup beside it, never overwriting an older backup."""
+    import shutil
+    import time
+
+    stamp = time.strftime("%Y%m%dT%H%M%S")
+    backup = p.with_name(f"{p.name}.{stamp}.bak")
+    n = 1
+    while backup.exists():  # never overwrite an older backup (two runs in one second)
+        backup = p.with_name(f"{p.name}.{stamp}-{n}.bak")
+        n += 1
+    shutil.copy2(p, backup)
+    return backup
+
+
+def _replace_checked(p: Path, body: bytes) -> Path:
+    """Back ``p`` up, write ``body`` atomically, and check it loads; if it does not, the old
+    file is put back. Returns the backup."""
+    import shutil
+
+    from aracmm.io import atomic_write
+
+    backup = _backup(p)
+
+    def write(f: Any) -> None:
+        f.write(body)
+
+    atomic_write(p, write)
+    try:
+        load_model(p)
+    except ConfigError:
+        shutil.copy2(backup, p)
+        raise
+    return backup
+
+
+def write_calibration(path: str | os.PathLike[str], cal: Calibration) -> Path:
+    """Write ``cal`` as the ``[calibration]`` table of a config file (replacing the one it
+    has; everything else, comments included, stays as it is); returns the backup."""
+    p = Path(path)
+    lines = p.read_text(encoding="utf-8").splitlines(keepends=True)
+    start = next((i for i, ln in enumerate(lines) if ln.strip().startswith("[calibration]")), None)
+    if start is not None:
+        end = next(
+            (i for i in range(start + 1, len(lines)) if lines[i].lstrip().startswith("[")),
+            len(lines),
+        )
+        del lines[start:end]
+    text = "".join(lines).rstrip("\n") + "\n\n" + calibration_toml(cal)
+    return _replace_checked(p, text.encode("utf-8"))
 
 
 def _check_structure(model: ArmModel, path: str) -> None:
@@ -458,10 +625,6 @@ def write_probe_qualification(
     file is put back.
     """
     import re
-    import shutil
-    import time
-
-    from aracmm.io import atomic_write
 
     values: dict[str, str] = {}
     if effective_tip_diameter_mm is not None:
@@ -491,22 +654,4 @@ def write_probe_qualification(
         anchor = re.compile(r"^\s*(tip_diameter_mm|offset_mm|effective_tip_diameter_mm)\s*=")
         after = max((i for i in range(start + 1, end) if anchor.match(lines[i])), default=end - 1)
         lines.insert(after + 1, new_line)
-    stamp = time.strftime("%Y%m%dT%H%M%S")
-    backup = p.with_name(f"{p.name}.{stamp}.bak")
-    n = 1
-    while backup.exists():  # never overwrite an older backup (two runs in one second)
-        backup = p.with_name(f"{p.name}.{stamp}-{n}.bak")
-        n += 1
-    shutil.copy2(p, backup)
-    body = "".join(lines).encode("utf-8")
-
-    def write(f: Any) -> None:
-        f.write(body)
-
-    atomic_write(p, write)
-    try:
-        load_model(p)
-    except ConfigError:
-        shutil.copy2(backup, p)
-        raise
-    return backup
+    return _replace_checked(p, "".join(lines).encode("utf-8"))

@@ -27,6 +27,8 @@ PURE = (
     "aracmm.calibration",
 )
 IO_ROOMS = ("aracmm.link", "aracmm.sim", "aracmm.procedures", "aracmm.cli", "serial")
+#: ... except the protocol codec, which is pure itself (motion takes its wire limits from it).
+CODEC = "aracmm.link.protocol"
 
 MAX_LINES = 800
 MAX_CLI_LINES = 400
@@ -77,7 +79,11 @@ def _violations(rules: list[tuple[str, tuple[str, ...], str]]) -> list[str]:
             if not _within(name, room):
                 continue
             for imp in sorted(imports):
-                if any(_within(imp, f) for f in forbidden) and not _within(imp, room):
+                if (
+                    any(_within(imp, f) for f in forbidden)
+                    and not _within(imp, room)
+                    and not (forbidden is IO_ROOMS and _within(imp, CODEC))
+                ):
                     out.append(f"{name} imports {imp}: {why}")
     return out
 

@@ -48,7 +48,7 @@ from numpy.typing import NDArray
 
 from aracmm import kinematics as K
 from aracmm.config import ArmModel, load_model
-from aracmm.errors import AracmmError
+from aracmm.errors import AracmmError, PlanError
 from aracmm.link import errors as E
 from aracmm.link import protocol as P
 from aracmm.link.protocol import Code, SegFlags, State, StatusFlags
@@ -73,10 +73,6 @@ _READ_TIMEOUT_S = 0.01
 
 class PortOpenError(E.LinkError):
     """The port could not be opened (no such device, permission, bad URL)."""
-
-
-class PlanError(AracmmError):
-    """A plan that does not fit the arm's state (it starts elsewhere, or it is empty)."""
 
 
 class PositionMismatchError(E.LinkError):
