@@ -1,15 +1,24 @@
-"""The arm as the scan and the probe cycles see it: straight lines of the ball centre with a
-fixed approach orientation, planned by :mod:`aracmm.motion` and run through
-:class:`aracmm.link.arm.Arm`.
+"""The machine contract: what every measuring procedure may ask of an arm, and the arms.
 
-This is the one place that turns "move the probe to X" into plans and link calls; the scan
-executor (:mod:`aracmm.scan`) and the metrology tests only see :class:`ArmMachine`'s five
-methods.
+:class:`Machine` is the contract (straight lines and joint hops of the ball centre, probe
+searches, the joints, the clock, recovery); the procedures (:mod:`aracmm.procedures`) use
+nothing else, so the same procedure runs on the arm behind the link (:class:`ArmMachine`,
+opened with :func:`open_arm`, the one way to open a port) and on the dry run's estimate
+(:class:`EstimatingMachine`). A probe that goes wrong raises one of the machine's own
+exceptions (:class:`MachineProbeError`); :class:`ArmMachine` translates the link's alarms into
+them, so no procedure imports :mod:`aracmm.link`.
+
+Also here: :func:`check_reachable` (every place a procedure will send the ball, checked before
+any motion), :func:`contact_center` (where a latched probe says the ball was) and
+:data:`TRAVEL_SPEED_MM_S`. Lengths in mm, speeds in mm/s, angles in radians.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import contextlib
+from collections.abc import Iterator, Sequence
+from dataclasses import replace
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -17,9 +26,15 @@ from numpy.typing import ArrayLike, NDArray
 from aracmm import kinematics as K
 from aracmm import motion
 from aracmm import transforms as tf
+from aracmm.errors import AracmmError, UnreachableError
 
 F64 = NDArray[np.float64]
 
+#: The ball centre's speed (mm/s) for every move that measures nothing: between scan points,
+#: around and over an artefact, to a start and back from a touch.
+TRAVEL_SPEED_MM_S = 60.0
+#: The probe pointing straight down (base frame): the approach of the scans and sphere tests.
+DOWN = (0.0, 0.0, -1.0)
 #: Probe moves up to this long (mm) that cannot be planned straight are made as joint moves.
 SHORT_MOVE_MM = 10.0
 #: ... and other moves up to this long (retreats from a touch, approaches to a start): over
@@ -28,11 +43,147 @@ SHORT_MOVE_MM = 10.0
 SHORT_TRAVEL_MM = 30.0
 
 
-def open_arm(port: str, model: Any) -> Any:
-    """A connected :class:`aracmm.link.arm.Arm` on ``port`` (a URL or device) for ``model``."""
+# ------------------------------------------------------------------------------- errors
+
+
+class MachineProbeError(AracmmError):
+    """A probe move that did not end in a fresh contact; ``str(err)`` says what happened (for
+    :class:`ArmMachine`: the link's message, word for word)."""
+
+
+class ProbeMissed(MachineProbeError):
+    """No contact within the search: the ball reached the search's end."""
+
+
+class ProbeAlreadyTriggered(MachineProbeError):
+    """The probe was triggered before the search started."""
+
+
+class ProbeUnexpected(MachineProbeError):
+    """The probe was triggered during a move that was not a search."""
+
+
+class RouteUnreachableError(UnreachableError):
+    """Places a procedure would send the ball that the arm cannot reach; the message says
+    which and why (it does not start with ``unreachable:`` unless the caller's wording does)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else "unreachable"
+
+
+# ----------------------------------------------------------------------------- contract
+
+
+@runtime_checkable
+class Machine(Protocol):
+    """What a procedure needs from an arm. Positions are ball centres in the base frame (mm),
+    speeds in mm/s; the probe points along the machine's approach (or the rotation last set)."""
+
+    def position(self) -> F64:
+        """The ball centre now, ``(3,)`` mm."""
+        ...
+
+    def joints(self) -> F64:
+        """The joint angles now, ``(6,)`` rad (after a probe: where it latched)."""
+        ...
+
+    def move(self, target: F64, speed: float) -> None:
+        """Straight line, probe not armed (a trigger raises :class:`ProbeUnexpected`)."""
+
+    def travel(self, target: F64, speed: float) -> None:
+        """Joint-interpolated move to ``target`` (not straight); ``speed`` caps the mean."""
+
+    def probe(self, target: F64, speed: float) -> F64:
+        """Straight line, probe armed: the ball centre at the trigger; raises
+        :class:`ProbeMissed` (reached ``target``) or :class:`ProbeAlreadyTriggered`."""
+        ...
+
+    def set_orientation(self, rotation: ArrayLike, branch: int | None = None) -> None:
+        """Hold the tool at ``rotation`` (3 x 3, base frame) from the next joint move on."""
+
+    def recover(self) -> None:
+        """Clear an alarm (after a probe error) so that motion can go on."""
+
+    def stop(self) -> None:
+        """Stop all motion at once (the out-of-band STOP)."""
+
+    def elapsed_s(self) -> float:
+        """The machine's clock (s; simulated time on the simulator)."""
+        ...
+
+    def stats(self) -> dict[str, Any]:
+        """What the machine counted, for reports: ``moves`` (dict), ``link`` (dict, empty
+        without a link) and ``firmware`` (str or None)."""
+        ...
+
+
+# ------------------------------------------------------------------------------- checks
+
+
+def contact_center(model: Any, steps: Sequence[int] | ArrayLike) -> F64:
+    """The ball centre ``(3,)`` mm that latched step counts mean: FK with the measurement model
+    (``model`` with the qualified tool, as loaded; not :func:`planning_model`'s)."""
+    kin = model.kinematics
+    q = K.steps_to_angles(kin, np.asarray(steps, dtype=np.int64)[None])[0]
+    return K.fk(kin, q[None])[0][:3, 3].copy()
+
+
+def check_reachable(
+    model: Any,
+    points: ArrayLike,
+    what: str,
+    *,
+    rotation: ArrayLike | None = None,
+    approach: ArrayLike = DOWN,
+    labels: Sequence[str] | None = None,
+    template: str = "{what} cannot be probed: {why}",
+) -> None:
+    """Every ball position of ``points`` ``(n, 3)`` (mm) reachable inside the joint limits with
+    the probe along ``approach`` (or the tool held at ``rotation``, 3 x 3), or
+    :class:`RouteUnreachableError` explaining the first that is not.
+
+    The message is ``template`` with ``what`` and ``why`` (``why``: "X .. Y .. Z ..: reason").
+    ``labels`` (one per point) group the points (e.g. the waypoints of one touch): then ``why``
+    starts with the first failing group's label, and the message ends with how many more
+    groups fail."""
+    kin = model.kinematics
+    where = np.atleast_2d(np.asarray(points, dtype=float))
+    poses = (
+        tf.approach_poses(where, approach)
+        if rotation is None
+        else tf.oriented_poses(where, rotation)
+    )
+    ik = K.ik(kin, poses)
+    if ik.ok.all():
+        return
+    i = int(np.argmin(ik.ok))
+    why = K.explain_failure(kin, ik, i, list(map(float, where[i])))
+    more = ""
+    if labels is not None:
+        bad = list(dict.fromkeys(lab for lab, ok in zip(labels, ik.ok, strict=True) if not ok))
+        why = f"{labels[i]}: {why}"
+        more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+    raise RouteUnreachableError(template.format(what=what, why=why) + more)
+
+
+# ------------------------------------------------------------------------------ the arm
+
+
+def _register_sim() -> None:
+    from aracmm.link.protocol_sim import register  # -> aracmm.sim.port at merge
+
+    register()
+
+
+def open_arm(port: str, model: Any, **options: Any) -> Any:
+    """A connected :class:`aracmm.link.arm.Arm` on ``port`` (a device, a pyserial URL or
+    ``sim://...``, whose handler is registered here) for ``model``; ``options`` go to the
+    Arm (``configure``, ``allow_disable``). The one way to open an arm."""
+    if port.startswith("sim://"):
+        _register_sim()
     from aracmm.link.arm import Arm
 
-    return Arm(port, model)
+    return Arm(port, model, **options)
 
 
 def ensure_ready(arm: Any) -> None:
@@ -47,10 +198,19 @@ def ensure_ready(arm: Any) -> None:
         arm.home()
 
 
+@contextlib.contextmanager
+def machine_session(port: str, model: Any, approach: ArrayLike = DOWN) -> Iterator[ArmMachine]:
+    """:func:`open_arm`, :func:`ensure_ready`, and an :class:`ArmMachine` with the probe along
+    ``approach``; the port is closed at the end."""
+    with open_arm(port, model) as arm:
+        ensure_ready(arm)
+        yield ArmMachine(arm, approach)
+
+
 def planning_model(model: Any) -> Any:
     """The model the moves are planned with: the probe as built, without the qualified tool
-    position (``config.Probe.qualified_tool_mm``). Measurements (the contacts the link
-    reports) keep the qualified one.
+    position (``config.Probe.qualified_tool_mm``). Measurements (:func:`contact_center`) keep
+    the qualified one.
 
     Why: qualification moves the ball by a fraction of a millimetre, often off the J6 axis. A
     straight line of an off-axis ball with a fixed orientation that passes the wrist singularity
@@ -62,19 +222,40 @@ def planning_model(model: Any) -> Any:
     :meth:`ArmMachine.position` and the targets it plans for are in the as-built frame, that
     fraction of a millimetre from the contacts' frame: harmless for back-offs of 0.5 mm and
     retracts, which is all the callers derive from contacts.)"""
-    from dataclasses import replace
-
     probe = model.probe
     if getattr(probe, "qualified_tool_mm", None) is None:
         return model
     return replace(model, probe=replace(probe, qualified_tool_mm=None))
 
 
-class ArmMachine:
-    """Ball-centre straight lines with the probe along ``approach`` (unit, base frame), planned
-    with :func:`planning_model`."""
+def _link_probe_errors() -> dict[type, type[MachineProbeError]]:
+    from aracmm.link import errors as E
 
-    def __init__(self, arm: Any, approach: ArrayLike = (0.0, 0.0, -1.0)) -> None:
+    return {
+        E.ProbeNoContactError: ProbeMissed,
+        E.ProbeAlreadyTriggeredError: ProbeAlreadyTriggered,
+        E.ProbeUnexpectedError: ProbeUnexpected,
+    }
+
+
+@contextlib.contextmanager
+def _translated() -> Iterator[None]:
+    """The link's probe alarms as the machine's exceptions (same message)."""
+    from aracmm.link.errors import ProbeError
+
+    try:
+        yield
+    except ProbeError as exc:
+        cls = _link_probe_errors().get(type(exc), MachineProbeError)
+        raise cls(str(exc)) from exc
+
+
+class ArmMachine:
+    """A :class:`Machine` on a connected :class:`aracmm.link.arm.Arm`: ball-centre straight
+    lines with the probe along ``approach`` (unit, base frame), planned by :mod:`aracmm.motion`
+    with :func:`planning_model`; contacts from the latched steps (:func:`contact_center`)."""
+
+    def __init__(self, arm: Any, approach: ArrayLike = DOWN) -> None:
         self.arm = arm
         self.model = planning_model(arm.model)
         self.kin: K.Kinematics = self.model.kinematics
@@ -88,13 +269,9 @@ class ArmMachine:
         self.joint_fallbacks = 0
         self.split_searches = 0
 
-    # the arm's joints are whatever its step counters say (after a probe: the latched stop)
-    def _q(self) -> F64:
+    def joints(self) -> F64:
+        """The joints (rad) the arm's step counters say (after a probe: the latched stop)."""
         return K.steps_to_angles(self.kin, np.asarray(self.arm.position())[None])[0]
-
-    def set_approach(self, approach: ArrayLike) -> None:
-        self.approach = np.asarray(approach, dtype=float) / np.linalg.norm(approach)
-        self.rotation = self.branch = None
 
     def set_orientation(self, rotation: ArrayLike, branch: int | None = None) -> None:
         """Hold the tool at ``rotation`` (3 x 3, base frame) from the next joint move
@@ -120,7 +297,7 @@ class ArmMachine:
         # would ask for a tiny turn about the probe axis, which near the wrist singularity (in
         # the middle of the scanning volume) makes J4/J6 swing; the joint hops between points
         # (:meth:`travel`) put the exact approach frame back.
-        q = self._q()
+        q = self.joints()
         pose = K.fk(self.kin, q[None])[0]
         pose[:3, 3] = np.asarray(target, dtype=float)
         plan = motion.plan_line(self.model, q, pose, speed_mm_s=speed, probe=probe)
@@ -129,7 +306,8 @@ class ArmMachine:
         return plan
 
     def position(self) -> F64:
-        return K.fk(self.kin, self._q()[None])[0, :3, 3]
+        """The ball centre (mm) in the as-built frame (:func:`planning_model`)."""
+        return K.fk(self.kin, self.joints()[None])[0, :3, 3]
 
     def _plan_short(self, target: F64, speed: float, probe: bool) -> motion.SegmentPlan:
         """The straight line, or, for a short move the planner cannot make straight (one that
@@ -147,13 +325,11 @@ class ArmMachine:
             return self._joint_plan(target, speed, probe)
 
     def _joint_plan(self, target: F64, speed: float, probe: bool) -> motion.SegmentPlan:
-        q = self._q()
+        q = self.joints()
         pose = self._target_pose(target)
         res = K.ik(self.kin, pose, near=q, branch=self.branch)
         self.branch = None
         if not res.ok[0]:
-            from aracmm.errors import UnreachableError
-
             raise UnreachableError(K.explain_failure(self.kin, res, 0, list(map(float, target))))
         q1 = res.joints[0]
         plan = motion.plan_joint_move(self.model, q, q1, probe=probe)
@@ -178,9 +354,12 @@ class ArmMachine:
         return plan
 
     def move(self, target: F64, speed: float) -> None:
+        """A straight line to ``target`` (or, when short, the joint move :meth:`_plan_short`
+        allows), the probe not armed."""
         plan = self._plan_short(target, speed, probe=False)
         if plan.n_segments:
-            self.arm.run(plan)
+            with _translated():
+                self.arm.run(plan)
 
     def probe(self, target: F64, speed: float) -> F64:
         """Search towards ``target``; the ball centre at the trigger. A search line the
@@ -188,8 +367,6 @@ class ArmMachine:
         ending right on it can need the flip branch there) is searched in two halves, each
         again straight or, once at most SHORT_MOVE_MM long, as a joint move; between the
         halves the arm stops, so a touch just after the split comes at a lower speed."""
-        from aracmm.link.errors import ProbeNoContactError
-
         try:
             plan = self._plan_short(target, speed, probe=True)
         except motion.MoveRefusedError as exc:
@@ -202,11 +379,12 @@ class ArmMachine:
             self.split_searches += 1
             try:
                 return self.probe(0.5 * (here + np.asarray(target, dtype=float)), speed)
-            except ProbeNoContactError:
+            except ProbeMissed:
                 self.arm.clear()
                 return self.probe(target, speed)
-        contact = self.arm.probe(plan)
-        return np.asarray(contact.center_mm, dtype=float)
+        with _translated():
+            contact = self.arm.probe(plan)
+        return contact_center(self.arm.model, contact.steps)
 
     def recover(self) -> None:
         self.arm.clear()
@@ -215,6 +393,7 @@ class ArmMachine:
         self.arm.stop()
 
     def elapsed_s(self) -> float:
+        """The board's clock (s)."""
         return float(self.arm.status().uptime_ms) / 1000.0
 
     def travel(self, target: F64, speed: float) -> None:
@@ -225,6 +404,105 @@ class ArmMachine:
         speed over the hop (mm/s)."""
         plan = self._joint_plan(target, speed, probe=False)
         if plan.n_segments:
-            self.arm.run(plan)
+            with _translated():
+                self.arm.run(plan)
 
-    travel_to_start = travel
+    def stats(self) -> dict[str, Any]:
+        """The moves planned (lines, segments, joint fall-backs, split searches), the link's
+        statistics and the firmware's name."""
+        stats = self.arm.stats
+        info = self.arm.info
+        return {
+            "moves": {
+                "lines": self.lines,
+                "segments": self.segments,
+                "joint_fallbacks": self.joint_fallbacks,
+                "split_searches": self.split_searches,
+            },
+            "link": stats.as_dict() if hasattr(stats, "as_dict") else {},
+            "firmware": getattr(info, "firmware", None) if info is not None else None,
+        }
+
+
+class EstimatingMachine:
+    """A :class:`Machine` that moves nothing: it plans every move with the motion planner's
+    checks and time law (so an impossible line is found before any motion) and pretends the part
+    is a plane at height ``surface_height`` (along -approach). Used for ``--dry-run``."""
+
+    def __init__(
+        self, model: Any, approach: F64, start_q: F64, surface_height: float, tip_radius: float
+    ) -> None:
+        self.model = model
+        self.kin = model.kinematics
+        self.approach = np.asarray(approach, dtype=float)
+        self.rotation: F64 | None = None
+        self.q = np.asarray(start_q, dtype=float)
+        self.pos = K.fk(self.kin, self.q[None])[0, :3, 3]
+        self.surface = surface_height
+        self.r = tip_radius
+        self.clock = 0.0
+        self.travel_mm = 0.0
+        self.lines = 0
+
+    def _pose(self, target: F64) -> F64:
+        p = np.asarray(target, dtype=float)[None]
+        if self.rotation is None:
+            return tf.approach_poses(p, self.approach)
+        return tf.oriented_poses(p, self.rotation)
+
+    def _line(self, target: F64, speed: float) -> None:
+        pose = self._pose(target)[0]
+        self.clock += motion.estimate_line_s(self.model, self.q, pose, speed_mm_s=speed)
+        self.q = K.ik(self.kin, pose[None], near=self.q).joints[0]
+        self.travel_mm += float(np.linalg.norm(np.asarray(target) - self.pos))
+        self.pos = np.asarray(target, dtype=float)
+        self.lines += 1
+
+    def position(self) -> F64:
+        return self.pos.copy()
+
+    def joints(self) -> F64:
+        return self.q.copy()
+
+    def set_orientation(self, rotation: ArrayLike, branch: int | None = None) -> None:
+        """Later moves hold the tool at ``rotation`` (the branch is the nearest one here)."""
+        self.rotation = np.asarray(rotation, dtype=float).reshape(3, 3)
+        self.approach = self.rotation[:, 2].copy()
+
+    def move(self, target: F64, speed: float) -> None:
+        self._line(target, speed)
+
+    def travel(self, target: F64, speed: float) -> None:
+        pose = self._pose(target)
+        q1 = K.ik(self.kin, pose, near=self.q).joints[0]
+        t = motion.estimate_joint_move_s(self.model, self.q, q1)
+        dist = float(np.linalg.norm(np.asarray(target) - self.pos))
+        self.clock += max(t, dist / speed)
+        self.q = q1
+        self.travel_mm += dist
+        self.pos = np.asarray(target, dtype=float)
+        self.lines += 1
+
+    def probe(self, target: F64, speed: float) -> F64:
+        up = -self.approach
+        contact_h = self.surface + self.r
+        if float(np.asarray(target) @ up) > contact_h:
+            self._line(target, speed)
+            raise ProbeMissed("no contact within the search (estimate)")
+        if float(self.pos @ up) < contact_h:
+            raise ProbeAlreadyTriggered("the probe is already below the surface (estimate)")
+        hit = self.pos + (float(self.pos @ up) - contact_h) * self.approach
+        self._line(hit, speed)
+        return hit
+
+    def recover(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+    def elapsed_s(self) -> float:
+        return self.clock
+
+    def stats(self) -> dict[str, Any]:
+        return {"moves": {"lines": self.lines}, "link": {}, "firmware": None}

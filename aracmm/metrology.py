@@ -1,7 +1,9 @@
 """Performance tests after ASME B89.4.22 / ISO 10360-12, applied to a motorised arm by agreement.
 
-Pure math: probing patterns (where to touch an artefact, from which direction) and the
-evaluation of what was measured. B89.4.22 itself covers manually operated articulated arms; the
+Pure math: probing patterns (where to touch an artefact, from which direction, by which
+route), the arm configurations of the single-point test, the tool-offset fit, and the
+evaluation of what was measured; no I/O and no machine (the procedures that touch the artefacts
+are in :mod:`aracmm.procedures`). B89.4.22 itself covers manually operated articulated arms; the
 same artefacts and statistics are applied here to an automated one, which every report states.
 
 Sphere test (effective diameter, B89.4.22 test A / ISO 10360-5 style): the ball centres of the
@@ -243,7 +245,7 @@ def parse_bar_positions(text: str, source: str = "<positions>") -> F64:
     return np.array(rows, dtype=float).reshape(-1, 2, 3)
 
 
-# -------------------------------------------------------------------------------- running
+# ------------------------------------------------------------ tool offset, configurations, routes
 
 
 @dataclass(frozen=True)
@@ -339,8 +341,8 @@ def sphere_route(
 ) -> F64:
     """Every ball-centre position a pattern visits, ``(m, 3)``: the waypoints, each approach's
     start and end, and the point high over the sphere the tests travel between; with ``find``
-    also those of :func:`find_sphere` (the pattern then measured around the centre found is
-    checked as it goes: it is up to :func:`find_range` away)."""
+    also those of :func:`aracmm.procedures.artefacts.find_sphere` (the pattern then measured
+    around the centre found is checked as it goes: it is up to :func:`find_range` away)."""
     ways = plan_sphere_waypoints(points, center, diameter, tip_radius)
     where = [w for p, way in zip(points, ways, strict=True) for w in (*way, p.end)]
     if find:
@@ -353,26 +355,9 @@ def sphere_route(
 
 
 def find_range(diameter: float) -> float:
-    """How far (mm) :func:`find_sphere` finds a sphere from where it was said to be."""
+    """How far (mm) :func:`aracmm.procedures.artefacts.find_sphere` finds a sphere from where
+    it was said to be."""
     return min(max(diameter / 2.0, 3.0), 8.0)
-
-
-def find_sphere(
-    machine: Any,
-    center: ArrayLike,
-    diameter: float,
-    tip_radius: float,
-    *,
-    speed: float = 30.0,
-) -> F64:
-    """A rough centre of a sphere up to :func:`find_range` from ``center`` in any direction:
-    the 5-point pattern with searches that long (single touches at ``speed``), fitted. The
-    measuring pattern then goes around it."""
-    rng = find_range(diameter)
-    pts = sphere_pattern(center, diameter, tip_radius, "5", standoff=rng, overtravel=rng)
-    balls = run_sphere_pattern(machine, pts, center, diameter, tip_radius, fast_speed=speed,
-                               double=False, clearance=5.0 + rng)  # fmt: skip
-    return fit_sphere(balls).center
 
 
 def travel_top(
@@ -453,69 +438,6 @@ def plan_sphere_waypoints(
         above = np.array([xy[0], xy[1], max(safe_z, p.start[2])])
         out.append((above, outside, p.start.copy()))
     return out
-
-
-def run_sphere_pattern(
-    machine: Any,
-    points: list[ProbePoint],
-    center: ArrayLike,
-    diameter: float,
-    tip_radius: float,
-    *,
-    fast_speed: float = 30.0,
-    touch_speed: float = 5.0,
-    backoff: float = 0.5,
-    travel_speed: float = 60.0,
-    double: bool = True,
-    clearance: float = 5.0,
-) -> F64:
-    """Touch every point of a pattern (double touch along the normal, or a single one at
-    ``fast_speed``); the ball centres ``(n, 3)``. ``machine``: an
-    :class:`aracmm.machine.ArmMachine` (or the same interface) with the probe pointing down;
-    ``clearance``: of the travel around the sphere (:func:`plan_sphere_waypoints`)."""
-    centres = []
-    ways = plan_sphere_waypoints(points, center, diameter, tip_radius, clearance)
-    for p, (above, outside, start) in zip(points, ways, strict=True):
-        here = machine.position()
-        if here[2] < above[2] - 1e-9:
-            machine.move(np.array([here[0], here[1], above[2]]), travel_speed)
-        machine.travel(above, travel_speed)
-        if above[2] - outside[2] > 1e-9:
-            machine.move(outside, travel_speed)
-        if float(np.linalg.norm(start - outside)) > 1e-9:
-            machine.move(start, travel_speed)
-        first = machine.probe(p.end, fast_speed)
-        if double:
-            machine.move(first + backoff * p.normal, fast_speed)
-            c = machine.probe(first - backoff * p.normal, touch_speed)
-        else:
-            c = first
-        centres.append(c)
-        machine.move(c + (np.linalg.norm(start - c)) * p.normal, travel_speed)
-    return np.array(centres)
-
-
-def locate_sphere(
-    machine: Any,
-    center: ArrayLike,
-    diameter: float,
-    tip_radius: float,
-    *,
-    pattern: str = "5",
-    touch_speed: float = 5.0,
-    find: bool = False,
-) -> tuple[F64, F64]:
-    """Touch ``pattern`` on a sphere with the machine's current orientation and fit it:
-    ``(fitted centre, ball centres (n, 3))``; ``find``: around the centre
-    :func:`find_sphere` finds first. The arm is left high over the sphere."""
-    if find:
-        center = find_sphere(machine, center, diameter, tip_radius)
-    pts = sphere_pattern(center, diameter, tip_radius, pattern)
-    balls = run_sphere_pattern(machine, pts, center, diameter, tip_radius, touch_speed=touch_speed)
-    top = travel_top(center, diameter, tip_radius)
-    here = machine.position()
-    machine.move(np.array([here[0], here[1], top[2]]), 60.0)
-    return fit_sphere(balls).center, balls
 
 
 def joint_path_clearance(

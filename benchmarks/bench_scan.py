@@ -32,15 +32,17 @@ from pathlib import Path
 import numpy as np
 
 from aracmm.config import load_model
-from aracmm.link.arm import Arm
-from aracmm.machine import ArmMachine
+from aracmm.machine import ArmMachine, open_arm
 from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid
-from aracmm.scan import Journal, ScanSettings, journal_params, run_scan
+from aracmm.procedures.scan import Journal, ScanSettings, journal_params, run_scan
 
 
 def scan(settings: ScanSettings) -> tuple[float, float, dict]:
     model = load_model()
-    with tempfile.TemporaryDirectory() as d, Arm("sim://?world=wing&errors=ideal") as arm:
+    with (
+        tempfile.TemporaryDirectory() as d,
+        open_arm("sim://?world=wing&errors=ideal", model) as arm,
+    ):
         arm.enable()
         arm.home()
         m = ArmMachine(arm, settings.grid.approach_unit)

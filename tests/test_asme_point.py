@@ -190,7 +190,7 @@ class _ProbingArm(_StillArm):
         self._steps = end
         if p[2, 3] > self.surface:
             raise ProbeNoContactError(0, "probing")
-        return SimpleNamespace(center_mm=p[:3, 3])
+        return SimpleNamespace(steps=end)
 
     def clear(self):
         self.clears += 1

@@ -8,12 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from aracmm.link.errors import (
-    LinkLostError,
-    ProbeAlreadyTriggeredError,
-    ProbeNoContactError,
-    ProbeUnexpectedError,
-)
+from aracmm.link.errors import LinkLostError
+from aracmm.machine import Machine, ProbeAlreadyTriggered, ProbeMissed, ProbeUnexpected
 from aracmm.planning import (
     PlanError,
     ProbeCycle,
@@ -22,7 +18,7 @@ from aracmm.planning import (
     next_approach_height,
     touch_statistics,
 )
-from aracmm.scan import (
+from aracmm.procedures.scan import (
     Journal,
     ScanError,
     ScanSettings,
@@ -75,7 +71,7 @@ class FakeMachine:
             self._go(c.center, speed)
             self.pos = c.center
             self.alarm = True
-            raise ProbeUnexpectedError(0)
+            raise ProbeUnexpected("triggered during a move (test)")
         self._go(target, speed)
         self.pos = np.asarray(target, dtype=float)
 
@@ -89,13 +85,26 @@ class FakeMachine:
             self._go(target, speed)
             self.pos = np.asarray(target, dtype=float)
             self.alarm = True
-            raise ProbeNoContactError(0)
+            raise ProbeMissed("no contact (test)")
         if c.already_touching:
             self.alarm = True
-            raise ProbeAlreadyTriggeredError(0)
+            raise ProbeAlreadyTriggered("already triggered (test)")
         self._go(c.center, speed)
         self.pos = c.center.copy()
         return c.center.copy()
+
+    def travel(self, target, speed):
+        # a joint move, as exact as a line on this fake
+        self.move(target, speed)
+
+    def joints(self):
+        return np.zeros(6)
+
+    def set_orientation(self, rotation, branch=None):
+        pass
+
+    def stats(self):
+        return {"moves": {}, "link": {}, "firmware": None}
 
     def recover(self):
         self.alarm = False
@@ -362,3 +371,19 @@ def test_normals_fall_back_for_sparse_points():
 def test_output_paths():
     p = output_paths("out/scan.stl")
     assert str(p["journal"]) == "out/scan.journal.jsonl" and str(p["csv"]) == "out/scan.csv"
+
+
+def test_every_machine_satisfies_the_contract():
+    """The executor's fake, the dry run's estimate and the arm's machine are all a Machine."""
+    from types import SimpleNamespace
+
+    from aracmm.config import load_model
+    from aracmm.machine import ArmMachine, EstimatingMachine
+
+    model = load_model()
+    world, _ = plane_world()
+    assert isinstance(FakeMachine(world, [300.0, 0.0, 50.0]), Machine)
+    est = EstimatingMachine(model, np.array([0.0, 0.0, -1.0]), model.kinematics.q_rest, 0.0, 2.0)
+    assert isinstance(est, Machine)
+    assert isinstance(ArmMachine(SimpleNamespace(model=model)), Machine)
+    assert not isinstance(SimpleNamespace(position=lambda: None), Machine)

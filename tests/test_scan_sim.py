@@ -15,10 +15,9 @@ from aracmm import kinematics as K
 from aracmm import transforms as tf
 from aracmm.cli import main_group
 from aracmm.config import load_model
-from aracmm.link.arm import Arm
-from aracmm.machine import ArmMachine
+from aracmm.machine import ArmMachine, open_arm
 from aracmm.planning import ScanGrid
-from aracmm.scan import Journal, ScanSettings, build_surface, journal_params, run_scan
+from aracmm.procedures.scan import Journal, ScanSettings, build_surface, journal_params, run_scan
 from aracmm.sim.contact import _closest_points
 from aracmm.sim.world import load_world
 
@@ -74,7 +73,10 @@ def test_ideal_world_points_within_the_step_quantization_bound():
     st = ScanSettings(grid)
     import tempfile
 
-    with tempfile.TemporaryDirectory() as d, Arm("sim://?world=wing&errors=ideal") as arm:
+    with (
+        tempfile.TemporaryDirectory() as d,
+        open_arm("sim://?world=wing&errors=ideal", MODEL) as arm,
+    ):
         arm.enable()
         arm.home()
         m = ArmMachine(arm, grid.approach_unit)

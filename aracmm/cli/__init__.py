@@ -1,8 +1,9 @@
 """The ``aracmm`` command line: a thin click layer over the library.
 
-Each command parses its arguments, calls one library function and prints the result (``--json``
-for machines). Errors a user can cause are :class:`~aracmm.errors.AracmmError`; they are turned
-into one line on stderr and exit code 2 here, in one place (:class:`AracmmGroup`).
+Each command parses its arguments, calls one library function (for what the arm does: one
+procedure of :mod:`aracmm.procedures`) and prints the result (``--json`` for machines). Errors
+a user can cause are :class:`~aracmm.errors.AracmmError`; they are turned into one line on
+stderr and exit code 2 in one place (:class:`AracmmGroup`, in :mod:`aracmm.cli._common`).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from aracmm.cli import kin as _kin  # noqa: F401  (registers its commands)
 from aracmm.cli import link as _link  # noqa: F401  (registers its commands)
 from aracmm.cli import metrology as _metrology  # noqa: F401  (registers its commands)
 from aracmm.cli import motion as _motion  # noqa: F401  (registers its commands)
+from aracmm.cli import probe_point as _probe_point  # noqa: F401  (registers its commands)
 from aracmm.cli import scan as _scan  # noqa: F401  (registers its commands)
 from aracmm.cli._common import AracmmGroup, main_group
 

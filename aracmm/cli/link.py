@@ -20,8 +20,8 @@ from aracmm import motion
 from aracmm.cli._common import echo_json, main_group
 from aracmm.cli.kin import config_option
 from aracmm.config import load_model
-from aracmm.link.arm import Arm
 from aracmm.link.protocol import Code, StatusFlags
+from aracmm.machine import open_arm
 
 DEFAULT_PORT = "sim://"
 
@@ -39,11 +39,6 @@ def port_option(f: Any) -> Any:
     )(f)
 
 
-def connect(port: str, config_path: str | None, **kw: Any) -> Arm:
-    """Open and greet the arm on ``port`` (errors are one line, exit 2)."""
-    return Arm(port, load_model(config_path), **kw)
-
-
 def _flags(f: StatusFlags) -> list[str]:
     return [n.name.lower() for n in StatusFlags if n.name and f & n]
 
@@ -59,7 +54,7 @@ def status_cmd(port: str, config_path: str | None, as_json: bool) -> None:
 
     Example: aracmm status --port /dev/ttyACM0 --json
     """
-    with connect(port, config_path, configure=None) as arm:
+    with open_arm(port, load_model(config_path), configure=None) as arm:
         st = arm.status()
         info = arm.info
         assert info is not None
@@ -129,7 +124,7 @@ def home_cmd(
 
     Example: aracmm home --port /dev/ttyACM0
     """
-    with connect(port, config_path, allow_disable=allow_disable) as arm:
+    with open_arm(port, load_model(config_path), allow_disable=allow_disable) as arm:
         arm.enable()
         steps = arm.home()
         if not no_rest:

@@ -17,8 +17,8 @@ from aracmm.config import load_model
 from aracmm.errors import UnreachableError
 
 NO_LINK = (
-    "only --dry-run is available until the arm link exists: add --dry-run to print the plan "
-    "without moving anything"
+    "only --dry-run is available: aracmm move plans, it does not drive the arm yet; add "
+    "--dry-run to print the plan without moving anything"
 )
 
 
@@ -59,7 +59,11 @@ NO_LINK = (
 )
 @click.option("--probe", is_flag=True, help="Arm the probe on every segment.")
 @click.option("--segments", "show_segments", is_flag=True, help="List every segment too.")
-@click.option("--dry-run", is_flag=True, help="Plan and print, move nothing (required for now).")
+@click.option(
+    "--dry-run",
+    is_flag=True,
+    help="Plan and print, move nothing (required: move only plans for now).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @config_option
 def move_cmd(

@@ -1,43 +1,27 @@
-"""``aracmm scan`` and ``aracmm probe-point``."""
+"""``aracmm scan``: options to :mod:`aracmm.procedures.scan` settings, the job run on the arm,
+the summary printed."""
 
 from __future__ import annotations
 
 import math
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import click
-import numpy as np
 
-from aracmm import kinematics as K
-from aracmm import transforms as tf
 from aracmm.cli._common import NUMBERS, echo_json, main_group, usage_error
 from aracmm.cli.kin import config_option
 from aracmm.cli.link import port_option
 from aracmm.config import load_model
 from aracmm.errors import AracmmError
-from aracmm.machine import ArmMachine, ensure_ready, open_arm
-from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid, touch_statistics
-from aracmm.scan import (
-    EstimatingMachine,
-    Journal,
-    ScanError,
-    ScanProgress,
-    ScanSettings,
-    build_surface,
-    check_grid,
-    describe_problems,
-    journal_params,
-    output_paths,
-    run_scan,
-    write_outputs,
-)
+from aracmm.machine import TRAVEL_SPEED_MM_S, machine_session
+from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid
+from aracmm.procedures import scan as S
 
 _CYCLE = ProbeCycle()  # the defaults, one source: aracmm.planning
 _RETRACT = RetractPolicy()
-_SETTINGS_TRAVEL = ScanSettings.__dataclass_fields__["travel_speed"].default
+_GRID_MAX_TRAVEL = ScanGrid.__dataclass_fields__["max_travel"].default
 
 
 class _Progress:
@@ -47,7 +31,7 @@ class _Progress:
         self.enabled = enabled
         self.last = 0.0
 
-    def __call__(self, p: ScanProgress) -> None:
+    def __call__(self, p: S.ScanProgress) -> None:
         if not self.enabled:
             return
         now = time.monotonic()
@@ -82,7 +66,7 @@ class _Progress:
 @click.option(
     "--max-travel",
     type=float,
-    default=30.0,
+    default=_GRID_MAX_TRAVEL,
     show_default=True,
     help="How far below the corner height the probe searches before a point counts"
     " as no contact (mm).",
@@ -125,7 +109,7 @@ class _Progress:
 @click.option(
     "--travel-speed",
     type=float,
-    default=_SETTINGS_TRAVEL,
+    default=TRAVEL_SPEED_MM_S,
     show_default=True,
     help="Speed between points (mm/s).",
 )
@@ -204,119 +188,40 @@ def scan_cmd(**o: Any) -> None:
     """
     model = load_model(o["config_path"])
     if o["resume"]:
-        journal = Journal.open(o["resume"])
-        settings = ScanSettings.from_params(journal.params)
-        stl = journal.params.get("output", str(Path(o["resume"]).with_suffix("")) + ".stl")
         # the journal's port unless one was given on the command line or in $ARACMM_PORT
         given = click.get_current_context().get_parameter_source("port")
         explicit = given is not None and given.name != "DEFAULT"
-        port = o["port"] if explicit else journal.params.get("port", o["port"])
-        ascii_stl = bool(journal.params.get("ascii", False))
-        if journal.params.get("config") != str(model.source):
-            raise ScanError(
-                f"{o['resume']}: the journal was made with {journal.params.get('config')}, not "
-                f"{model.source}; pass --config {journal.params.get('config')}"
-            )
+        job = S.resume_job(model, o["resume"], o["port"], explicit)
     else:
         settings = _settings_from_options(o)
-        stl, port, ascii_stl = o["output"], o["port"], o["ascii_stl"]
-        journal = None
-    grid = settings.grid
-    problems = check_grid(model, grid)
-    if problems:
-        raise AracmmError(describe_problems(problems))
-    tip_r = model.probe.effective_tip_radius_mm
+        job = S.new_job(model, settings, o["output"], o["port"], o["ascii_stl"])
+    S.check_job(model, job)
     if o["dry_run"]:
-        _dry_run(model, settings, tip_r, o["expect_z"], o["as_json"])
+        _dry_run(model, job, o["expect_z"], o["as_json"])
         return
-    paths = output_paths(stl)
-    if journal is None:
-        Path(paths["stl"]).parent.mkdir(parents=True, exist_ok=True)
-        extra = {
-            "output": str(stl),
-            "port": port,
-            "ascii": ascii_stl,
-            "config": str(model.source),
-            "tip_radius_mm": tip_r,
-        }
-        journal = Journal.create(paths["journal"], journal_params(settings, extra))
-
+    job = S.create_journal(job)
     wall0 = time.monotonic()
     try:
-        with open_arm(port, model) as arm:
-            ensure_ready(arm)
-            machine = ArmMachine(arm, grid.approach_unit)
-            machine.travel(grid.starts()[0, 0], settings.travel_speed)
-            m0 = machine.elapsed_s()
+        with machine_session(job.port, model, job.settings.grid.approach_unit) as machine:
             progress = _Progress(sys.stderr.isatty() and not o["as_json"])
-            latest = run_scan(machine, settings, journal, tip_r, progress)
-            arm_s = machine.elapsed_s() - m0
-            link = arm.stats.as_dict() if hasattr(arm.stats, "as_dict") else {}
-            info = arm.info
-            moves = {
-                "lines": machine.lines,
-                "segments": machine.segments,
-                "joint_fallbacks": machine.joint_fallbacks,
-                "split_searches": machine.split_searches,
-            }
+            run = S.run_job(machine, job, progress, wall_start=wall0)
     except AracmmError as exc:
-        done = len(journal.latest())
-        raise ScanError(
-            f"{exc} ({done} of {grid.n_points} points are in {journal.path}; "
-            f"resume with aracmm scan --resume {journal.path})"
-        ) from None
-    surf = build_surface(grid, latest, tip_r)
-    counts = {s: int(np.sum(surf.status == s)) for s in ("ok", "missing", "failed")}
-    report = {
-        "kind": "aracmm-scan-report",
-        "parameters": journal.params,
-        "counts": counts,
-        "triangles": len(surf.faces),
-        "tip_radius_mm": tip_r,
-        "arm_time_s": arm_s,
-        "arm_clock_start_s": m0,
-        "wall_time_s": time.monotonic() - wall0,
-        "link": link,
-        "moves": moves,
-        "firmware": getattr(info, "firmware", None) if info is not None else None,
-        "points": [
-            {
-                "row": r.i,
-                "col": r.k,
-                "status": r.status,
-                "centre": r.centre,
-                "touches": len(r.touches),
-                "attempts": r.attempts,
-                "note": r.note,
-            }
-            for r in sorted(latest.values(), key=lambda r: (r.k, r.i))
-        ],
-        "normal_methods": {
-            "quadric": int(np.sum(surf.method == 2)),
-            "plane": int(np.sum(surf.method == 1)),
-            "approach": int(np.sum(surf.method == 0)),
-        },
-    }
-    written = write_outputs(surf, stl, ascii_stl=ascii_stl, report=report)
-    summary = {
-        "points": grid.n_points,
-        **counts,
-        "triangles": len(surf.faces),
-        "arm_time_s": round(arm_s, 3),
-        "files": {k: str(v) for k, v in written.items()},
-    }
+        raise job.interrupted(exc) from None
+    result = S.write_results(job, run)
     if o["as_json"]:
-        echo_json(summary)
+        echo_json(result.to_dict())
         return
+    counts, n = result.counts, result.points
     click.echo(
-        f"scanned {grid.n_points} points: {counts['ok']} ok, {counts['missing']} missing,"
-        f" {counts['failed']} failed; {len(surf.faces)} triangles; arm time {arm_s:.1f} s"
+        f"scanned {n} points: {counts['ok']} ok, {counts['missing']} missing,"
+        f" {counts['failed']} failed; {result.triangles} triangles; arm time"
+        f" {result.arm_time_s:.1f} s"
     )
     for k in ("stl", "ply", "centres_ply", "csv", "report"):
-        click.echo(f"  {written[k]}")
+        click.echo(f"  {result.files[k]}")
 
 
-def _settings_from_options(o: dict[str, Any]) -> ScanSettings:
+def _settings_from_options(o: dict[str, Any]) -> S.ScanSettings:
     if o["corner"] is None or o["rows"] is None or o["cols"] is None:
         raise usage_error("scan needs --corner X Y Z, --rows and --cols (or --resume JOURNAL)")
     pr = o["pitch_row"] if o["pitch_row"] is not None else o["pitch"]
@@ -342,162 +247,21 @@ def _settings_from_options(o: dict[str, Any]) -> ScanSettings:
         clearance=o["clearance"], slope_factor=_RETRACT.slope_factor, fixed=o["fixed_retract"],
         lift=_RETRACT.lift,
     )  # fmt: skip
-    return ScanSettings(grid, cycle, retract, o["travel_speed"], o["stop_on_miss"])
+    return S.ScanSettings(grid, cycle, retract, o["travel_speed"], o["stop_on_miss"])
 
 
-def _dry_run(
-    model: Any, settings: ScanSettings, tip_r: float, expect_z: float | None, as_json: bool
-) -> None:
-    import tempfile
-
-    grid = settings.grid
-    h = (grid.corner_height - grid.max_travel / 2) if expect_z is None else expect_z
-    start = grid.starts()[0, 0]
-    q0 = K.ik(model.kinematics, tf.approach_poses(start[None], grid.approach_unit)).joints[0]
-    est = EstimatingMachine(model, grid.approach_unit, q0, h, tip_r)
-    with tempfile.TemporaryDirectory() as d:
-        j = Journal.create(Path(d) / "dry.journal.jsonl", journal_params(settings, {}))
-        latest = run_scan(est, settings, j, tip_r)
-    out = {
-        "points": grid.n_points,
-        "reachable": True,
-        "estimated_arm_time_s": round(est.clock, 2),
-        "travel_distance_mm": round(est.travel_mm, 1),
-        "lines": est.lines,
-        "assumed_part_height_mm": float(h),
-        "corner_height_mm": float(grid.corner_height),
-        "search_end_height_mm": float(grid.corner_height - grid.max_travel),
-        "missing_in_estimate": sum(r.status != "ok" for r in latest.values()),
-        "double_touch": settings.cycle.double_touch,
-    }
+def _dry_run(model: Any, job: S.ScanJob, expect_z: float | None, as_json: bool) -> None:
+    est = S.dry_run(model, job.settings, job.tip_radius_mm, expect_z)
     if as_json:
-        echo_json(out)
+        echo_json(est.to_dict())
         return
+    grid, h, t = job.settings.grid, est.part_height_mm, est.arm_time_s
     click.echo(
         f"plan: {grid.rows} x {grid.cols} = {grid.n_points} points, every approach start and"
         f" search end reachable"
     )
     click.echo(
-        f"estimate (a flat part at height {h:g} mm): arm time {est.clock:.1f} s"
-        f" ({est.clock / 60:.1f} min), travel {est.travel_mm / 1000:.2f} m, {est.lines} lines"
+        f"estimate (a flat part at height {h:g} mm): arm time {t:.1f} s"
+        f" ({t / 60:.1f} min), travel {est.travel_mm / 1000:.2f} m, {est.lines} lines"
     )
     click.echo("dry run: nothing moved")
-
-
-@main_group.command("probe-point", context_settings=NUMBERS)
-@click.option(
-    "--at",
-    "at",
-    nargs=3,
-    type=float,
-    required=True,
-    metavar="X Y Z",
-    help="The expected surface point (mm).",
-)
-@click.option(
-    "--direction",
-    nargs=3,
-    type=float,
-    default=(0.0, 0.0, -1.0),
-    show_default=True,
-    metavar="DX DY DZ",
-    help="Approach direction.",
-)
-@click.option("--repeat", type=int, default=1, show_default=True, help="Number of touches.")
-@click.option(
-    "--standoff",
-    type=float,
-    default=_CYCLE.touch_speed,
-    show_default=True,
-    help="Start this far before the expected point (mm).",
-)
-@click.option(
-    "--max-travel",
-    type=float,
-    default=10.0,
-    show_default=True,
-    help="Search this far past the expected point (mm).",
-)
-@click.option(
-    "--speed",
-    type=float,
-    default=_CYCLE.touch_speed,
-    show_default=True,
-    help="Measuring touch speed (mm/s).",
-)
-@click.option("--single-touch", is_flag=True, help="No fast first touch.")
-@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
-@port_option
-@config_option
-def probe_point_cmd(**o: Any) -> None:
-    """Measure one point: approach along --direction to a contact, report it.
-
-    Reports the ball centre and the touched point (the centre moved by the tip radius along the
-    approach: a single point has no neighbours to estimate the surface normal from). With
-    --repeat N, the statistics of the N touches along the approach and per axis.
-
-    Example: aracmm probe-point --at 300 0 16 --repeat 10
-    """
-    model = load_model(o["config_path"])
-    d = np.asarray(o["direction"], dtype=float)
-    if not np.all(np.isfinite(d)) or np.linalg.norm(d) < 1e-9:
-        raise usage_error("--direction must be a non-zero vector")
-    d /= np.linalg.norm(d)
-    if o["repeat"] < 1:
-        raise usage_error(f"--repeat must be at least 1, got {o['repeat']}")
-    for name in ("standoff", "max_travel", "speed"):
-        if not o[name] > 0:
-            raise usage_error(f"--{name.replace('_', '-')} must be positive, got {o[name]:g}")
-    at = np.asarray(o["at"], dtype=float)
-    r = model.probe.effective_tip_radius_mm
-    start = at - (o["standoff"] + r) * d
-    end = at + (o["max_travel"] - r) * d
-    for where, p in (("start", start), ("end", end)):
-        res = K.ik(model.kinematics, tf.approach_poses(p[None], d))
-        if not res.ok[0]:
-            raise AracmmError(
-                f"unreachable: the approach {where} "
-                + K.explain_failure(model.kinematics, res, 0, list(map(float, p)))
-            )
-
-    cycle = ProbeCycle(double_touch=not o["single_touch"], touch_speed=o["speed"])
-    centres = []
-    with open_arm(o["port"], model) as arm:
-        ensure_ready(arm)
-        m = ArmMachine(arm, d)
-        m.travel_to_start(start, 60.0)
-        for _ in range(o["repeat"]):
-            first = m.probe(end, cycle.fast_speed if cycle.double_touch else cycle.touch_speed)
-            c = first
-            if cycle.double_touch:
-                m.move(first - cycle.backoff * d, cycle.touch_speed)
-                c = m.probe(first + cycle.backoff * d, cycle.touch_speed)
-            centres.append(c)
-            m.move(c - (o["standoff"]) * d, 60.0)
-    cs = np.array(centres)
-    pts = cs + r * d
-    along = pts @ d
-    out: dict[str, Any] = {
-        "centre": cs.mean(axis=0) if len(cs) > 1 else cs[0],
-        "point": pts.mean(axis=0) if len(pts) > 1 else pts[0],
-        "direction": d,
-        "n": len(cs),
-        "touches": pts,
-    }
-    if len(cs) > 1:
-        out["along_direction"] = touch_statistics(along - float(at @ d))
-        out["per_axis"] = {ax: touch_statistics(pts[:, i]) for i, ax in enumerate("xyz")}
-    if o["as_json"]:
-        echo_json(out)
-        return
-    p = out["point"]
-    click.echo(f"point: X {p[0]:.4f}  Y {p[1]:.4f}  Z {p[2]:.4f} mm  ({len(cs)} touch(es))")
-    c = out["centre"]
-    click.echo(f"ball centre: X {c[0]:.4f}  Y {c[1]:.4f}  Z {c[2]:.4f} mm")
-    if len(cs) > 1:
-        s = out["along_direction"]
-        click.echo(
-            f"along the approach (from --at): mean {s['mean']:+.4f}  median {s['median']:+.4f}"
-            f"  std {s['std']:.4f}  range {s['range']:.4f}  min {s['min']:+.4f}"
-            f"  max {s['max']:+.4f} mm"
-        )
