@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -12,6 +10,8 @@ from aracmm import kinematics as K
 from aracmm import transforms as tf
 from aracmm.cli import main_group
 from aracmm.config import load_model
+from aracmm.machine import machine_session
+from aracmm.procedures.sphere import SphereSettings, run_sphere
 
 KIN = load_model().kinematics
 CENTER = np.array([300.0, 0.0, 60.0])  # configs/sim/sphere.toml: 25 mm, faceting 0.014 mm
@@ -23,13 +23,11 @@ def test_ideal_world_touches_within_quantization_and_faceting(pattern):
     """Each touch latches at the first step event whose ball touches, so its centre lies
     between the true offset sphere (R + r) and that minus the event's displacement along the
     normal, sum_j |n . J_j| / steps_per_rad_j, less the mesh's faceting."""
-    r = CliRunner().invoke(
-        main_group,
-        ["asme-test", "sphere", "--center", *map(str, CENTER), "--diameter", "25",
-         "--pattern", pattern, "--port", "sim://?world=sphere&errors=ideal", "--json"],
-    )  # fmt: skip
-    assert r.exit_code == 0, r.stderr
-    d = json.loads(r.stdout)
+    model = load_model()
+    settings = SphereSettings(model, tuple(CENTER), 25.0, model.probe.effective_tip_radius_mm,
+                              pattern)  # fmt: skip
+    with machine_session("sim://?world=sphere&errors=ideal", model) as machine:
+        d = run_sphere(machine, settings).to_dict()
     assert d["n_points"] == int(pattern) and "by agreement" in d["method"]
     bounds = []
     for row in d["points"]:

@@ -73,7 +73,7 @@ def asme_group() -> None:
 @click.option(
     "--touch-speed",
     type=float,
-    default=5.0,
+    default=SP.TOUCH_SPEED_MM_S,
     show_default=True,
     help="Measuring touch speed (mm/s).",
 )
@@ -126,7 +126,7 @@ def asme_sphere_cmd(**o: Any) -> None:
 @click.option(
     "--touch-speed",
     type=float,
-    default=5.0,
+    default=SP.TOUCH_SPEED_MM_S,
     show_default=True,
     help="Measuring touch speed (mm/s): qualify at the speed you will measure at.",
 )
@@ -204,7 +204,9 @@ def qualify_cmd(**o: Any) -> None:
     show_default=True,
     help="How many arm configurations to measure the sphere from (2 or more).",
 )
-@click.option("--touch-speed", type=float, default=5.0, show_default=True, help="mm/s.")
+@click.option(
+    "--touch-speed", type=float, default=SP.TOUCH_SPEED_MM_S, show_default=True, help="mm/s."
+)
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @port_option
 @config_option
@@ -288,7 +290,9 @@ def asme_point_cmd(**o: Any) -> None:
     help="Wait for Enter before each position, to move the bar (default: on a real arm; not on"
     " the simulator, whose world holds every position at once).",
 )
-@click.option("--touch-speed", type=float, default=5.0, show_default=True, help="mm/s.")
+@click.option(
+    "--touch-speed", type=float, default=SP.TOUCH_SPEED_MM_S, show_default=True, help="mm/s."
+)
 @_find_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @port_option

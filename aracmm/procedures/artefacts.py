@@ -30,6 +30,8 @@ F64 = NDArray[np.float64]
 
 #: The searching speed (mm/s) of :func:`find_sphere`'s single touches.
 FIND_SPEED_MM_S = 30.0
+#: The measuring touch speed (mm/s) of the sphere tests and qualification by default.
+TOUCH_SPEED_MM_S = 5.0
 
 
 def rise_to(machine: Machine, z_mm: float, *, only_up: bool = False, tol_mm: float = 0.0) -> None:
@@ -79,7 +81,7 @@ def run_sphere_pattern(
     tip_radius: float,
     *,
     fast_speed: float = 30.0,
-    touch_speed: float = 5.0,
+    touch_speed: float = TOUCH_SPEED_MM_S,
     backoff: float = 0.5,
     travel_speed: float = TRAVEL_SPEED_MM_S,
     double: bool = True,
@@ -132,7 +134,7 @@ def locate_sphere(
     tip_radius: float,
     *,
     pattern: str = "5",
-    touch_speed: float = 5.0,
+    touch_speed: float = TOUCH_SPEED_MM_S,
     find: bool = False,
 ) -> tuple[F64, F64]:
     """Touch ``pattern`` on a sphere with the machine's current orientation and fit it:

@@ -31,8 +31,13 @@ from aracmm.metrology import (
     sphere_route,
     travel_top,
 )
-from aracmm.procedures.artefacts import find_sphere, locate_sphere, sphere_missed, travel_over
-from aracmm.procedures.sphere import TOUCH_SPEED_MM_S
+from aracmm.procedures.artefacts import (
+    TOUCH_SPEED_MM_S,
+    find_sphere,
+    locate_sphere,
+    sphere_missed,
+    travel_over,
+)
 
 F64 = NDArray[np.float64]
 

@@ -26,12 +26,19 @@ from aracmm.metrology import (
     sphere_pattern,
     sphere_route,
 )
-from aracmm.procedures.artefacts import find_sphere, run_sphere_pattern, sphere_missed
+from aracmm.procedures.artefacts import (
+    TOUCH_SPEED_MM_S,
+    find_sphere,
+    run_sphere_pattern,
+    sphere_missed,
+)
 
 F64 = NDArray[np.float64]
 
-#: The measuring touch speed (mm/s) of the sphere tests and qualification by default.
-TOUCH_SPEED_MM_S = 5.0
+__all__ = [
+    "TOUCH_SPEED_MM_S", "SphereResult", "SphereSettings", "check_sphere", "run_sphere",
+    "touch_sphere",
+]  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -33,9 +33,8 @@ from aracmm.metrology import (
     sphere_pattern,
     sphere_route,
 )
-from aracmm.procedures.artefacts import locate_sphere, sphere_missed, travel_over
+from aracmm.procedures.artefacts import TOUCH_SPEED_MM_S, locate_sphere, sphere_missed, travel_over
 from aracmm.procedures.point import POINTS_PER_CENTRE, TURN_CLEARANCE_MM
-from aracmm.procedures.sphere import TOUCH_SPEED_MM_S
 
 F64 = NDArray[np.float64]
 
