@@ -10,10 +10,12 @@
   :mod:`~aracmm.procedures.volumetric`: the ASME B89.4.22 tests;
 - :mod:`~aracmm.procedures.qualify`: the probe's qualification.
 
-Each procedure is ``run_*(machine, settings) -> result``: ``machine`` an
+Each test is ``run_*(machine, settings) -> result``: ``machine`` an
 :class:`aracmm.machine.Machine`, ``settings`` a frozen dataclass (units in the field names),
 ``result`` a frozen dataclass whose ``to_dict()`` is what ``--json`` prints. ``check_*(settings)``
 does a procedure's checks (reachability, routes, clearances) without a machine, so the command
-line reports bad input before it opens a port; ``run_*`` checks again before any motion.
+line reports bad input before it opens a port; ``run_*`` checks again before any motion. The
+scan is a job (``new_job`` / ``resume_job``, ``check_job``, ``run_job``, ``write_results``)
+around the executor ``run_scan(machine, settings, journal, tip_radius)``.
 Progress goes to callbacks; the procedures never print, and never import :mod:`aracmm.link`.
 """
