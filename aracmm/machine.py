@@ -101,6 +101,9 @@ class Machine(Protocol):
     def set_orientation(self, rotation: ArrayLike, branch: int | None = None) -> None:
         """Hold the tool at ``rotation`` (3 x 3, base frame) from the next joint move on."""
 
+    def contact_joints(self) -> F64:
+        """The joints (rad) the last :meth:`probe`'s ball centre was computed from."""
+
     def recover(self) -> None:
         """Clear an alarm (after a probe error) so that motion can go on."""
 
@@ -120,12 +123,65 @@ class Machine(Protocol):
 # ------------------------------------------------------------------------------- checks
 
 
+def calibration_params(model: Any) -> Any:
+    """The model's calibration as :class:`aracmm.calibration.CalibrationParams` (None for an
+    uncalibrated model): corrections relative to ``model.kinematics``."""
+    cal = getattr(model, "calibration", None)
+    if cal is None:
+        return None
+    from aracmm.calibration.model import CalibrationParams
+
+    return CalibrationParams.from_dict(cal.params_dict())
+
+
+def measured_balls(model: Any, q: ArrayLike) -> F64:
+    """``(N, 3)`` ball centres (mm) at joints ``(N, 6)`` (rad) with the measurement model:
+    ``model`` with the qualified tool, as loaded (not :func:`planning_model`'s), and its
+    calibration when it has one."""
+    kin = model.kinematics
+    qa = np.atleast_2d(np.asarray(q, dtype=float))
+    params = calibration_params(model)
+    if params is None:
+        return K.fk(kin, qa)[:, :3, 3].copy()
+    from aracmm.calibration.model import ball
+
+    return ball(kin, params, qa)
+
+
 def contact_center(model: Any, steps: Sequence[int] | ArrayLike) -> F64:
-    """The ball centre ``(3,)`` mm that latched step counts mean: FK with the measurement model
-    (``model`` with the qualified tool, as loaded; not :func:`planning_model`'s)."""
+    """The ball centre ``(3,)`` mm that latched step counts mean (:func:`measured_balls`)."""
     kin = model.kinematics
     q = K.steps_to_angles(kin, np.asarray(steps, dtype=np.int64)[None])[0]
-    return K.fk(kin, q[None])[0][:3, 3].copy()
+    return measured_balls(model, q[None])[0]
+
+
+def previous_step_state(plan: Any, steps: ArrayLike) -> NDArray[np.int64] | None:
+    """The step state just before the latched ``steps`` along ``plan`` (its segments stepped
+    the way the firmware's Bresenham steps them), or None when the latch is not on the plan
+    (or is its first state).
+
+    The trigger happened between that state and the latched one: the board latches the first
+    state at which the probe reads active. Taking the contact half way between the two
+    (:meth:`ArmMachine.probe`) halves the step quantization of a touch and removes its bias
+    (the latched ball is always past the contact, by up to one joint step at the tip:
+    0.1-0.2 mm for a J1 or J2 step)."""
+    from aracmm.link.protocol import bresenham_offsets
+
+    target = np.asarray(steps, dtype=np.int64).reshape(6)
+    start = np.asarray(plan.start_steps, dtype=np.int64).reshape(6)
+    deltas = np.asarray(plan.steps, dtype=np.int64)
+    for k in range(deltas.shape[0]):
+        d = deltas[k]
+        end = start + d
+        lo, hi = np.minimum(start, end), np.maximum(start, end)
+        n = int(np.abs(d).max())
+        if n and np.all(target >= lo) and np.all(target <= hi):
+            j = int(np.argmax(np.abs(d)))  # the leading joint steps at every tick
+            i = abs(int(target[j] - start[j]))
+            if 0 < i <= n and np.array_equal(start + bresenham_offsets(d, [i])[0], target):
+                return start + bresenham_offsets(d, [i - 1])[0]
+        start = end
+    return None
 
 
 def check_reachable(
@@ -170,7 +226,7 @@ def check_reachable(
 
 
 def _register_sim() -> None:
-    from aracmm.link.protocol_sim import register  # -> aracmm.sim.port at merge
+    from aracmm.sim.port import register
 
     register()
 
@@ -259,6 +315,10 @@ class ArmMachine:
         self.arm = arm
         self.model = planning_model(arm.model)
         self.kin: K.Kinematics = self.model.kinematics
+        #: a calibrated arm: moves are still planned on the nominal model, but to targets
+        #: moved by the calibration's correction there, so that the real ball goes where it
+        #: is asked to (:meth:`_nominal_target`); positions are the calibrated ones
+        self.calibrated = calibration_params(arm.model) is not None
         self.approach = np.asarray(approach, dtype=float) / np.linalg.norm(approach)
         #: a full tool rotation (base frame) and IK branch for joint moves, instead of the
         #: approach frame (:meth:`set_orientation`)
@@ -268,6 +328,7 @@ class ArmMachine:
         self.segments = 0
         self.joint_fallbacks = 0
         self.split_searches = 0
+        self._contact_q: F64 | None = None
 
     def joints(self) -> F64:
         """The joints (rad) the arm's step counters say (after a probe: the latched stop)."""
@@ -285,11 +346,32 @@ class ArmMachine:
 
     def _target_pose(self, target: F64) -> F64:
         if self.rotation is None:
-            return tf.approach_poses(np.asarray(target, dtype=float)[None], self.approach)
-        pose = np.eye(4)[None].copy()
-        pose[0, :3, :3] = self.rotation
-        pose[0, :3, 3] = target
+            pose = tf.approach_poses(np.asarray(target, dtype=float)[None], self.approach)
+        else:
+            pose = np.eye(4)[None].copy()
+            pose[0, :3, :3] = self.rotation
+        pose[0, :3, 3] = self._nominal_target(np.asarray(target, dtype=float), pose[0, :3, :3])
         return pose
+
+    def _correction(self, q: F64) -> F64:
+        """``(N, 3)`` where the calibrated arm puts the ball minus where the planning model
+        does, at joints ``(N, 6)`` (zero for an uncalibrated arm)."""
+        qa = np.atleast_2d(q)
+        if not self.calibrated:
+            return np.zeros((qa.shape[0], 3))
+        return measured_balls(self.arm.model, qa) - K.fk(self.kin, qa)[:, :3, 3]
+
+    def _nominal_target(self, target: F64, rotation: F64) -> F64:
+        """The planning model's target that puts the calibrated ball at ``target`` with the
+        tool at ``rotation``: ``target`` minus the correction at the joints there (one fixed
+        point step: the correction changes by about 1e-3 of a move's length, so what is left
+        is a fraction of a micrometre)."""
+        if not self.calibrated:
+            return target
+        pose = tf.oriented_poses(target[None], rotation)
+        res = K.ik(self.kin, pose, near=self.joints())
+        q = res.joints[0] if res.ok[0] else self.joints()
+        return target - self._correction(q[None])[0]
 
     def _plan(self, target: ArrayLike, speed: float, probe: bool) -> motion.SegmentPlan:
         # a pure translation: the line keeps the tool orientation the arm has now (the approach
@@ -299,15 +381,16 @@ class ArmMachine:
         # (:meth:`travel`) put the exact approach frame back.
         q = self.joints()
         pose = K.fk(self.kin, q[None])[0]
-        pose[:3, 3] = np.asarray(target, dtype=float)
+        pose[:3, 3] = self._nominal_target(np.asarray(target, dtype=float), pose[:3, :3])
         plan = motion.plan_line(self.model, q, pose, speed_mm_s=speed, probe=probe)
         self.lines += 1
         self.segments += plan.n_segments
         return plan
 
     def position(self) -> F64:
-        """The ball centre (mm) in the as-built frame (:func:`planning_model`)."""
-        return K.fk(self.kin, self.joints()[None])[0, :3, 3]
+        """The ball centre (mm) in the as-built frame (:func:`planning_model`), calibrated."""
+        q = self.joints()[None]
+        return K.fk(self.kin, q)[0, :3, 3] + self._correction(q)[0]
 
     def _plan_short(self, target: F64, speed: float, probe: bool) -> motion.SegmentPlan:
         """The straight line, or, for a short move the planner cannot make straight (one that
@@ -384,7 +467,19 @@ class ArmMachine:
                 return self.probe(target, speed)
         with _translated():
             contact = self.arm.probe(plan)
-        return contact_center(self.arm.model, contact.steps)
+        latched = np.asarray(contact.steps, dtype=np.int64)
+        before = previous_step_state(plan, latched)
+        kin = self.arm.model.kinematics
+        states = latched[None] if before is None else np.stack([before, latched])
+        self._contact_q = K.steps_to_angles(kin, states).mean(axis=0)
+        return measured_balls(self.arm.model, self._contact_q[None])[0]
+
+    def contact_joints(self) -> F64:
+        """The joints (rad) the last contact's ball centre is computed from: half way between
+        the latched step state and the one before it (:func:`previous_step_state`)."""
+        if self._contact_q is None:
+            raise MachineProbeError("no contact yet")
+        return self._contact_q.copy()
 
     def recover(self) -> None:
         self.arm.clear()
@@ -494,6 +589,9 @@ class EstimatingMachine:
         hit = self.pos + (float(self.pos @ up) - contact_h) * self.approach
         self._line(hit, speed)
         return hit
+
+    def contact_joints(self) -> F64:
+        return self.q.copy()
 
     def recover(self) -> None:
         pass

@@ -83,7 +83,9 @@ class Runner:
 
 
 def port(world: str, errors: str, seed: int) -> str:
-    return f"sim://?world={world}&errors={errors}&seed={seed}"
+    # homing_seed: the homing jitter and trigger noise repeat too (sim.port), so the run is
+    # reproducible
+    return f"sim://?world={world}&errors={errors}&seed={seed}&homing_seed={seed}"
 
 
 # ------------------------------------------------------------------------------ experiments

@@ -289,22 +289,22 @@ def test_find_range_and_route():
 
 def test_contact_center_is_what_the_link_computes(tmp_path):
     """machine.contact_center: the latched steps with the measurement model (the qualified
-    tool), the same numbers as the link's contact; check_reachable explains the first miss."""
+    tool: the flange pose applied to the qualified ball position, computed here on its own);
+    check_reachable explains the first miss."""
     from aracmm.config import write_probe_qualification
-    from aracmm.link.arm import Arm
     from aracmm.machine import RouteUnreachableError, check_reachable, contact_center
 
     cfg = tmp_path / "arm.toml"
     shutil.copy(ROOT / "configs" / "ar3.toml", cfg)
     write_probe_qualification(cfg, 3.8, tool_mm=[0.2, -0.1, -80.05])
     model = load_model(cfg)
-    arm = Arm(None, model, connect=False)
     rng = np.random.default_rng(2)
     for _ in range(5):
         q = KIN.q_rest + rng.uniform(-0.5, 0.5, 6)
         steps = K.angles_to_steps(model.kinematics, q[None])[0]
-        link = arm.contact_from_steps(steps, np.array([0.0, 0.0, -1.0])).center_mm
-        assert np.array_equal(contact_center(model, steps), link)
+        flange = K.fk(KIN, K.steps_to_angles(KIN, steps[None]), tool=False)[0]
+        ball = flange[:3, :3] @ np.array([0.2, -0.1, -80.05]) + flange[:3, 3]
+        assert np.allclose(contact_center(model, steps), ball, atol=1e-9)
     good = np.array([[300.0, 0.0, 60.0]])
     check_reachable(model, good, "a point")
     with pytest.raises(RouteUnreachableError, match=r"^two points cannot be probed: X 900 "):

@@ -286,6 +286,17 @@ class _Problem:
     fit_radius: bool
     radius0: float
     bar_weight: float
+    #: the prior's weight per unit of each parameter (``noise / prior sigma``), or None
+    prior_mm: float | None = None
+    noise_mm: float = 0.03
+
+    @property
+    def prior_weights(self) -> F64:
+        """Per kept parameter: ``noise_mm / sigma`` (sigma: ``prior_mm`` for a length, the
+        angle that moves a point at the characteristic length that far for an angle)."""
+        if self.prior_mm is None:
+            return np.zeros(0)
+        return self.noise_mm / (self.prior_mm / param_scales(self.kin, self.names))
 
     @property
     def n_params(self) -> int:
@@ -308,7 +319,8 @@ class _Problem:
             self.bar_weight * (np.linalg.norm(centres[i] - centres[j]) - length)
             for i, j, length in self.artefacts.bars
         ]
-        return np.concatenate([d, np.array(bars, dtype=float)])
+        prior = self.prior_weights * x[: self.n_params] if self.prior_mm is not None else d[:0]
+        return np.concatenate([d, np.array(bars, dtype=float), prior])
 
     def jacobian(self, x: F64) -> F64:
         params, centres, _ = self.unpack(x)
@@ -330,6 +342,10 @@ class _Problem:
             w = w / np.linalg.norm(w)
             out[m + b, k + 3 * i : k + 3 * i + 3] = self.bar_weight * w
             out[m + b, k + 3 * j : k + 3 * j + 3] = -self.bar_weight * w
+        if self.prior_mm is not None:
+            rows = np.zeros((k, x.shape[0]))
+            rows[np.arange(k), np.arange(k)] = self.prior_weights
+            out = np.vstack([out, rows])
         return out
 
     def scales(self) -> F64:
@@ -380,6 +396,7 @@ def identify(
     max_noise_factor: float = 4.0,
     outlier_sigmas: float = 5.0,
     max_outlier_fraction: float = 0.05,
+    prior_mm: float | None = None,
 ) -> CalibrationResult:
     """Estimate the identifiable kinematic errors and every sphere centre from ``touches``.
 
@@ -392,7 +409,10 @@ def identify(
     ``max_outlier_fraction`` of the touches are outliers (beyond ``outlier_sigmas`` robust
     sigmas): an artefact moved, the probe radius is wrong or the arm slipped.
     ``bar_sigma_mm`` is the ball bars' length uncertainty (the bar residuals' weight is
-    ``noise_mm / bar_sigma_mm``).
+    ``noise_mm / bar_sigma_mm``). ``prior_mm`` (optional) is a prior on every estimated
+    parameter: zero with that standard deviation (an angle's at the characteristic length),
+    as pseudo-observations of weight ``noise_mm / sigma``: parameters the touches see only
+    weakly stay near nominal instead of wandering on the noise (a MAP estimate).
 
     Steps: parameter subset by :func:`select_subset` at the start; least squares from the
     start (centres from a sphere fit of the start model's ball centres), then the robust
@@ -423,6 +443,8 @@ def identify(
         fit_probe_radius,
         probe_radius_mm,
         noise_mm / bar_sigma_mm,
+        prior_mm,
+        noise_mm,
     )
     c0 = _start_centres(kin, p0, touches, n_k)
     x0 = np.concatenate(
@@ -444,6 +466,8 @@ def identify(
         fit_probe_radius,
         probe_radius_mm,
         noise_mm / bar_sigma_mm,
+        prior_mm,
+        noise_mm,
     )
     n_unknown = len(names) + 3 * n_k + int(fit_probe_radius)
     n_res = len(touches) + len(artefacts.bars)
@@ -477,6 +501,8 @@ def identify(
         fit_probe_radius,
         probe_radius_mm,
         noise_mm / bar_sigma_mm,
+        prior_mm,
+        noise_mm,
     )
     jac1 = prob_all.jacobian(x_all) * prob_all.scales()
     kept2, dropped2 = select_subset(
@@ -495,6 +521,8 @@ def identify(
             fit_probe_radius,
             probe_radius_mm,
             noise_mm / bar_sigma_mm,
+            prior_mm,
+            noise_mm,
         )
         scales = prob.scales()
         x1 = np.concatenate([x_all[np.asarray(kept, dtype=np.intp)], x_all[k_all:]])
@@ -534,9 +562,12 @@ def identify(
             fit_probe_radius,
             probe_radius_mm,
             noise_mm / bar_sigma_mm,
+            prior_mm,
+            noise_mm,
         )
     else:
         prob_in = prob
+    kw = {**kw, "jac": prob_in.jacobian}  # the refit's own problem (without the outliers)
     sol = least_squares(prob_in.residuals, sol.x, xtol=1e-14, ftol=1e-14, gtol=1e-14, **kw)
     x = sol.x
     res_in = prob_in.residuals(x)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from aracmm.machine import Machine, ProbeAlreadyTriggered, ProbeMissed
+from aracmm.machine import Machine, ProbeAlreadyTriggered, ProbeMissed, ProbeUnexpected
 from aracmm.planning import ProbeCycle
 
 F64 = NDArray[np.float64]
@@ -28,12 +28,28 @@ def search(machine: Machine, end: F64, cycle: ProbeCycle) -> F64:
     return np.asarray(machine.probe(end, speed), dtype=float)
 
 
+def leave(machine: Machine, target: F64, speed: float, tries: int = 3) -> None:
+    """Move away from a touch to ``target``. Leaving a surface, the ball's path is a staircase
+    of whole joint steps (a J2 step moves it 0.1-0.2 mm); while it is still within a step of
+    the surface, a step sideways can touch it again after the probe has re-armed, which the
+    board reports as a contact during a non-probing move. That is no collision: the board is
+    cleared and the move goes on from where the arm stopped (farther out)."""
+    for k in range(tries):
+        try:
+            machine.move(target, speed)
+            return
+        except ProbeUnexpected:
+            if k == tries - 1:
+                raise
+            machine.recover()
+
+
 def retouch(
     machine: Machine, first: F64, approach: F64, cycle: ProbeCycle, backoff_speed: float
 ) -> F64:
     """Back off ``cycle.backoff`` against ``approach`` (unit) from the contact ``first`` at
     ``backoff_speed`` and touch again at ``touch_speed``; the new ball centre."""
-    machine.move(first - cycle.backoff * approach, backoff_speed)
+    leave(machine, first - cycle.backoff * approach, backoff_speed)
     return np.asarray(
         machine.probe(first + cycle.backoff * approach, cycle.touch_speed), dtype=float
     )

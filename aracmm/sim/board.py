@@ -111,6 +111,7 @@ class SimBoard(SegmentExecution):
         reset_cause: int = 2,
         broken_switches: int = 0,
         stuck_switches: int = 0,
+        homing_seed: int | None = None,
     ) -> None:
         if not 1 <= queue_size <= 255:
             raise ValueError("queue_size must be 1..255")
@@ -124,7 +125,7 @@ class SimBoard(SegmentExecution):
         # the true arm carries the probe as built: a qualification only changes what the host
         # believes (config.Probe.qualified_tool_mm)
         physical = self.kin.with_tool(model.probe.flange_T_tool(physical=True))
-        self.true_arm = TrueArm(physical, world.errors, world.seed)
+        self.true_arm = TrueArm(physical, world.errors, world.seed, homing_seed)
         self.r_tip = float(model.probe.tip_radius_mm)
         self.queue_size = queue_size
         self.rx_window = rx_window

@@ -43,6 +43,12 @@ class ErrorModel:
     dh_sigma_mm: float = 0.0
     dh_sigma_deg: float = 0.0
     homing_jitter_steps: int = 0
+    # as-built terms (all off in ``realistic``, so its arms stay what they were)
+    zero_sigma_deg: float = 0.0
+    twist_sigma_deg: float = 0.0
+    j23_beta_deg: float = 0.0
+    j3_axis_offset_mm: float = 0.0
+    gravity_masses_kg: tuple[float, float] = (0.0, 0.0)
 
     def with_overrides(self, **kw: Any) -> ErrorModel:
         known = {f.name for f in fields(self)}
@@ -70,25 +76,59 @@ PRESETS: dict[str, ErrorModel] = {
         homing_jitter_steps=2,
     ),
 }
+#: A hand-assembled AR3 (docs/simulator.md, "as-built"): the realistic terms, larger geometric
+#: errors, J2 and J3 not parallel, the ~7 mm offset along J3's axis that CAD-derived models
+#: have and the DH table leaves out, and the arm sagging under its own weight.
+PRESETS["as-built"] = replace(
+    PRESETS["realistic"],
+    dh_sigma_mm=0.4,
+    dh_sigma_deg=0.03,
+    zero_sigma_deg=0.2,
+    twist_sigma_deg=0.1,
+    j23_beta_deg=0.1,
+    j3_axis_offset_mm=7.0,
+    gravity_masses_kg=(0.8, 0.6),
+)
+
+#: Standard gravity (m/s^2), along -z of the base frame.
+G = 9.81
 
 
 def perturbed_kinematics(kin: K.Kinematics, errors: ErrorModel, rng: np.random.Generator) -> Any:
-    """The "true" arm: the nominal DH table with every length, twist and joint zero drawn
-    around its nominal value (normal, sigma from ``errors``)."""
+    """The "true" arm's DH table: every length, twist and joint zero drawn around its nominal
+    value (normal, sigma from ``errors``), then the as-built terms (extra joint-zero and twist
+    scatter, the offset along J3's axis), drawn after the others so that a preset without
+    them gives the same arm for the same seed as before they existed."""
     if errors.dh_sigma_mm == 0.0 and errors.dh_sigma_deg == 0.0:
-        return kin
-    sd = math.radians(errors.dh_sigma_deg)
-    return K.Kinematics(
-        theta_offset=kin.theta_offset + rng.normal(0.0, sd, 6),
-        alpha=kin.alpha + rng.normal(0.0, sd, 6),
-        d=kin.d + rng.normal(0.0, errors.dh_sigma_mm, 6),
-        a=kin.a + rng.normal(0.0, errors.dh_sigma_mm, 6),
-        q_min=kin.q_min,
-        q_max=kin.q_max,
-        q_rest=kin.q_rest,
-        flange_T_tool=kin.flange_T_tool,
-        steps_per_rad=kin.steps_per_rad,
-    )
+        out = kin
+    else:
+        sd = math.radians(errors.dh_sigma_deg)
+        out = replace(
+            kin,
+            theta_offset=kin.theta_offset + rng.normal(0.0, sd, 6),
+            alpha=kin.alpha + rng.normal(0.0, sd, 6),
+            d=kin.d + rng.normal(0.0, errors.dh_sigma_mm, 6),
+            a=kin.a + rng.normal(0.0, errors.dh_sigma_mm, 6),
+        )
+    if errors.zero_sigma_deg:
+        out = replace(
+            out,
+            theta_offset=out.theta_offset + rng.normal(0.0, math.radians(errors.zero_sigma_deg), 6),
+        )
+    if errors.twist_sigma_deg:
+        out = replace(
+            out, alpha=out.alpha + rng.normal(0.0, math.radians(errors.twist_sigma_deg), 6)
+        )
+    if errors.j3_axis_offset_mm:
+        d = out.d.copy()
+        d[2] += errors.j3_axis_offset_mm
+        out = replace(out, d=d)
+    return out
+
+
+def _rot_y(angle: float) -> F64:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, 0.0, s, 0.0], [0.0, 1.0, 0.0, 0.0], [-s, 0.0, c, 0.0], [0, 0, 0, 1.0]])
 
 
 class TrueArm:
@@ -98,11 +138,25 @@ class TrueArm:
     the lost steps and the backlash state; the tip is placed by the perturbed true kinematics.
     """
 
-    def __init__(self, kin: K.Kinematics, errors: ErrorModel, seed: int = 0) -> None:
+    def __init__(
+        self,
+        kin: K.Kinematics,
+        errors: ErrorModel,
+        seed: int = 0,
+        homing_seed: int | None = None,
+    ) -> None:
         self.nominal = kin
         self.errors = errors
         self.rng = np.random.default_rng(seed)
         self.true_kin = perturbed_kinematics(kin, errors, self.rng)
+        #: J2 and J3 not parallel: a turn about y of J2's frame, after its DH transform
+        self.beta2 = 0.0
+        if errors.j23_beta_deg:
+            self.beta2 = math.radians(errors.j23_beta_deg) * float(self.rng.choice([-1.0, 1.0]))
+        #: the homing jitter and the trigger noise come from a stream of their own: a real
+        #: arm's switches land differently at every homing, in every process. ``homing_seed``
+        #: makes the stream repeatable (tests, the reproduction); None draws a fresh one.
+        self.noise_rng = np.random.default_rng(homing_seed)
         self.backlash = np.radians(np.asarray(errors.backlash_deg, dtype=float))
         self.compliance = 1.0 / np.asarray(errors.stiffness_nm_per_rad, dtype=float)
         #: steps the joints lag behind the motor counts (lost steps), per joint
@@ -119,7 +173,7 @@ class TrueArm:
         d = np.asarray(directions, dtype=float)
         self.direction = np.where(d < 0, -1.0, 1.0)
         j = self.errors.homing_jitter_steps
-        self.zero = self.rng.integers(-j, j + 1, 6) if j else np.zeros(6, dtype=np.int64)
+        self.zero = self.noise_rng.integers(-j, j + 1, 6) if j else np.zeros(6, dtype=np.int64)
         self.lost[:] = 0
 
     def joint_angles(self, motor_steps: ArrayLike, directions: ArrayLike | None = None) -> F64:
@@ -151,8 +205,41 @@ class TrueArm:
         self.direction = d[-1].copy()
 
     def tool_poses(self, q: ArrayLike) -> F64:
-        """``(K, 4, 4)`` true tool (ball centre) poses."""
-        return K.fk(self.true_kin, q)
+        """``(K, 4, 4)`` true tool (ball centre) poses: the true DH chain, J2/J3's tilt and the
+        sag of J2 and J3 under the arm's weight."""
+        qa = np.atleast_2d(np.asarray(q, dtype=float))
+        if not (self.beta2 or any(self.errors.gravity_masses_kg)):
+            return K.fk(self.true_kin, qa)
+        qa = qa + self.gravity_deflection(qa)
+        a = K.link_transforms(self.true_kin, qa)
+        t = a[:, 0]
+        for i in range(1, 6):
+            if i == 2 and self.beta2:
+                t = t @ _rot_y(self.beta2)
+            t = t @ a[:, i]
+        return t @ self.true_kin.flange_T_tool
+
+    def gravity_deflection(self, q: ArrayLike) -> F64:
+        """``(K, 6)`` joint deflections (rad) under the arm's own weight: lumped masses at the
+        middle of the forearm and at the wrist centre (``gravity_masses_kg``), their torque
+        about the J2 and J3 axes over the joints' stiffness (``stiffness_nm_per_rad``)."""
+        qa = np.atleast_2d(np.asarray(q, dtype=float))
+        out = np.zeros_like(qa)
+        m_fore, m_wrist = self.errors.gravity_masses_kg
+        if not (m_fore or m_wrist):
+            return out
+        fr = K.fk_frames(self.true_kin, qa)  # base, frames 1..6, tool
+        elbow, wrist = fr[:, 3, :3, 3], fr[:, 4, :3, 3]  # J3 / J4 origins: elbow, wrist centre
+        weights = ((0.5 * (elbow + wrist), m_fore), (wrist, m_wrist))
+        stiff = np.asarray(self.errors.stiffness_nm_per_rad, dtype=float)
+        for j in (1, 2):  # J2, J3: axes z_1, z_2 through the origins of frames 1, 2
+            z, o = fr[:, j, :3, 2], fr[:, j, :3, 3]
+            tau = np.zeros(len(qa))
+            for p, m in weights:
+                force = np.array([0.0, 0.0, -m * G])
+                tau += np.einsum("ij,ij->i", z, np.cross(p - o, force)) * 1e-3  # N*m
+            out[:, j] = tau / stiff[j]
+        return out
 
     # ---------------------------------------------------------------- the probe
 
@@ -194,7 +281,7 @@ class TrueArm:
         shrink = self.pretravel_mm(d_tool) + self.compliance_mm(q, direction_world)
         shrink += abs(speed_mm_s) * self.errors.trigger_delay_s
         if self.errors.trigger_noise_mm:
-            shrink += float(self.rng.normal(0.0, self.errors.trigger_noise_mm))
+            shrink += float(self.noise_rng.normal(0.0, self.errors.trigger_noise_mm))
         return max(r_tip - shrink, 1e-6)
 
     def overshoot_lost_steps(

@@ -11,8 +11,11 @@ after that ``serial.serial_for_url("sim://?world=wing&seed=1")`` (or
 URL parameters (all optional)::
 
     world=PATH|NAME   world file, or a name in aracmm/data/sim (wing, table, sphere); default wing
-    errors=PRESET     override the world's error preset (ideal, realistic)
-    seed=N            override the world's seed
+    errors=PRESET     override the world's error preset (ideal, realistic, as-built)
+    seed=N            override the world's seed (the true arm's kinematic errors)
+    homing_seed=N     seed the stream the homing jitter and the trigger noise are drawn from
+                      (a new draw at every homing); without it, a fresh stream every time,
+                      as a real arm's switches land differently at every homing
     config=PATH       the arm model the board drives (default: the host's default model)
     queue=N rx_window=N per_frame=N     board limits advertised in HELLO_REPLY
     broken_switch=J3  a limit switch that never triggers (HOMING_FAILED); stuck_switch=J3 one
@@ -222,6 +225,7 @@ class SimOptions:
     world: str = DEFAULT_WORLD
     errors: str | None = None
     seed: int | None = None
+    homing_seed: int | None = None
     config: str | None = None
     queue: int = 64
     rx_window: int = 256
@@ -294,13 +298,15 @@ def parse_sim_url(url: str) -> SimOptions:
             fault_kw[key] = num(0.0, 60_000.0)
         elif key in ("reset_after_s", "lose_after_s"):
             fault_kw[key] = num(0.0, 1e9)
+        elif key == "homing_seed":
+            opts.homing_seed = integer(0, 2**32 - 1)
         elif key == "fault_seed":
             fault_kw["seed"] = integer(0, 2**32 - 1)
         else:
             raise SimPortError(
-                f"sim:// has no parameter {key!r}; known: world, errors, seed, config, queue,"
-                " rx_window, per_frame, broken_switch, stuck_switch, drop, corrupt, delay_ms,"
-                " reset_after_s, lose_after_s, fault_seed"
+                f"sim:// has no parameter {key!r}; known: world, errors, seed, homing_seed, config,"
+                " queue, rx_window, per_frame, broken_switch, stuck_switch, drop, corrupt,"
+                " delay_ms, reset_after_s, lose_after_s, fault_seed"
             )
     opts.faults = Faults(**fault_kw)  # type: ignore[arg-type]
     return opts
@@ -329,6 +335,7 @@ def make_link(opts: SimOptions) -> SimLink:
         max_segments_per_frame=opts.per_frame,
         broken_switches=opts.broken_switches,
         stuck_switches=opts.stuck_switches,
+        homing_seed=opts.homing_seed,
     )
     return SimLink(board, opts.faults)
 

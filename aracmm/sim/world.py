@@ -228,10 +228,10 @@ def _apply_overrides(errors: ErrorModel, raw: dict[str, Any], path: str) -> Erro
         if isinstance(current, tuple):
             if (
                 not isinstance(value, list)
-                or len(value) != 6
+                or len(value) != len(current)
                 or any(isinstance(v, bool) or not isinstance(v, int | float) for v in value)
             ):
-                raise ConfigError(f"{where}: must be a list of 6 numbers")
+                raise ConfigError(f"{where}: must be a list of {len(current)} numbers")
             if any(v < 0 or (isinstance(v, float) and math.isnan(v)) for v in value):
                 raise ConfigError(f"{where}: values must not be negative")
             kw[key] = tuple(float(v) for v in value)

@@ -1,0 +1,753 @@
+"""Kinematic calibration with the arm's own probe (``aracmm calibrate``).
+
+The plan file names the artefacts (:mod:`aracmm.calibration.planfile`); :func:`plan_calibration`
+lists every reachable pose on each of them (:func:`aracmm.calibration.plan.candidate_poses`),
+picks the identification poses for observability (greedy D-optimality) and, from the rest,
+held-out poses spread over the artefacts, and checks every place the ball will go before
+anything moves. :func:`run_calibration` measures them (five touches a pose, each a probe cycle
+along the sphere's normal), journaled pose by pose (fsynced; a resumed run measures only what
+is missing), identifies the error model on the identification poses
+(:func:`aracmm.calibration.identify.identify`) and validates it on the held-out ones.
+:func:`run_rezero` re-identifies only the joint zeros from a few poses on the reference sphere.
+Lengths in mm, speeds in mm/s, angles in rad inside (degrees in the reports).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from aracmm import kinematics as K
+from aracmm.calibration import identify as ident
+from aracmm.calibration import model as CM
+from aracmm.calibration.plan import TOUCHES_PER_POSE, Poses, candidate_poses, select_poses
+from aracmm.calibration.planfile import CalibrationPlan
+from aracmm.config import ArmModel, Calibration
+from aracmm.errors import AracmmError
+from aracmm.machine import (
+    TRAVEL_SPEED_MM_S,
+    Machine,
+    ProbeMissed,
+    check_reachable,
+)
+from aracmm.planning import ProbeCycle
+from aracmm.procedures.cycle import leave, touch
+
+F64 = NDArray[np.float64]
+
+#: Where each touch's search starts outside the sphere and how far past it it may go (mm).
+STANDOFF_MM = 3.0
+OVERTRAVEL_MM = 3.0
+#: The double touch backs off this far (mm): lateral and tilted touches reverse several joints,
+#: whose backlash (a few hundredths of a degree each) eats into a 0.5 mm back-off.
+BACKOFF_MM = 1.0
+#: The ball waits this far outside a sphere (along the pole) between the touches of a pose.
+POLE_CLEARANCE_MM = 6.0
+#: Between poses the ball waits this far outside the sphere along the pole (mm): the joint
+#: moves that turn the tool from one pose to the next start and end there.
+SAFE_CLEARANCE_MM = 40.0
+#: The joint moves between poses keep the ball this far from every artefact (mm), going over
+#: them (up this far at both ends) where the direct move would not.
+HOP_CLEARANCE_MM = 4.0
+LIFT_MM = 80.0
+#: The prior on every parameter (mm at the tip; an angle's at the characteristic length): a
+#: hand-assembled AR3 is off by up to about a millimetre. Parameters the touches see only
+#: weakly (J5's offsets are seen only through the ball's fraction of a millimetre off the J6
+#: axis) stay near nominal instead of wandering by degrees on the touches' noise.
+PRIOR_MM = 0.5
+#: Every joint of a pose's route stays this far inside its limits on the nominal model (deg).
+ROUTE_MARGIN_DEG = 3.0
+#: The expected scatter of one touch along the normal (mm): probe repeatability and the
+#: distance the tip covers between two step events at the touch speed (tests/quantization.py).
+TOUCH_NOISE_MM = 0.03
+
+ProgressFn = Callable[[int, int, str], None]
+
+
+class CalibrationPlanError(AracmmError):
+    """A plan that cannot be measured (too few reachable poses, an unreachable route)."""
+
+
+@dataclass(frozen=True)
+class CalibrateSettings:
+    """A calibration: the arm ``model`` (its nominal kinematics and qualified probe), the
+    ``plan`` file, the probe ball's effective radius, the probe cycle."""
+
+    model: ArmModel
+    plan: CalibrationPlan
+    tip_radius_mm: float
+    cycle: ProbeCycle = field(default_factory=lambda: ProbeCycle(backoff=BACKOFF_MM))
+
+
+@dataclass(frozen=True)
+class PlannedPose:
+    """One pose to measure: ``kind`` (``id`` or ``heldout``), the artefact, the tool rotation
+    (base frame) and IK branch, and the five touches (sphere normals, unit)."""
+
+    kind: str
+    artefact: int
+    rotation: F64
+    branch: int
+    normals: F64  # (5, 3)
+    #: the joint move to this pose goes over the artefacts: up this far (mm) from where the
+    #: ball is, across, and down onto the pose (0: straight there)
+    lift_mm: float = 0.0
+
+
+@dataclass(frozen=True)
+class CalibrationPlanned:
+    """What :func:`plan_calibration` chose: the poses in the order they are measured, the
+    parameters the identification poses make observable, the selection's condition number
+    and observability index (O1), and how many candidates there were."""
+
+    poses: tuple[PlannedPose, ...]
+    names: tuple[str, ...]
+    condition: float
+    o1: float
+    candidates: int
+
+    def count(self, kind: str) -> int:
+        return sum(1 for p in self.poses if p.kind == kind)
+
+
+def _kin(model: ArmModel) -> K.Kinematics:
+    return model.kinematics
+
+
+def plan_calibration(s: CalibrateSettings) -> CalibrationPlanned:
+    """Choose and check every pose (nothing moves). Raises :class:`CalibrationPlanError`."""
+    plan, kin, r = s.plan, _kin(s.model), s.tip_radius_mm
+    parts = [
+        candidate_poses(kin, a.center_mm, a.diameter_mm / 2.0, r, artefact=k)
+        for k, a in enumerate(plan.artefacts)
+    ]
+    for k, p in enumerate(parts):
+        if len(p) < 2:
+            raise CalibrationPlanError(
+                f"{plan.source}: sphere {plan.artefacts[k].name!r}: the arm reaches it from"
+                f" {len(p)} poses only; move it where the arm can touch it from several"
+                " orientations (closer, or higher)"
+            )
+    cands = Poses.concat(parts)
+    cands = cands.take(np.nonzero(_routes_reachable(s, cands))[0])
+    need = plan.poses + plan.heldout
+    if len(cands) < need:
+        raise CalibrationPlanError(
+            f"{plan.source}: {len(cands)} reachable poses for {plan.poses} + {plan.heldout}"
+            " held out; ask for fewer, or place the artefacts where more orientations reach"
+        )
+    sel = select_poses(kin, cands, plan.poses)
+    rest = np.setdiff1d(np.arange(len(cands)), sel.index)
+    rng = np.random.default_rng(plan.seed)
+    held: list[int] = []
+    pools = [list(rng.permutation(rest[cands.artefact[rest] == k])) for k in range(len(parts))]
+    while len(held) < plan.heldout:  # round robin over the artefacts: every one is validated
+        for pool in pools:
+            if pool and len(held) < plan.heldout:
+                held.append(int(pool.pop()))
+    poses = [_planned(cands, int(i), "id") for i in sel.index]
+    poses += [_planned(cands, i, "heldout") for i in held]
+    # measured sphere by sphere (in the order of the plan), each sphere's poses by branch
+    poses.sort(key=lambda p: (p.artefact, p.branch, p.kind != "id"))
+    for pp in poses:
+        _check_route(s, pp)
+    poses = _clear_hops(s, poses)
+    return CalibrationPlanned(tuple(poses), sel.names, sel.condition, sel.o1, len(cands))
+
+
+def _safe_joints(s: CalibrateSettings, p: PlannedPose, lift: float = 0.0) -> F64 | None:
+    """The nominal joints at a pose's safe point (raised by ``lift`` mm), on its branch."""
+    safe = _route(s, p)[0] + [0.0, 0.0, lift]
+    kin = _kin(s.model)
+    res = K.ik(kin, tf_pose(safe, p.rotation), branch=p.branch)
+    if not res.ok[0]:
+        return None
+    q = res.joints[0]
+    margin = np.radians(ROUTE_MARGIN_DEG)
+    return q if np.all((q >= kin.q_min + margin) & (q <= kin.q_max - margin)) else None
+
+
+def tf_pose(point: F64, rotation: F64) -> F64:
+    from aracmm import transforms as tf
+
+    return tf.oriented_poses(np.asarray(point, dtype=float)[None], rotation)
+
+
+def _clear_hops(s: CalibrateSettings, poses: list[PlannedPose]) -> list[PlannedPose]:
+    """Check the joint move into every pose (from the rest pose, then from the previous
+    pose) against every artefact: where the ball would pass within ``HOP_CLEARANCE_MM`` of
+    one, go over them instead (up ``LIFT_MM`` at both ends); a pose that cannot be reached
+    either way is left out."""
+    from dataclasses import replace
+
+    from aracmm.metrology import joint_path_clearance
+
+    kin = _kin(s.model)
+    spheres = np.array(
+        [[*a.center_mm, a.diameter_mm / 2.0 + s.tip_radius_mm] for a in s.plan.artefacts]
+    )
+    out: list[PlannedPose] = []
+    q_prev: F64 = kin.q_rest
+    prev: PlannedPose | None = None
+    for p in poses:
+        q = _safe_joints(s, p)
+        if q is None:
+            continue
+        if joint_path_clearance(kin, q_prev, q, spheres, 48) >= HOP_CLEARANCE_MM:
+            out.append(p)
+            q_prev, prev = q, p
+            continue
+        up_from = q_prev if prev is None else _safe_joints(s, prev, LIFT_MM)
+        up_to = _safe_joints(s, p, LIFT_MM)
+        if (
+            up_from is not None
+            and up_to is not None
+            and joint_path_clearance(kin, up_from, up_to, spheres, 48) >= HOP_CLEARANCE_MM
+        ):
+            out.append(replace(p, lift_mm=LIFT_MM))
+            q_prev, prev = q, p
+    return out
+
+
+def _routes_reachable(s: CalibrateSettings, c: Poses) -> NDArray[np.bool_]:
+    """Per candidate: every point of its route (:func:`_route`) reachable on its branch with
+    its orientation, inside the joint limits."""
+    routes = [_route(s, _planned(c, i, "id")) for i in range(len(c))]
+    pts = np.array([np.vstack([sf, po, st, en]) for sf, po, st, en in routes])  # (P, 12, 3)
+    n = pts.shape[1]
+    poses = np.broadcast_to(np.eye(4), (len(c), n, 4, 4)).copy()
+    poses[:, :, :3, :3] = c.ball_poses[:, :1, :3, :3]
+    poses[:, :, :3, 3] = pts
+    kin = _kin(s.model)
+    res = K.ik(kin, poses.reshape(-1, 4, 4))
+    sol = res.solutions.reshape(len(c), n, K.N_BRANCHES, 6)[np.arange(len(c)), :, c.branch]
+    valid = res.valid.reshape(len(c), n, K.N_BRANCHES)[np.arange(len(c)), :, c.branch]
+    margin = np.radians(ROUTE_MARGIN_DEG)  # the real arm is not the nominal one
+    inside = np.all((sol >= kin.q_min + margin) & (sol <= kin.q_max - margin), axis=-1)
+    return np.asarray((valid & inside).all(axis=1))
+
+
+def _planned(c: Poses, i: int, kind: str) -> PlannedPose:
+    return PlannedPose(
+        kind, int(c.artefact[i]), c.ball_poses[i, 0, :3, :3].copy(), int(c.branch[i]),
+        c.normals[i].copy(),
+    )  # fmt: skip
+
+
+def _route(s: CalibrateSettings, p: PlannedPose) -> tuple[F64, F64, F64, F64]:
+    """``(safe, pole, starts (5, 3), ends (5, 3))``: the points well outside the sphere and
+    just outside it on the pole, and each touch's search start and end."""
+    a = s.plan.artefacts[p.artefact]
+    c = np.asarray(a.center_mm, dtype=float)
+    rr = a.diameter_mm / 2.0 + s.tip_radius_mm
+    pole = c + (rr + POLE_CLEARANCE_MM) * p.normals[0]
+    safe = c + (rr + SAFE_CLEARANCE_MM) * p.normals[0]
+    return safe, pole, c + (rr + STANDOFF_MM) * p.normals, c + (rr - OVERTRAVEL_MM) * p.normals
+
+
+def _check_route(s: CalibrateSettings, p: PlannedPose) -> None:
+    safe, pole, starts, ends = _route(s, p)
+    where = np.vstack([safe, pole, starts, ends])
+    name = s.plan.artefacts[p.artefact].name
+    check_reachable(
+        s.model, where, f"a calibration pose on {name!r}", rotation=p.rotation,
+        template="{what} cannot be measured: {why}",
+    )  # fmt: skip
+
+
+# ------------------------------------------------------------------------------ the journal
+
+
+def _digest(*texts: str) -> str:
+    h = hashlib.sha256()
+    for t in texts:
+        h.update(t.encode("utf-8"))
+    return h.hexdigest()[:16]
+
+
+def plan_digest(s: CalibrateSettings, planned: CalibrationPlanned) -> str:
+    """What a journal must match to be resumed: the artefacts, the poses and the probe."""
+    art = json.dumps([[a.name, a.center_mm, a.diameter_mm] for a in s.plan.artefacts])
+    poses = json.dumps(
+        [[p.kind, p.artefact, p.branch, np.round(p.rotation, 9).tolist()] for p in planned.poses]
+    )
+    return _digest(art, poses, f"{s.tip_radius_mm:.9f}")
+
+
+class CalibrationJournal:
+    """The measured poses, one JSON line each, fsynced before the next pose moves."""
+
+    def __init__(self, path: Path, digest: str) -> None:
+        self.path = path
+        self.digest = digest
+        self.records: dict[int, dict[str, Any]] = {}
+        if path.exists():
+            self._read()
+        else:
+            self._append({"kind": "aracmm-calibration-journal", "version": 1, "plan": digest})
+
+    def _read(self) -> None:
+        try:
+            lines = self.path.read_text(encoding="utf-8").splitlines()
+            head = json.loads(lines[0]) if lines else {}
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise AracmmError(f"{self.path}: not a calibration journal ({exc})") from None
+        if head.get("kind") != "aracmm-calibration-journal":
+            raise AracmmError(f"{self.path}: not a calibration journal")
+        if head.get("plan") != self.digest:
+            raise AracmmError(
+                f"{self.path}: this journal belongs to another plan, probe or arm model;"
+                " give another --journal or remove it"
+            )
+        for n, line in enumerate(lines[1:], start=2):
+            try:
+                rec = json.loads(line)
+                i = int(rec["pose"])
+                q = np.radians(np.asarray(rec["q_deg"], dtype=float))
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+                if n == len(lines):  # a last line cut short by an interruption
+                    break
+                raise AracmmError(f"{self.path}:{n}: damaged record") from None
+            if q.shape != (TOUCHES_PER_POSE, 6) or not np.all(np.isfinite(q)):
+                raise AracmmError(f"{self.path}:{n}: damaged record (joints)")
+            self.records[i] = {"q": q, "elapsed_s": float(rec.get("elapsed_s", 0.0))}
+
+    def _append(self, obj: dict[str, Any]) -> None:
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(obj) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def add(self, pose: int, q: F64, elapsed_s: float) -> None:
+        self._append(
+            {"pose": pose, "q_deg": np.degrees(q).tolist(), "elapsed_s": round(elapsed_s, 3)}
+        )
+        self.records[pose] = {"q": q, "elapsed_s": elapsed_s}
+
+
+# ------------------------------------------------------------------------------ measuring
+
+
+def measure_pose(machine: Machine, s: CalibrateSettings, p: PlannedPose) -> F64:
+    """The five touches of a pose: ``(5, 6)`` joints (rad) at each measuring trigger. A joint
+    move takes the ball, turned to the pose, to its point well outside the sphere on the pole;
+    it goes in to the pole's waiting point, and touches each point along its normal from
+    there (straight chords, outside the sphere)."""
+    safe, pole, starts, ends = _route(s, p)
+    if p.lift_mm:
+        up = np.array([0.0, 0.0, p.lift_mm])
+        machine.move(machine.position() + up, TRAVEL_SPEED_MM_S)
+        machine.set_orientation(p.rotation, p.branch)
+        machine.travel(safe + up, TRAVEL_SPEED_MM_S)
+        machine.move(safe, TRAVEL_SPEED_MM_S)
+    else:
+        machine.set_orientation(p.rotation, p.branch)
+        machine.travel(safe, TRAVEL_SPEED_MM_S)
+    machine.move(pole, TRAVEL_SPEED_MM_S)
+    qs = []
+    for n, start, end in zip(p.normals, starts, ends, strict=True):
+        machine.move(start, TRAVEL_SPEED_MM_S)
+        try:
+            touch(machine, end, -n, s.cycle)
+        except ProbeMissed as exc:
+            name = s.plan.artefacts[p.artefact].name
+            raise AracmmError(
+                f"{exc}: sphere {name!r} is not where the plan says (the searches reach"
+                f" {OVERTRAVEL_MM:g} mm past its nominal surface)"
+            ) from None
+        qs.append(machine.contact_joints())
+        leave(machine, start, TRAVEL_SPEED_MM_S)
+        machine.move(pole, TRAVEL_SPEED_MM_S)
+    machine.move(safe, TRAVEL_SPEED_MM_S)
+    return np.array(qs)
+
+
+def measure_poses(
+    machine: Machine,
+    s: CalibrateSettings,
+    planned: CalibrationPlanned,
+    journal: CalibrationJournal | None = None,
+    progress: ProgressFn | None = None,
+) -> tuple[F64, float]:
+    """Every planned pose not in the journal: ``(joints (P, 5, 6) rad, arm time s)``."""
+    t0 = machine.elapsed_s()
+    out = np.zeros((len(planned.poses), TOUCHES_PER_POSE, 6))
+    spent = 0.0
+    for i, p in enumerate(planned.poses):
+        if journal is not None and i in journal.records:
+            out[i] = journal.records[i]["q"]
+            spent = max(spent, journal.records[i]["elapsed_s"])
+            continue
+        out[i] = measure_pose(machine, s, p)
+        if journal is not None:
+            journal.add(i, out[i], spent + machine.elapsed_s() - t0)
+        if progress is not None:
+            progress(i + 1, len(planned.poses), s.plan.artefacts[p.artefact].name)
+    return out, spent + machine.elapsed_s() - t0
+
+
+# ------------------------------------------------------------------------------ identifying
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """Residuals of the held-out touches (``|p - c| - (R + r)``, mm) with a model, the
+    centres being the identification's (fitted anew for the nominal model)."""
+
+    rms_mm: float
+    max_mm: float
+    touches: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"rms_mm": self.rms_mm, "max_mm": self.max_mm, "touches": self.touches}
+
+
+@dataclass(frozen=True)
+class CalibrationRun:
+    """:func:`run_calibration`'s answer: the identification, the held-out residuals before
+    (nominal model) and after, the arm time, and the ``[calibration]`` table to write."""
+
+    identification: ident.CalibrationResult
+    before: HeldOut
+    after: HeldOut
+    identification_before: HeldOut
+    arm_time_s: float
+    poses: int
+    heldout_poses: int
+    calibration: Calibration
+    planned: CalibrationPlanned
+
+    def summary(self) -> str:
+        """The human-readable report."""
+        r = self.identification
+        lines = [
+            f"{self.poses} poses + {self.heldout_poses} held out, {r.residuals_mm.shape[0]}"
+            f" touches used, {self.arm_time_s / 60:.1f} min of arm time",
+            f"identified {len(r.identified)} parameters (condition {r.condition:.3g}); left at"
+            f" nominal: {len(r.dropped)}",
+            f"touch residuals, identification poses: {self.identification_before.rms_mm:.4f}"
+            f" -> {r.rms_mm:.4f} mm RMS (max {self.identification_before.max_mm:.4f} ->"
+            f" {r.max_mm:.4f})",
+            f"touch residuals, held-out poses:       {self.before.rms_mm:.4f} ->"
+            f" {self.after.rms_mm:.4f} mm RMS (max {self.before.max_mm:.4f} ->"
+            f" {self.after.max_mm:.4f})",
+        ]
+        if np.isfinite(r.datum_rms_mm):
+            lines.append(
+                f"artefact centres against the plan's positions: {r.datum_rms_mm:.4f} mm RMS"
+            )
+        if r.bar_errors_mm.size:
+            lines.append(
+                f"ball bar lengths: max |error| {float(np.abs(r.bar_errors_mm).max()):.4f} mm"
+            )
+        lines.append(f"effective probe radius {r.probe_radius_mm:.4f} mm")
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "poses": self.poses,
+            "heldout_poses": self.heldout_poses,
+            "arm_time_s": round(self.arm_time_s, 1),
+            "observability_o1": self.planned.o1,
+            "identification": self.identification.to_dict(),
+            "residuals_identification_nominal": self.identification_before.to_dict(),
+            "residuals_identification_calibrated": {
+                "rms_mm": self.identification.rms_mm,
+                "max_mm": self.identification.max_mm,
+                "touches": int(self.identification.residuals_mm.shape[0]),
+            },
+            "heldout_nominal": self.before.to_dict(),
+            "heldout_calibrated": self.after.to_dict(),
+        }
+
+
+def _touches(planned: CalibrationPlanned, q: F64, kind: str) -> ident.Touches:
+    sel = [i for i, p in enumerate(planned.poses) if p.kind == kind]
+    art = np.repeat([planned.poses[i].artefact for i in sel], TOUCHES_PER_POSE)
+    return ident.Touches(art, q[sel].reshape(-1, 6))
+
+
+def _residuals(
+    kin: K.Kinematics,
+    params: CM.CalibrationParams,
+    t: ident.Touches,
+    centres: F64,
+    radii: F64,
+    r: float,
+) -> HeldOut:
+    d = np.linalg.norm(CM.ball(kin, params, t.q) - centres[t.artefact], axis=1)
+    res = d - (radii[t.artefact] + r)
+    return HeldOut(float(np.sqrt(np.mean(res**2))), float(np.max(np.abs(res))), len(t))
+
+
+def _fit_centres(p: F64, artefact: NDArray[np.int64], radii: F64, r: float, n: int) -> F64:
+    """Each sphere's centre fitted (its radius known) to ball centres ``p`` ``(M, 3)``."""
+    from scipy.optimize import least_squares
+
+    from aracmm.fitting import FitError, fit_sphere
+
+    out = np.full((n, 3), np.nan)
+    for k in range(n):
+        pk = p[artefact == k]
+        if len(pk) < 4:
+            continue
+        rr = radii[k] + r
+        try:  # start from the free fit: the touches cover only a cap of the sphere
+            c0 = fit_sphere(pk).center
+        except FitError:
+            continue
+        sol = least_squares(lambda c, pk=pk, rr=rr: np.linalg.norm(pk - c, axis=1) - rr, c0)
+        out[k] = sol.x
+    return out
+
+
+def identify_calibration(
+    s: CalibrateSettings, planned: CalibrationPlanned, q: F64, arm_time_s: float
+) -> CalibrationRun:
+    """Identify on the identification poses, validate on the held-out ones (pure)."""
+    kin, plan, r = _kin(s.model), s.plan, s.tip_radius_mm
+    art = ident.Artefacts(
+        plan.radii,
+        plan.centers if plan.datum else None,
+        tuple((b.a, b.b, b.length_mm) for b in plan.bars),
+    )
+    t_id = _touches(planned, q, "id")
+    t_ho = _touches(planned, q, "heldout")
+    res = ident.identify(
+        kin, t_id, art, probe_radius_mm=r, noise_mm=TOUCH_NOISE_MM,
+        fit_probe_radius=bool(plan.bars), prior_mm=PRIOR_MM,
+    )  # fmt: skip
+    nominal = CM.CalibrationParams.nominal()
+    cn = _fit_centres(K.fk(kin, t_id.q)[:, :3, 3], t_id.artefact, plan.radii, r, art.count)
+    before = _residuals(kin, nominal, t_ho, cn, plan.radii, r)
+    after = _residuals(kin, res.params, t_ho, res.centres_mm, plan.radii, res.probe_radius_mm)
+    id_before = _residuals(kin, nominal, t_id, cn, plan.radii, r)
+    d = res.params.to_dict()
+    ref = plan.reference
+    cal = Calibration(
+        base_mm=tuple(d["base_mm"]),
+        base_deg=tuple(d["base_deg"]),
+        joints=tuple(
+            (j["dtheta_deg"], j["dd_mm"], j["da_mm"], j["dalpha_deg"], j["dbeta_deg"])
+            for j in d["joints"]
+        ),
+        tool_mm=tuple(d["tool_mm"]),
+        date=time.strftime("%Y-%m-%dT%H:%M:%S"),
+        reference_center_mm=tuple(float(x) for x in res.centres_mm[ref]),  # type: ignore[arg-type]
+        reference_diameter_mm=plan.artefacts[ref].diameter_mm,
+        heldout_rms_mm=after.rms_mm,
+        heldout_max_mm=after.max_mm,
+        condition_number=res.condition,
+    )
+    return CalibrationRun(
+        res, before, after, id_before, arm_time_s, planned.count("id"), planned.count("heldout"),
+        cal, planned,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class CalibrationCheck:
+    """``--check``: the held-out poses measured again with the model as it is; each sphere's
+    centre fitted to them (its radius known), and the touches' residuals about it."""
+
+    residuals: HeldOut
+    centres_mm: F64
+    arm_time_s: float
+    poses: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "poses": self.poses,
+            "arm_time_s": round(self.arm_time_s, 1),
+            "residuals": self.residuals.to_dict(),
+            "centres_mm": self.centres_mm.tolist(),
+        }
+
+    def summary(self) -> str:
+        return (
+            f"{self.poses} held-out poses ({self.arm_time_s / 60:.1f} min): touch residuals"
+            f" {self.residuals.rms_mm:.4f} mm RMS, max {self.residuals.max_mm:.4f} mm"
+        )
+
+
+def check_calibration(
+    s: CalibrateSettings, planned: CalibrationPlanned, q: F64, arm_time_s: float
+) -> CalibrationCheck:
+    """How well the model as it is (its calibration, if any) explains touches it did not see."""
+    from aracmm.machine import calibration_params
+
+    kin, plan, r = _kin(s.model), s.plan, s.tip_radius_mm
+    t = _touches(planned, q, "heldout")
+    params = calibration_params(s.model) or CM.CalibrationParams.nominal()
+    balls = CM.ball(kin, params, t.q)
+    centres = _fit_centres(balls, t.artefact, plan.radii, r, len(plan.artefacts))
+    res = _residuals(kin, params, t, centres, plan.radii, r)
+    return CalibrationCheck(res, centres, arm_time_s, planned.count("heldout"))
+
+
+def run_calibration(
+    machine: Machine,
+    s: CalibrateSettings,
+    planned: CalibrationPlanned | None = None,
+    journal: CalibrationJournal | None = None,
+    progress: ProgressFn | None = None,
+) -> CalibrationRun:
+    """Plan (unless given), measure (journaled), identify and validate."""
+    planned = planned if planned is not None else plan_calibration(s)
+    q, arm_time = measure_poses(machine, s, planned, journal, progress)
+    return identify_calibration(s, planned, q, arm_time)
+
+
+# ------------------------------------------------------------------------------ re-zeroing
+
+
+@dataclass(frozen=True)
+class RezeroRun:
+    """:func:`run_rezero`'s answer and the updated ``[calibration]`` table."""
+
+    result: ident.RezeroResult
+    calibration: Calibration
+    poses: int
+    arm_time_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "poses": self.poses,
+            "arm_time_s": round(self.arm_time_s, 1),
+            **self.result.to_dict(),
+        }
+
+
+def rezero_settings(model: ArmModel, tip_radius_mm: float) -> CalibrateSettings:
+    """Settings whose plan is the one reference sphere the model's calibration measured."""
+    from aracmm.calibration.planfile import Artefact
+
+    cal = model.calibration
+    if cal is None or cal.reference_center_mm is None or cal.reference_diameter_mm is None:
+        raise CalibrationPlanError(
+            f"{model.source}: no calibration with a reference sphere to re-zero on; run"
+            " aracmm calibrate --write first"
+        )
+    ref = Artefact("reference", cal.reference_center_mm, cal.reference_diameter_mm, True)
+    plan = CalibrationPlan(model.source, (ref,), (), 0, 0, True, 5.0, 1)
+    return CalibrateSettings(model, plan, tip_radius_mm)
+
+
+def plan_rezero(s: CalibrateSettings, count: int = 6) -> CalibrationPlanned:
+    """``count`` poses on the reference sphere (:func:`rezero_settings`), chosen for the
+    observability of the joint zeros."""
+    kin, r = _kin(s.model), s.tip_radius_mm
+    a = s.plan.artefacts[0]
+    cands = candidate_poses(kin, a.center_mm, a.diameter_mm / 2.0, r)
+    cands = cands.take(np.nonzero(_routes_reachable(s, cands))[0])
+    names = tuple(f"J{j}.dtheta" for j in range(1, 6))
+    if len(cands) < count:
+        raise CalibrationPlanError(
+            f"the reference sphere at {list(a.center_mm)} is reachable from {len(cands)} poses only"
+        )
+    sel = select_poses(kin, cands, count, names=names, min_per_artefact=0)
+    poses = _clear_hops(s, [_planned(cands, int(i), "id") for i in sel.index])
+    return CalibrationPlanned(tuple(poses), names, sel.condition, sel.o1, len(cands))
+
+
+def run_rezero(
+    machine: Machine,
+    s: CalibrateSettings,
+    planned: CalibrationPlanned,
+    progress: ProgressFn | None = None,
+) -> RezeroRun:
+    """Touch the reference sphere and re-identify J1..J5's zeros (J6's cannot be seen with
+    the ball on its axis); the rest of the calibration stays."""
+    cal = s.model.calibration
+    assert cal is not None and cal.reference_center_mm is not None
+    assert cal.reference_diameter_mm is not None
+    q, arm_time = measure_poses(machine, s, planned, None, progress)
+    t = ident.Touches(
+        np.zeros(len(planned.poses) * TOUCHES_PER_POSE, dtype=np.int64), q.reshape(-1, 6)
+    )
+    params = CM.CalibrationParams.from_dict(cal.params_dict())
+    res = ident.rezero(
+        _kin(s.model), params, t, np.array([cal.reference_center_mm]),
+        np.array([cal.reference_diameter_mm / 2.0]), probe_radius_mm=s.tip_radius_mm,
+        joints=(0, 1, 2, 3, 4),
+    )  # fmt: skip
+    d = res.params.to_dict()
+    new = Calibration(
+        base_mm=cal.base_mm,
+        base_deg=cal.base_deg,
+        joints=tuple(
+            (j["dtheta_deg"], j["dd_mm"], j["da_mm"], j["dalpha_deg"], j["dbeta_deg"])
+            for j in d["joints"]
+        ),
+        tool_mm=cal.tool_mm,
+        date=cal.date,
+        reference_center_mm=cal.reference_center_mm,
+        reference_diameter_mm=cal.reference_diameter_mm,
+        heldout_rms_mm=cal.heldout_rms_mm,
+        heldout_max_mm=cal.heldout_max_mm,
+        condition_number=cal.condition_number,
+    )
+    return RezeroRun(res, new, len(planned.poses), arm_time)
+
+
+def estimate_arm_time_s(s: CalibrateSettings, planned: CalibrationPlanned) -> float:
+    """Arm time of the measurement (s), from the motion planner's time law (nothing moves):
+    the travel and the touches as planned, each search taken to the nominal surface."""
+    from aracmm.machine import EstimatingMachine
+    from aracmm.motion import MoveRefusedError
+
+    kin = _kin(s.model)
+    m = EstimatingMachine(s.model, np.array([0.0, 0.0, -1.0]), kin.q_rest, 0.0, s.tip_radius_mm)
+
+    def go(target: F64) -> None:  # the arm falls back to joint moves where a line cannot be
+        try:
+            m.move(target, TRAVEL_SPEED_MM_S)
+        except MoveRefusedError:
+            m.travel(target, TRAVEL_SPEED_MM_S)
+
+    c = s.cycle
+    # per touch: the search over the standoff at the fast speed, the back-off and the
+    # measuring touch, and about 0.4 s of starts and stops
+    per_touch = STANDOFF_MM / c.fast_speed + 2 * c.backoff / c.touch_speed + 0.4
+    total = 0.0
+    for p in planned.poses:
+        safe, pole, starts, _ = _route(s, p)
+        m.set_orientation(p.rotation, p.branch)
+        m.travel(safe, TRAVEL_SPEED_MM_S)
+        go(pole)
+        for start in starts:
+            go(start)
+            total += per_touch
+            go(pole)
+        go(safe)
+    return total + m.elapsed_s()
+
+
+__all__ = [
+    "CalibrateSettings",
+    "CalibrationCheck",
+    "CalibrationJournal",
+    "CalibrationPlanError",
+    "CalibrationPlanned",
+    "CalibrationRun",
+    "RezeroRun",
+    "check_calibration",
+    "estimate_arm_time_s",
+    "identify_calibration",
+    "measure_poses",
+    "plan_calibration",
+    "plan_digest",
+    "plan_rezero",
+    "rezero_settings",
+    "run_calibration",
+    "run_rezero",
+]

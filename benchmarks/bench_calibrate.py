@@ -1,0 +1,161 @@
+"""Kinematic calibration on the simulator: how close the calibrated model is to the true arm,
+what it does to the ball bar, and what it costs.
+
+1. Geometric errors only (the realistic arm's DH errors, the probe's noise; no backlash,
+   compliance, pre-travel or homing jitter): calibrate on the calibration world, then the
+   calibrated and the nominal model against the simulator's true arm at 200 random
+   configurations of the measuring kind (probe within 35 deg of down, ball in the volume).
+2. Realistic preset, seed 1, and as-built, seed 1: the ball bar (20 positions) with the nominal
+   model and with the calibrated one, each after a homing of its own (not the calibration's).
+3. IK on the calibrated model, batched (picked branch).
+
+Baseline and candidate run in the same process (nominal vs calibrated); medians where
+repeated. Ends with one JSON line. Run: python benchmarks/bench_calibrate.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from aracmm import kinematics as K
+from aracmm.calibration import identify as ident
+from aracmm.calibration import model as CM
+from aracmm.calibration.planfile import load_plan
+from aracmm.config import data_path, load_model, write_calibration
+from aracmm.machine import machine_session
+from aracmm.procedures import calibrate as C
+
+ROOT = Path(__file__).resolve().parent.parent
+PLAN = ROOT / "examples" / "calibration" / "plan.toml"
+POSITIONS = ROOT / "examples" / "ballbar" / "positions.csv"
+
+#: The realistic preset with every term but the geometry and the probe's noise switched off.
+GEOMETRIC_OVERRIDES = """
+[error_overrides]
+backlash_deg = [0, 0, 0, 0, 0, 0]
+stiffness_nm_per_rad = [inf, inf, inf, inf, inf, inf]
+trigger_force_n = 0
+pretravel_axial_mm = 0
+pretravel_lateral_mm = 0
+lobing_mm = 0
+trigger_delay_s = 0
+homing_jitter_steps = 0
+"""
+
+
+def geometric_world(folder: Path) -> Path:
+    text = data_path("sim", "calibration.toml").read_text()
+    text = text.replace('errors = "ideal"', 'errors = "realistic"') + GEOMETRIC_OVERRIDES
+    p = folder / "calibration_geometric.toml"
+    p.write_text(text)
+    return p
+
+
+def measuring_configurations(kin: K.Kinematics, n: int, seed: int) -> np.ndarray:
+    q = ident.random_configurations(kin, 50 * n, seed)
+    t = K.fk(kin, q)
+    p = t[:, :3, 3]
+    r = np.hypot(p[:, 0], p[:, 1])
+    keep = (-t[:, 2, 2] > np.cos(np.radians(35))) & (p[:, 2] > 10) & (p[:, 2] < 300)
+    keep &= (r > 180) & (r < 520)
+    return q[keep][:n]
+
+
+def calibrate(port: str, model_path: Path, plan_path: Path) -> tuple[C.CalibrationRun, object]:
+    model = load_model(model_path)
+    s = C.CalibrateSettings(model, load_plan(plan_path), model.probe.effective_tip_radius_mm)
+    planned = C.plan_calibration(s)
+    with machine_session(port, model) as m:
+        q, arm_time = C.measure_poses(m, s, planned)
+        true_arm = m.arm.transport.serial_port.board.true_arm  # the truth: benchmark only
+    return C.identify_calibration(s, planned, q, arm_time), true_arm
+
+
+def ballbar_max_e(port: str, config: Path) -> float:
+    out = subprocess.run(
+        [sys.executable, "-m", "aracmm", "asme-test", "volumetric", "--positions",
+         str(POSITIONS), "--length", "200", "--diameter", "15", "--mpe", "0.5", "--port", port,
+         "--config", str(config), "--json"],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    d = json.loads(out.stdout)
+    return float(d["max_abs_error"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="geometric case and IK only")
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="bench_calibrate_"))
+    base = tmp / "ar3.toml"
+    shutil.copy(data_path("ar3.toml"), base)
+    kin = load_model(base).kinematics
+    figures: dict[str, float] = {}
+
+    t0 = time.perf_counter()
+    world = geometric_world(tmp)
+    run, true_arm = calibrate(f"sim://?world={world}&seed=1&homing_seed=1", base, PLAN)
+    wall = time.perf_counter() - t0
+    q = measuring_configurations(kin, 200, 7)
+    steps = K.angles_to_steps(kin, q)
+    qs = K.steps_to_angles(kin, steps)
+    truth = true_arm.tool_poses(true_arm.joint_angles(steps))[:, :3, 3]
+    e_cal = np.linalg.norm(CM.ball(kin, run.identification.params, qs) - truth, axis=1)
+    e_nom = np.linalg.norm(K.fk(kin, qs)[:, :3, 3] - truth, axis=1)
+    print(f"geometric errors only: nominal {np.sqrt(np.mean(e_nom**2)):.4f} mm RMS"
+          f" (max {e_nom.max():.4f}), calibrated {np.sqrt(np.mean(e_cal**2)):.4f} mm RMS"
+          f" (max {e_cal.max():.4f}); {run.arm_time_s:.0f} s arm, {wall:.1f} s wall")  # fmt: skip
+    figures.update(
+        heldout_rms_mm=round(float(np.sqrt(np.mean(e_cal**2))), 4),
+        heldout_max_mm=round(float(e_cal.max()), 4),
+        nominal_rms_mm=round(float(np.sqrt(np.mean(e_nom**2))), 4),
+        condition_number=float(f"{run.identification.condition:.4g}"),
+        arm_time_s=round(run.arm_time_s, 1),
+        wall_s=round(wall, 1),
+    )
+
+    if not args.quick:
+        for preset, key in (("realistic", ""), ("as-built", "asbuilt_")):
+            cal_cfg = tmp / f"ar3_{preset}.toml"
+            shutil.copy(base, cal_cfg)
+            port = f"sim://?world=calibration&errors={preset}&seed=1&homing_seed=1"
+            run, _ = calibrate(port, base, PLAN)
+            write_calibration(cal_cfg, run.calibration)
+            bar = f"sim://?world=ballbar&errors={preset}&seed=1&homing_seed=2"
+            before, after = ballbar_max_e(bar, base), ballbar_max_e(bar, cal_cfg)
+            print(f"{preset}, seed 1: ball bar max |e| {before:.4f} -> {after:.4f} mm")
+            figures[f"{key}ballbar_max_e_before_mm"] = round(before, 4)
+            figures[f"{key}ballbar_max_e_after_mm"] = round(after, 4)
+
+    params = run.identification.params
+    poses = K.fk(kin, ident.random_configurations(kin, 100_000, 3))
+    rates = []
+    for _ in range(3):
+        t = time.perf_counter()
+        res = CM.ik(kin, params, poses, all_branches=False)
+        rates.append(len(poses) / (time.perf_counter() - t))
+    rate = float(np.median(rates))
+    nominal = []
+    for _ in range(3):
+        t = time.perf_counter()
+        K.ik(kin, poses)
+        nominal.append(len(poses) / (time.perf_counter() - t))
+    print(f"IK on the calibrated model: {rate:,.0f} poses/s (nominal closed form"
+          f" {np.median(nominal):,.0f}; ratio {rate / np.median(nominal):.2f}); ok"
+          f" {res.ok.mean():.4f}")  # fmt: skip
+    figures["ik_calibrated_poses_per_s"] = round(rate)
+    shutil.rmtree(tmp, ignore_errors=True)
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()
