@@ -23,6 +23,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -31,6 +32,7 @@ from aracmm.calibration import identify as ident
 from aracmm.calibration import model as CM
 from aracmm.calibration.planfile import load_plan
 from aracmm.config import data_path, load_model, write_calibration
+from aracmm.errors import AracmmError
 from aracmm.machine import machine_session
 from aracmm.procedures import calibrate as C
 
@@ -70,7 +72,7 @@ def measuring_configurations(kin: K.Kinematics, n: int, seed: int) -> np.ndarray
     return q[keep][:n]
 
 
-def calibrate(port: str, model_path: Path, plan_path: Path) -> tuple[C.CalibrationRun, object]:
+def calibrate(port: str, model_path: Path, plan_path: Path) -> tuple[C.CalibrationRun, Any]:
     model = load_model(model_path)
     s = C.CalibrateSettings(model, load_plan(plan_path), model.probe.effective_tip_radius_mm)
     planned = C.plan_calibration(s)
@@ -99,7 +101,7 @@ def main() -> None:
     base = tmp / "ar3.toml"
     shutil.copy(data_path("ar3.toml"), base)
     kin = load_model(base).kinematics
-    figures: dict[str, float] = {}
+    figures: dict[str, float | None] = {}
 
     t0 = time.perf_counter()
     world = geometric_world(tmp)
@@ -128,12 +130,23 @@ def main() -> None:
             cal_cfg = tmp / f"ar3_{preset}.toml"
             shutil.copy(base, cal_cfg)
             port = f"sim://?world=calibration&errors={preset}&seed=1&homing_seed=1"
-            run, _ = calibrate(port, base, PLAN)
-            write_calibration(cal_cfg, run.calibration)
             bar = f"sim://?world=ballbar&errors={preset}&seed=1&homing_seed=2"
-            before, after = ballbar_max_e(bar, base), ballbar_max_e(bar, cal_cfg)
-            print(f"{preset}, seed 1: ball bar max |e| {before:.4f} -> {after:.4f} mm")
-            figures[f"{key}ballbar_max_e_before_mm"] = round(before, 4)
+            try:
+                before = ballbar_max_e(bar, base)
+            except subprocess.CalledProcessError as exc:
+                print(f"{preset}, seed 1: the ball bar with the nominal model failed:"
+                      f" {exc.stderr.strip()}")  # fmt: skip
+                before = None
+            figures[f"{key}ballbar_max_e_before_mm"] = None if before is None else round(before, 4)
+            try:
+                run, _ = calibrate(port, base, PLAN)
+            except AracmmError as exc:  # e.g. the nominal arm misses the artefacts
+                print(f"{preset}, seed 1: calibration failed: {exc}")
+                figures[f"{key}ballbar_max_e_after_mm"] = None
+                continue
+            write_calibration(cal_cfg, run.calibration)
+            after = ballbar_max_e(bar, cal_cfg)
+            print(f"{preset}, seed 1: ball bar max |e| {before} -> {after:.4f} mm")
             figures[f"{key}ballbar_max_e_after_mm"] = round(after, 4)
 
     params = run.identification.params

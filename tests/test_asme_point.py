@@ -46,11 +46,11 @@ def test_ideal_world_centres_within_their_quantization_bound(sphere):
     for row in d["configurations"]:
         rot = np.array(row["rotation"])
         near = np.radians(row["joints_deg"])
-        for t in np.array(row["touches"]):  # each touch: tight, one step event inside at most
+        for t in np.array(row["touches"]):  # each touch: within half a step event
             n = (t - c) / np.linalg.norm(t - c)
             radial = np.linalg.norm(t - c) - (5.0 + 2.0)
             b = touch_bound(KIN, rot, t, n, near)
-            assert -b - FACETING - 1e-3 <= radial <= 1e-3, (row["configuration"], radial, b)
+            assert -b / 2 - FACETING - 1e-3 <= radial <= b / 2 + 1e-3, (row["configuration"], b)
         beta = centre_error_bound(KIN, rot, row["touches"], c, FACETING, near)
         err = np.abs(np.array(row["centre"]) - c)
         assert np.all(err <= beta + 1e-3), (row["configuration"], err, beta)
@@ -79,7 +79,7 @@ def test_tool_offset_qualification_shrinks_the_spin_scatter(tmp_path):
     other angles than the test's) it scatters less than half as much."""
     cfg = tmp_path / "arm.toml"
     shutil.copy(ROOT / "configs" / "ar3.toml", cfg)
-    port = "sim://?world=sphere&errors=realistic&seed=3"
+    port = "sim://?world=sphere&errors=realistic&seed=3&homing_seed=3"
     args = ["asme-test", "point", "--center", "300", "0", "60", "--diameter", "25",
             "--configs", "3", "--config", str(cfg), "--port", port]  # fmt: skip
     before = run(*args)
@@ -269,8 +269,9 @@ def test_find_locates_a_sphere_that_is_not_where_it_was_said():
         t = np.array(p["centre"])
         n = (t - c) / np.linalg.norm(t - c)
         bounds.append(touch_bound(KIN, tf.approach_poses(t[None], (0, 0, -1))[0, :3, :3], t, n))
-        assert -bounds[-1] - 0.015 - 1e-3 <= np.linalg.norm(t - c) - 14.5 <= 1e-3
-    assert -2 * max(bounds) - 0.03 <= s["p_size"] <= 1e-3
+        b = bounds[-1]
+        assert -b / 2 - 0.015 - 1e-3 <= np.linalg.norm(t - c) - 14.5 <= b / 2 + 1e-3
+    assert -max(bounds) - 0.03 <= s["p_size"] <= max(bounds) + 1e-3
 
 
 def test_find_range_and_route():

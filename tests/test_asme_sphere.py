@@ -37,8 +37,8 @@ def test_ideal_world_touches_within_quantization_and_faceting(pattern):
         b = float(np.sum(np.abs(n @ K.jacobian(KIN, q)[0, :3, :]) / KIN.steps_per_rad))
         bounds.append(b)
         radial = np.linalg.norm(c - CENTER) - (12.5 + 2.0)
-        assert -b - FACETING - 1e-3 <= radial <= 1e-3, (row, b)
-    assert -2 * max(bounds) - 2 * FACETING <= d["p_size"] <= 1e-3
+        assert -b / 2 - FACETING - 1e-3 <= radial <= b / 2 + 1e-3, (row, b)
+    assert -max(bounds) - 2 * FACETING <= d["p_size"] <= max(bounds) + 1e-3
     assert d["p_form"] <= max(bounds) + FACETING + 1e-3
 
 

@@ -13,7 +13,7 @@ from aracmm.cli import main_group
 from aracmm.config import load_model, write_probe_qualification
 
 ROOT = Path(__file__).resolve().parent.parent
-PORT = "sim://?world=sphere&errors=realistic&seed=3"
+PORT = "sim://?world=sphere&errors=realistic&seed=3&homing_seed=3"
 SPHERE = ["--center", "300", "0", "60", "--diameter", "25"]
 
 

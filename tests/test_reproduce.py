@@ -83,7 +83,7 @@ def test_tables_have_the_papers_layout(quick):
 
 def test_ideal_sphere_and_point_and_bar_within_quantization(quick):
     _, _, res = quick
-    # Table 2 (25 mm sphere at 300 0 60, faceting 0.014): each touch at most one step inside
+    # Table 2 (25 mm sphere at 300 0 60, faceting 0.014): each touch within half a step
     s = res["table2"]["ideal"]
     c = np.array([300.0, 0.0, 60.0])
     bounds = []
@@ -92,8 +92,8 @@ def test_ideal_sphere_and_point_and_bar_within_quantization(quick):
         n = (t - c) / np.linalg.norm(t - c)
         b = touch_bound(KIN, tf.approach_poses(t[None], DOWN)[0, :3, :3], t, n)
         bounds.append(b)
-        assert -b - 0.015 - 1e-3 <= np.linalg.norm(t - c) - 14.5 <= 1e-3
-    assert -2 * max(bounds) - 0.03 <= s["p_size"] <= 1e-3
+        assert -b / 2 - 0.015 - 1e-3 <= np.linalg.norm(t - c) - 14.5 <= b / 2 + 1e-3
+    assert -max(bounds) - 0.03 <= s["p_size"] <= max(bounds) + 1e-3
     # Table 3: every configuration's centre within its bound
     centres = {"120": [91.925, -77.135, 250.0], "300": [300.0, 0.0, 160.0],
                "500": [409.576, 286.788, 60.0]}  # fmt: skip

@@ -100,6 +100,9 @@ class FakeMachine:
     def joints(self):
         return np.zeros(6)
 
+    def contact_joints(self):
+        return np.zeros(6)
+
     def set_orientation(self, rotation, branch=None):
         pass
 

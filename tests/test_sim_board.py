@@ -156,7 +156,7 @@ def test_virtual_clock_and_bresenham_steps():
 
 
 def test_hard_probe_loses_steps_in_the_realistic_world():
-    arm = _homed_arm("sim://?world=table&errors=realistic&seed=3")
+    arm = _homed_arm("sim://?world=table&errors=realistic&seed=3&homing_seed=3")
     board = arm.port.board  # type: ignore[attr-defined]
 
     def pose(z):
