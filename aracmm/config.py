@@ -591,23 +591,28 @@ def default_config_path() -> Path:
     return data_path(DEFAULT_CONFIG_NAME)
 
 
-def load_model(path: str | os.PathLike[str] | None = None) -> ArmModel:
-    """Load and validate an arm model from a TOML file (default: :func:`default_config_path`)."""
-    p = Path(path) if path is not None else default_config_path()
-    shown = str(p)
+def read_toml(path: Path, missing: str) -> dict[str, Any]:
+    """A TOML file's table; a problem is one :class:`ConfigError` line (``missing``: what to
+    say when the file does not exist)."""
+    shown = str(path)
     try:
-        raw = p.read_bytes()
+        raw = path.read_bytes()
     except FileNotFoundError:
-        raise ConfigError(f"{shown}: no such config file (pass --config FILE)") from None
+        raise ConfigError(f"{shown}: {missing}") from None
     except OSError as exc:
         raise ConfigError(f"{shown}: cannot read: {exc.strerror or exc}") from None
     try:
-        data = tomllib.loads(raw.decode("utf-8"))
+        return tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError:
         raise ConfigError(f"{shown}: not a text file (expected TOML)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{shown}: TOML syntax error: {exc}") from None
-    return parse_model(data, shown)
+
+
+def load_model(path: str | os.PathLike[str] | None = None) -> ArmModel:
+    """Load and validate an arm model from a TOML file (default: :func:`default_config_path`)."""
+    p = Path(path) if path is not None else default_config_path()
+    return parse_model(read_toml(p, "no such config file (pass --config FILE)"), str(p))
 
 
 def write_probe_qualification(

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -433,7 +433,7 @@ def identify(
         )
     names_all = tuple(candidates)
     idx_all = np.array([M.param_index(n) for n in names_all], dtype=np.intp)
-    prob = _Problem(
+    prob_all = _Problem(
         kin,
         p0,
         names_all,
@@ -446,6 +446,7 @@ def identify(
         prior_mm,
         noise_mm,
     )
+    prob = prob_all
     c0 = _start_centres(kin, p0, touches, n_k)
     x0 = np.concatenate(
         [np.zeros(len(names_all)), c0.ravel(), [probe_radius_mm] if fit_probe_radius else []]
@@ -456,19 +457,7 @@ def identify(
         jac0[:, :k_all], names_all, nuisance=jac0[:, k_all:], rel_tol=rel_tol
     )
     names = tuple(names_all[i] for i in kept)
-    prob = _Problem(
-        kin,
-        p0,
-        names,
-        idx_all[kept],
-        touches,
-        artefacts,
-        fit_probe_radius,
-        probe_radius_mm,
-        noise_mm / bar_sigma_mm,
-        prior_mm,
-        noise_mm,
-    )
+    prob = replace(prob_all, names=names, idx=idx_all[kept])
     n_unknown = len(names) + 3 * n_k + int(fit_probe_radius)
     n_res = len(touches) + len(artefacts.bars)
     if n_res <= n_unknown + 2:
@@ -491,19 +480,6 @@ def identify(
     # the J6 axis makes J5's offsets observable): select again there and refit if it changed
     x_all = np.concatenate([np.zeros(k_all), sol.x[len(names) :]])
     x_all[np.asarray(kept, dtype=np.intp)] = sol.x[: len(names)]
-    prob_all = _Problem(
-        kin,
-        p0,
-        names_all,
-        idx_all,
-        touches,
-        artefacts,
-        fit_probe_radius,
-        probe_radius_mm,
-        noise_mm / bar_sigma_mm,
-        prior_mm,
-        noise_mm,
-    )
     jac1 = prob_all.jacobian(x_all) * prob_all.scales()
     kept2, dropped2 = select_subset(
         jac1[:, :k_all], names_all, nuisance=jac1[:, k_all:], rel_tol=rel_tol
@@ -511,19 +487,7 @@ def identify(
     if kept2 != kept:
         kept, dropped = kept2, dropped2
         names = tuple(names_all[i] for i in kept)
-        prob = _Problem(
-            kin,
-            p0,
-            names,
-            idx_all[kept],
-            touches,
-            artefacts,
-            fit_probe_radius,
-            probe_radius_mm,
-            noise_mm / bar_sigma_mm,
-            prior_mm,
-            noise_mm,
-        )
+        prob = replace(prob_all, names=names, idx=idx_all[kept])
         scales = prob.scales()
         x1 = np.concatenate([x_all[np.asarray(kept, dtype=np.intp)], x_all[k_all:]])
         kw = {"jac": prob.jacobian, "x_scale": 1.0 / scales, "method": "trf"}
@@ -552,19 +516,7 @@ def identify(
     if outliers.size:
         keep = np.ones(len(touches), dtype=bool)
         keep[outliers] = False
-        prob_in = _Problem(
-            kin,
-            p0,
-            names,
-            idx_all[kept],
-            Touches(touches.artefact[keep], touches.q[keep]),
-            artefacts,
-            fit_probe_radius,
-            probe_radius_mm,
-            noise_mm / bar_sigma_mm,
-            prior_mm,
-            noise_mm,
-        )
+        prob_in = replace(prob, touches=Touches(touches.artefact[keep], touches.q[keep]))
     else:
         prob_in = prob
     kw = {**kw, "jac": prob_in.jacobian}  # the refit's own problem (without the outliers)

@@ -26,7 +26,6 @@ the file, the key and what is wrong.
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,7 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from aracmm.config import TomlTable
+from aracmm.config import TomlTable, read_toml
 from aracmm.errors import ConfigError
 
 F64 = NDArray[np.float64]
@@ -160,14 +159,4 @@ def parse_plan(data: dict[str, Any], source: str) -> CalibrationPlan:
 def load_plan(path: str | Path) -> CalibrationPlan:
     """Read and validate a plan file."""
     p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such calibration plan") from None
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from None
-    try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{p}: not a valid TOML plan: {exc}") from None
-    return parse_plan(data, str(p))
+    return parse_plan(read_toml(p, "no such calibration plan"), str(p))
