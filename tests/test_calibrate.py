@@ -280,6 +280,9 @@ def test_calibrate_command(tmp_path: Path) -> None:
     bad.write_text(PLAN.read_text().replace("poses = 48", "poses = 3"))
     r = runner.invoke(main_group, ["calibrate", "--plan", str(bad), "--config", str(cfg)])
     assert r.exit_code == 2 and "poses: must be between 12 and 1000" in r.output
+    bad.write_text(PLAN.read_text().replace("poses = 48", "poses = 20"))
+    r = runner.invoke(main_group, ["calibrate", "--plan", str(bad), "--config", str(cfg)])
+    assert r.exit_code == 2 and "each sphere needs at least 3, ask for 27" in r.output
     r = runner.invoke(main_group, ["calibrate", "--rezero", "--config", str(cfg)])
     assert r.exit_code == 2 and "no calibration with a reference sphere" in r.output
     before = cfg.read_text()
@@ -307,3 +310,27 @@ def test_calibrate_command(tmp_path: Path) -> None:
     assert r.exit_code == 0, r.output
     z = json.loads(r.output)
     assert z["rms_mm"] <= z["rms_before_mm"] and z["joints"] == [1, 2, 3, 4, 5]
+
+
+def test_find_measures_a_sphere_that_is_not_where_the_plan_says(tmp_path: Path) -> None:
+    """The reference sphere 4 mm from where the plan says: refused without --find (the
+    searches reach 3 mm past the nominal surface), found and measured with it."""
+    text = PLAN.read_text().replace(
+        "center_mm = [330.000000, -20.000000, 110.000000]",
+        "center_mm = [334.000000, -20.000000, 110.000000]",
+    )
+    text = text.replace("datum = true", "datum = false")  # these positions are not the frame
+    plan = tmp_path / "plan.toml"
+    plan.write_text(text.replace("poses = 48", "poses = 27").replace("heldout = 12", "heldout = 4"))
+    cfg = tmp_path / "arm.toml"
+    shutil.copy(data_path("ar3.toml"), cfg)
+    args = ["calibrate", "--plan", str(plan), "--config", str(cfg), "--json", "--port",
+            "sim://?world=calibration"]  # fmt: skip
+    r = CliRunner().invoke(main_group, [*args, "--journal", str(tmp_path / "a.jsonl")])
+    assert r.exit_code == 2 and "is not where the plan says" in r.output and "--find" in r.output
+    r = CliRunner().invoke(main_group, [*args, "--find", "--journal", str(tmp_path / "b.jsonl")])
+    assert r.exit_code == 0, r.output
+    centre = json.loads(r.output)["identification"]["centres_mm"][0]
+    # the real one, not the plan's 4 mm off (without the datum the frame is the nominal base
+    # held fixed, so the centre carries the fit's gauge uncertainty: tenths of a millimetre)
+    assert np.linalg.norm(np.array(centre) - [330.0, -20.0, 110.0]) < 0.5

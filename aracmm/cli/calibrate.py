@@ -52,6 +52,11 @@ def _progress(enabled: bool) -> Any:
     is_flag=True,
     help="Re-identify only the joint zeros on the reference sphere (after a homing).",
 )
+@click.option(
+    "--find",
+    is_flag=True,
+    help="Find every sphere first (long searches): for an arm whose model is millimetres off.",
+)
 @click.option("--dry-run", is_flag=True, help="Plan, check and estimate; move nothing.")
 @click.option(
     "--journal",
@@ -85,7 +90,7 @@ def calibrate_cmd(**o: Any) -> None:
     if o["plan_path"] is None:
         raise AracmmError("calibrate needs --plan FILE (or --rezero)")
     plan = load_plan(o["plan_path"])
-    settings = C.CalibrateSettings(model, plan, r)
+    settings = C.CalibrateSettings(model, plan, r, find=o["find"])
     planned = C.plan_calibration(settings)
     if o["check"]:
         planned = C.CalibrationPlanned(

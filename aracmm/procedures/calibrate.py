@@ -47,6 +47,8 @@ F64 = NDArray[np.float64]
 #: Where each touch's search starts outside the sphere and how far past it it may go (mm).
 STANDOFF_MM = 3.0
 OVERTRAVEL_MM = 3.0
+#: With ``find``, the first pose on each sphere searches this much farther (mm).
+FIND_MARGIN_MM = 8.0
 #: The double touch backs off this far (mm): lateral and tilted touches reverse several joints,
 #: whose backlash (a few hundredths of a degree each) eats into a 0.5 mm back-off.
 BACKOFF_MM = 1.0
@@ -86,6 +88,8 @@ class CalibrateSettings:
     plan: CalibrationPlan
     tip_radius_mm: float
     cycle: ProbeCycle = field(default_factory=lambda: ProbeCycle(backoff=BACKOFF_MM))
+    #: find every sphere first (long searches, probe down): for an arm millimetres off
+    find: bool = False
 
 
 @dataclass(frozen=True)
@@ -137,6 +141,12 @@ def plan_calibration(s: CalibrateSettings) -> CalibrationPlanned:
                 f" {len(p)} poses only; move it where the arm can touch it from several"
                 " orientations (closer, or higher)"
             )
+    if plan.poses < 3 * len(plan.artefacts):
+        raise CalibrationPlanError(
+            f"{plan.source}: poses: {plan.poses} identification poses for"
+            f" {len(plan.artefacts)} spheres; each sphere needs at least 3, ask for"
+            f" {3 * len(plan.artefacts)} or more"
+        )
     cands = Poses.concat(parts)
     cands = cands.take(np.nonzero(_routes_reachable(s, cands))[0])
     need = plan.poses + plan.heldout
@@ -243,15 +253,20 @@ def _planned(c: Poses, i: int, kind: str) -> PlannedPose:
     )  # fmt: skip
 
 
-def _route(s: CalibrateSettings, p: PlannedPose) -> tuple[F64, F64, F64, F64]:
+def _route(
+    s: CalibrateSettings, p: PlannedPose, shift: F64 | None = None, margin: float = 0.0
+) -> tuple[F64, F64, F64, F64]:
     """``(safe, pole, starts (5, 3), ends (5, 3))``: the points well outside the sphere and
-    just outside it on the pole, and each touch's search start and end."""
+    just outside it on the pole, and each touch's search start and end (around the sphere's
+    centre, moved by ``shift`` mm: where the arm found it); ``margin`` (mm) widens the waiting
+    points and the searches, for a sphere that may be that far from where it is said to be."""
     a = s.plan.artefacts[p.artefact]
-    c = np.asarray(a.center_mm, dtype=float)
+    c = np.asarray(a.center_mm, dtype=float) + (0.0 if shift is None else shift)
     rr = a.diameter_mm / 2.0 + s.tip_radius_mm
-    pole = c + (rr + POLE_CLEARANCE_MM) * p.normals[0]
+    pole = c + (rr + POLE_CLEARANCE_MM + margin) * p.normals[0]
     safe = c + (rr + SAFE_CLEARANCE_MM) * p.normals[0]
-    return safe, pole, c + (rr + STANDOFF_MM) * p.normals, c + (rr - OVERTRAVEL_MM) * p.normals
+    starts = c + (rr + STANDOFF_MM + margin) * p.normals
+    return safe, pole, starts, c + (rr - OVERTRAVEL_MM - margin) * p.normals
 
 
 def _check_route(s: CalibrateSettings, p: PlannedPose) -> None:
@@ -337,12 +352,19 @@ class CalibrationJournal:
 # ------------------------------------------------------------------------------ measuring
 
 
-def measure_pose(machine: Machine, s: CalibrateSettings, p: PlannedPose) -> F64:
-    """The five touches of a pose: ``(5, 6)`` joints (rad) at each measuring trigger. A joint
+def measure_pose(
+    machine: Machine,
+    s: CalibrateSettings,
+    p: PlannedPose,
+    shift: F64 | None = None,
+    margin: float = 0.0,
+) -> tuple[F64, F64]:
+    """The five touches of a pose: ``(5, 6)`` joints (rad) at each measuring trigger and the
+    ``(5, 3)`` ball centres there. A joint
     move takes the ball, turned to the pose, to its point well outside the sphere on the pole;
     it goes in to the pole's waiting point, and touches each point along its normal from
     there (straight chords, outside the sphere)."""
-    safe, pole, starts, ends = _route(s, p)
+    safe, pole, starts, ends = _route(s, p, shift, margin)
     if p.lift_mm:
         up = np.array([0.0, 0.0, p.lift_mm])
         machine.move(machine.position() + up, TRAVEL_SPEED_MM_S)
@@ -353,22 +375,35 @@ def measure_pose(machine: Machine, s: CalibrateSettings, p: PlannedPose) -> F64:
         machine.set_orientation(p.rotation, p.branch)
         machine.travel(safe, TRAVEL_SPEED_MM_S)
     machine.move(pole, TRAVEL_SPEED_MM_S)
-    qs = []
+    qs, balls = [], []
     for n, start, end in zip(p.normals, starts, ends, strict=True):
         machine.move(start, TRAVEL_SPEED_MM_S)
         try:
-            touch(machine, end, -n, s.cycle)
+            balls.append(touch(machine, end, -n, s.cycle))
         except ProbeMissed as exc:
             name = s.plan.artefacts[p.artefact].name
             raise AracmmError(
                 f"{exc}: sphere {name!r} is not where the plan says (the searches reach"
-                f" {OVERTRAVEL_MM:g} mm past its nominal surface)"
+                f" {OVERTRAVEL_MM:g} mm past its nominal surface); add --find"
             ) from None
         qs.append(machine.contact_joints())
         leave(machine, start, TRAVEL_SPEED_MM_S)
         machine.move(pole, TRAVEL_SPEED_MM_S)
     machine.move(safe, TRAVEL_SPEED_MM_S)
-    return np.array(qs)
+    return np.array(qs), np.array(balls)
+
+
+def _find(machine: Machine, s: CalibrateSettings, p: PlannedPose) -> F64:
+    """Where pose ``p``'s sphere is to the uncalibrated arm, minus where the plan says (mm):
+    the pose with waiting points and searches :data:`FIND_MARGIN_MM` longer, its five ball
+    centres fitted (the sphere's radius known). For an arm whose model is millimetres off (a
+    new hand-assembled arm), before its poses are measured around what was found."""
+    a = s.plan.artefacts[p.artefact]
+    c = np.asarray(a.center_mm, dtype=float)
+    _, balls = measure_pose(machine, s, p, margin=FIND_MARGIN_MM)
+    r = np.full(1, a.diameter_mm / 2.0)
+    found = _fit_centres(balls, np.zeros(len(balls), dtype=np.int64), r, s.tip_radius_mm, 1)[0]
+    return np.asarray(found - c, dtype=float)
 
 
 def measure_poses(
@@ -382,12 +417,15 @@ def measure_poses(
     t0 = machine.elapsed_s()
     out = np.zeros((len(planned.poses), TOUCHES_PER_POSE, 6))
     spent = 0.0
+    shifts: dict[int, F64] = {}
     for i, p in enumerate(planned.poses):
         if journal is not None and i in journal.records:
             out[i] = journal.records[i]["q"]
             spent = max(spent, journal.records[i]["elapsed_s"])
             continue
-        out[i] = measure_pose(machine, s, p)
+        if s.find and p.artefact not in shifts:
+            shifts[p.artefact] = _find(machine, s, p)
+        out[i] = measure_pose(machine, s, p, shifts.get(p.artefact))[0]
         if journal is not None:
             journal.add(i, out[i], spent + machine.elapsed_s() - t0)
         if progress is not None:
