@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import os
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -176,14 +176,23 @@ class Calibration:
     condition_number: float | None = None
 
     def params_dict(self) -> dict[str, Any]:
-        """The corrections in the layout of ``CalibrationParams.from_dict``."""
-        terms = ("dtheta_deg", "dd_mm", "da_mm", "dalpha_deg", "dbeta_deg")
+        """The corrections in the layout of ``CalibrationParams.to_dict`` / ``from_dict``."""
         return {
             "base_mm": list(self.base_mm),
             "base_deg": list(self.base_deg),
-            "joints": [dict(zip(terms, row, strict=True)) for row in self.joints],
+            "joints": [dict(zip(JOINT_TERMS, row, strict=True)) for row in self.joints],
             "tool_mm": list(self.tool_mm),
         }
+
+    def with_params(self, d: dict[str, Any]) -> Calibration:
+        """A copy with the corrections of ``d`` (the layout of :meth:`params_dict`)."""
+        return replace(
+            self,
+            base_mm=tuple(float(x) for x in d["base_mm"]),  # type: ignore[arg-type]
+            base_deg=tuple(float(x) for x in d["base_deg"]),  # type: ignore[arg-type]
+            joints=tuple(tuple(float(j[t]) for t in JOINT_TERMS) for j in d["joints"]),
+            tool_mm=tuple(float(x) for x in d["tool_mm"]),  # type: ignore[arg-type]
+        )
 
 
 #: ``[calibration]`` per-joint keys, their unit and bound.
@@ -194,6 +203,8 @@ CALIBRATION_JOINT_KEYS: tuple[tuple[str, float], ...] = (
     ("dalpha_deg", 5.0),
     ("dbeta_deg", 5.0),
 )
+#: The per-joint corrections, in the order of a ``Calibration.joints`` row.
+JOINT_TERMS: tuple[str, ...] = tuple(key for key, _ in CALIBRATION_JOINT_KEYS)
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,8 @@ exceptions (:class:`MachineProbeError`); :class:`ArmMachine` translates the link
 them, so no procedure imports :mod:`aracmm.link`.
 
 Also here: :func:`check_reachable` (every place a procedure will send the ball, checked before
-any motion), :func:`contact_center` (where a latched probe says the ball was) and
+any motion), :func:`contact_center` (where a latched probe says the ball was, with its model's
+calibration) and
 :data:`TRAVEL_SPEED_MM_S`. Lengths in mm, speeds in mm/s, angles in radians.
 """
 
@@ -148,11 +149,22 @@ def measured_balls(model: Any, q: ArrayLike) -> F64:
     return ball(kin, params, qa)
 
 
-def contact_center(model: Any, steps: Sequence[int] | ArrayLike) -> F64:
-    """The ball centre ``(3,)`` mm that latched step counts mean (:func:`measured_balls`)."""
-    kin = model.kinematics
-    q = K.steps_to_angles(kin, np.asarray(steps, dtype=np.int64)[None])[0]
-    return measured_balls(model, q[None])[0]
+def contact_joints(
+    model: Any, steps: Sequence[int] | ArrayLike, before: ArrayLike | None = None
+) -> F64:
+    """The joints ``(6,)`` (rad) of a contact: those of the latched step counts, or half way
+    between them and the state ``before`` them (:func:`previous_step_state`)."""
+    latched = np.asarray(steps, dtype=np.int64).reshape(1, 6)
+    states = latched if before is None else np.vstack([np.asarray(before).reshape(1, 6), latched])
+    return K.steps_to_angles(model.kinematics, states).mean(axis=0)
+
+
+def contact_center(
+    model: Any, steps: Sequence[int] | ArrayLike, before: ArrayLike | None = None
+) -> F64:
+    """The ball centre ``(3,)`` mm a contact means (:func:`contact_joints`,
+    :func:`measured_balls`)."""
+    return measured_balls(model, contact_joints(model, steps, before)[None])[0]
 
 
 def previous_step_state(plan: Any, steps: ArrayLike) -> NDArray[np.int64] | None:
@@ -309,7 +321,8 @@ def _translated() -> Iterator[None]:
 class ArmMachine:
     """A :class:`Machine` on a connected :class:`aracmm.link.arm.Arm`: ball-centre straight
     lines with the probe along ``approach`` (unit, base frame), planned by :mod:`aracmm.motion`
-    with :func:`planning_model`; contacts from the latched steps (:func:`contact_center`)."""
+    with :func:`planning_model` (to targets moved by the calibration, if any); a contact is
+    half way between the latched step state and the one before it (:func:`contact_joints`)."""
 
     def __init__(self, arm: Any, approach: ArrayLike = DOWN) -> None:
         self.arm = arm
@@ -467,11 +480,8 @@ class ArmMachine:
                 return self.probe(target, speed)
         with _translated():
             contact = self.arm.probe(plan)
-        latched = np.asarray(contact.steps, dtype=np.int64)
-        before = previous_step_state(plan, latched)
-        kin = self.arm.model.kinematics
-        states = latched[None] if before is None else np.stack([before, latched])
-        self._contact_q = K.steps_to_angles(kin, states).mean(axis=0)
+        before = previous_step_state(plan, contact.steps)
+        self._contact_q = contact_joints(self.arm.model, contact.steps, before)
         return measured_balls(self.arm.model, self._contact_q[None])[0]
 
     def contact_joints(self) -> F64:

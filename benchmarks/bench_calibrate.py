@@ -96,6 +96,9 @@ def ballbar_max_e(port: str, config: Path) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="geometric case and IK only")
+    ap.add_argument(
+        "--homing-seed", type=int, default=1, help="the geometric case's noise stream (sim://)"
+    )
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_calibrate_"))
     base = tmp / "ar3.toml"
@@ -105,7 +108,8 @@ def main() -> None:
 
     t0 = time.perf_counter()
     world = geometric_world(tmp)
-    run, true_arm = calibrate(f"sim://?world={world}&seed=1&homing_seed=1", base, PLAN)
+    port = f"sim://?world={world}&seed=1&homing_seed={args.homing_seed}"
+    run, true_arm = calibrate(port, base, PLAN)
     wall = time.perf_counter() - t0
     q = measuring_configurations(kin, 200, 7)
     steps = K.angles_to_steps(kin, q)

@@ -28,9 +28,7 @@ at the characteristic length), batched and threaded like :func:`aracmm.kinematic
 from __future__ import annotations
 
 import math
-import os
-from collections.abc import Callable, Mapping
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -38,6 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from aracmm import kinematics as K
+from aracmm.kinematics.inverse import run_in_chunks
 
 F64 = NDArray[np.float64]
 
@@ -466,28 +465,6 @@ def _newton(
     return best_q, err <= tol_mm, err
 
 
-def _threads() -> int:
-    """Worker threads: ``$ARACMM_THREADS``, else the usable cores (max 8); as the nominal IK."""
-    env = os.environ.get("ARACMM_THREADS")
-    if env:
-        return max(1, int(env))
-    try:
-        return max(1, min(8, len(os.sched_getaffinity(0))))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, min(8, os.cpu_count() or 1))
-
-
-def _chunked(n: int, chunk: int, work: Callable[[int, int], None]) -> None:
-    starts = range(0, n, chunk)
-    workers = min(_threads(), len(starts))
-    if workers > 1:
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            list(pool.map(lambda s: work(s, min(n, s + chunk)), starts))
-    else:
-        for s in starts:
-            work(s, min(n, s + chunk))
-
-
 def _flange_targets(kin: K.Kinematics, params: CalibrationParams, poses: F64, tool: bool) -> F64:
     """Tool (or flange) poses in the world to flange poses in the calibrated base frame."""
     left = np.linalg.inv(base_transform(params))
@@ -548,7 +525,7 @@ def refine_ik(
     def work(s: int, e: int) -> None:
         q[s:e], ok[s:e], err[s:e] = _newton(ch, target[s:e], qs[s:e], length, tol_mm, max_iter)
 
-    _chunked(n, chunk, work)
+    run_in_chunks(n, chunk, work)
     return Refined(_wrap(kin, q), ok, err)
 
 

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -116,6 +116,20 @@ def _threads() -> int:
         return max(1, min(8, os.cpu_count() or 1))
 
 
+def run_in_chunks(n: int, chunk: int, work: Callable[[int, int], None]) -> None:
+    """``work(start, end)`` over ``0..n`` in chunks of ``chunk``, on :func:`_threads` threads
+    when there is more than one chunk (numpy releases the GIL inside its loops; the chunks
+    must write disjoint slices)."""
+    starts = range(0, n, chunk)
+    workers = min(_threads(), len(starts))
+    if workers > 1:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            list(pool.map(lambda s: work(s, min(n, s + chunk)), starts))
+    else:
+        for s in starts:
+            work(s, min(n, s + chunk))
+
+
 def ik(
     kin: Kinematics,
     poses: ArrayLike,
@@ -165,8 +179,7 @@ def ik(
         tf_ = np.eye(4)
     consts = _consts(kin)
 
-    def work(s: int) -> None:
-        e = min(n, s + chunk)
+    def work(s: int, e: int) -> None:
         _solve_chunk(
             consts,
             t[s:e],
@@ -181,15 +194,7 @@ def ik(
             br[s:e],
         )
 
-    starts = range(0, n, chunk)
-    workers = min(_threads(), len(starts))
-    if workers > 1:
-        # numpy releases the GIL inside its loops; chunks write disjoint slices
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            list(pool.map(work, starts))
-    else:
-        for s in starts:
-            work(s)
+    run_in_chunks(n, chunk, work)
     return IKResult(sol.transpose(2, 0, 1), reach.T, lim.T, pick, ok, br)
 
 

@@ -572,20 +572,13 @@ def identify_calibration(
     d = res.params.to_dict()
     ref = plan.reference
     cal = Calibration(
-        base_mm=tuple(d["base_mm"]),
-        base_deg=tuple(d["base_deg"]),
-        joints=tuple(
-            (j["dtheta_deg"], j["dd_mm"], j["da_mm"], j["dalpha_deg"], j["dbeta_deg"])
-            for j in d["joints"]
-        ),
-        tool_mm=tuple(d["tool_mm"]),
         date=time.strftime("%Y-%m-%dT%H:%M:%S"),
         reference_center_mm=tuple(float(x) for x in res.centres_mm[ref]),  # type: ignore[arg-type]
         reference_diameter_mm=plan.artefacts[ref].diameter_mm,
         heldout_rms_mm=after.rms_mm,
         heldout_max_mm=after.max_mm,
         condition_number=res.condition,
-    )
+    ).with_params(d)
     return CalibrationRun(
         res, before, after, id_before, arm_time_s, planned.count("id"), planned.count("heldout"),
         cal, planned,
@@ -718,22 +711,7 @@ def run_rezero(
         np.array([cal.reference_diameter_mm / 2.0]), probe_radius_mm=s.tip_radius_mm,
         joints=(0, 1, 2, 3, 4),
     )  # fmt: skip
-    d = res.params.to_dict()
-    new = Calibration(
-        base_mm=cal.base_mm,
-        base_deg=cal.base_deg,
-        joints=tuple(
-            (j["dtheta_deg"], j["dd_mm"], j["da_mm"], j["dalpha_deg"], j["dbeta_deg"])
-            for j in d["joints"]
-        ),
-        tool_mm=cal.tool_mm,
-        date=cal.date,
-        reference_center_mm=cal.reference_center_mm,
-        reference_diameter_mm=cal.reference_diameter_mm,
-        heldout_rms_mm=cal.heldout_rms_mm,
-        heldout_max_mm=cal.heldout_max_mm,
-        condition_number=cal.condition_number,
-    )
+    new = cal.with_params(res.params.to_dict())
     return RezeroRun(res, new, len(planned.poses), arm_time)
 
 
