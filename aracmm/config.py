@@ -161,8 +161,14 @@ class Calibration:
     the nominal arm (docs/calibration.md has the chain), with lengths in mm and angles in
     degrees; ``joints`` is ``(6, 5)``: per joint dtheta (its zero), dd, da, dalpha, dbeta.
     ``reference_*``: the reference sphere as the calibration measured it (its centre in the
-    calibrated frame), for ``aracmm calibrate --rezero``. The rest is what the calibration
-    reported, kept for the record."""
+    calibrated frame), for ``aracmm calibrate --rezero``; ``reference_poses``: the poses a
+    re-reference repeats (each the tool rotation, row-major, and the IK branch) and
+    ``reference_residuals_mm`` what their touches measured with this model (one per touch,
+    five a pose), so that a re-reference compares like with like. ``probe_diameter_mm``: the
+    probe ball's effective diameter for touches along the probe axis, identified with the arm
+    (None: the ``[probe]`` table's); when set it supersedes ``[probe]
+    effective_tip_diameter_mm``, because the tool offset was identified together with it. The
+    rest is what the calibration reported, kept for the record."""
 
     base_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     base_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -171,6 +177,9 @@ class Calibration:
     date: str = ""
     reference_center_mm: tuple[float, float, float] | None = None
     reference_diameter_mm: float | None = None
+    reference_poses: tuple[tuple[float, ...], ...] | None = None
+    reference_residuals_mm: tuple[float, ...] | None = None
+    probe_diameter_mm: float | None = None
     heldout_rms_mm: float | None = None
     heldout_max_mm: float | None = None
     condition_number: float | None = None
@@ -445,6 +454,8 @@ def parse_model(data: dict[str, Any], path: str = "<memory>") -> ArmModel:
     calibration = None
     if "calibration" in top.data:
         calibration = _parse_calibration(top.subtable("calibration"), path)
+        if calibration.probe_diameter_mm is not None:  # identified with the arm: it rules
+            probe = replace(probe, effective_tip_diameter_mm=calibration.probe_diameter_mm)
     top.finish()
     model = ArmModel(name, joints, probe, source=path, motion=motion, calibration=calibration)
     _check_structure(model, path)
@@ -478,6 +489,12 @@ def _parse_calibration(raw: dict[str, Any], path: str) -> Calibration:
         if "reference_diameter_mm" in t.data
         else None
     )
+    poses, residuals = _reference_poses(t)
+    probe_d = (
+        t.number("probe_diameter_mm", 0.0, 100.0, lo_open=True)
+        if "probe_diameter_mm" in t.data
+        else None
+    )
     info = {
         k: (t.number(k, 0.0, 1e12) if k in t.data else None)
         for k in ("heldout_rms_mm", "heldout_max_mm", "condition_number")
@@ -490,10 +507,56 @@ def _parse_calibration(raw: dict[str, Any], path: str) -> Calibration:
         date=date,
         reference_center_mm=ref,
         reference_diameter_mm=ref_d,
+        reference_poses=poses,
+        reference_residuals_mm=residuals,
+        probe_diameter_mm=probe_d,
         **info,
     )
     t.finish()
     return out
+
+
+def _reference_poses(
+    t: TomlTable,
+) -> tuple[tuple[tuple[float, ...], ...] | None, tuple[float, ...] | None]:
+    """``reference_poses`` (rows of 9 rotation numbers and a branch 0..7) and
+    ``reference_residuals_mm`` (5 a pose), both or neither."""
+    if ("reference_poses" in t.data) != ("reference_residuals_mm" in t.data):
+        raise t.fail("reference_poses", "needs reference_residuals_mm with it (and back)")
+    if "reference_poses" not in t.data:
+        return None, None
+    rows = t.data.pop("reference_poses")
+    ok = isinstance(rows, list) and len(rows) > 0
+    ok = ok and all(
+        isinstance(r, list)
+        and len(r) == 10
+        and all(isinstance(x, int | float) and not isinstance(x, bool) for x in r)
+        and all(math.isfinite(x) and abs(x) <= 1.0 + 1e-6 for x in r[:9])
+        and r[9] in range(8)
+        for r in rows
+    )
+    if ok:
+        rot = np.array([r[:9] for r in rows], dtype=float).reshape(-1, 3, 3)
+        ok = bool(np.allclose(rot @ np.swapaxes(rot, 1, 2), np.eye(3), atol=1e-6))
+    if not ok:
+        raise t.fail(
+            "reference_poses", "must be rows of 9 rotation numbers (a rotation) and a branch 0..7"
+        )
+    res = t._raw("reference_residuals_mm", None)
+    if (
+        not isinstance(res, list)
+        or len(res) != 5 * len(rows)
+        or any(isinstance(x, bool) or not isinstance(x, int | float) for x in res)
+        or any(not math.isfinite(x) or abs(x) > 5.0 for x in res)
+    ):
+        raise t.fail(
+            "reference_residuals_mm",
+            f"must be {5 * len(rows)} numbers (mm, 5 a pose), each finite and within +-5",
+        )
+    return (
+        tuple(tuple(float(x) for x in r) for r in rows),
+        tuple(float(x) for x in res),
+    )
 
 
 def calibration_toml(cal: Calibration) -> str:
@@ -513,7 +576,13 @@ def calibration_toml(cal: Calibration) -> str:
     lines.append(f"tool_mm = {vec(cal.tool_mm)}")
     if cal.reference_center_mm is not None:
         lines.append(f"reference_center_mm = {vec(cal.reference_center_mm)}")
-    for key in ("reference_diameter_mm", "heldout_rms_mm", "heldout_max_mm", "condition_number"):
+    if cal.reference_poses is not None and cal.reference_residuals_mm is not None:
+        # one line: write_calibration finds the table's end at the next line starting "["
+        rows = ", ".join(vec(r[:9])[:-1] + f", {int(r[9])}]" for r in cal.reference_poses)
+        lines.append(f"reference_poses = [{rows}]")
+        lines.append(f"reference_residuals_mm = {vec(cal.reference_residuals_mm)}")
+    keys = ("reference_diameter_mm", "probe_diameter_mm", "heldout_rms_mm", "heldout_max_mm")
+    for key in (*keys, "condition_number"):
         v = getattr(cal, key)
         if v is not None:
             lines.append(f"{key} = {float(v):.9g}")

@@ -341,6 +341,7 @@ class ArmMachine:
         self.segments = 0
         self.joint_fallbacks = 0
         self.split_searches = 0
+        self.split_moves = 0
         self._contact_q: F64 | None = None
 
     def joints(self) -> F64:
@@ -451,8 +452,20 @@ class ArmMachine:
 
     def move(self, target: F64, speed: float) -> None:
         """A straight line to ``target`` (or, when short, the joint move :meth:`_plan_short`
-        allows), the probe not armed."""
-        plan = self._plan_short(target, speed, probe=False)
+        allows), the probe not armed. A line the planner refuses at the wrist singularity (a
+        target right on it can need the flip branch there) is made in two halves, each again
+        straight or, once short, a joint move."""
+        try:
+            plan = self._plan_short(target, speed, probe=False)
+        except motion.MoveRefusedError as exc:
+            here = self.position()
+            far = float(np.linalg.norm(np.asarray(target) - here)) > SHORT_TRAVEL_MM
+            if exc.kind not in ("singularity", "branch") or not far:
+                raise
+            self.split_moves += 1
+            self.move(0.5 * (here + np.asarray(target, dtype=float)), speed)
+            self.move(target, speed)
+            return
         if plan.n_segments:
             with _translated():
                 self.arm.run(plan)
@@ -523,6 +536,7 @@ class ArmMachine:
                 "segments": self.segments,
                 "joint_fallbacks": self.joint_fallbacks,
                 "split_searches": self.split_searches,
+                "split_moves": self.split_moves,
             },
             "link": stats.as_dict() if hasattr(stats, "as_dict") else {},
             "firmware": getattr(info, "firmware", None) if info is not None else None,

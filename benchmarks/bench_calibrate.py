@@ -4,9 +4,12 @@ what it does to the ball bar, and what it costs.
 1. Geometric errors only (the realistic arm's DH errors, the probe's noise; no backlash,
    compliance, pre-travel or homing jitter): calibrate on the calibration world, then the
    calibrated and the nominal model against the simulator's true arm at 200 random
-   configurations of the measuring kind (probe within 35 deg of down, ball in the volume).
+   configurations of the measuring kind (probe within 35 deg of down) with the ball inside the
+   calibrated volume (the artefacts' azimuth, radius and height ranges, widened by 5 deg and
+   30 mm: aracmm.calibration.plan.calibrated_volume), and at 200 anywhere in the work volume.
 2. Realistic preset, seed 1, and as-built, seed 1: the ball bar (20 positions) with the nominal
-   model and with the calibrated one, each after a homing of its own (not the calibration's).
+   model and with the calibrated one, each after a homing of its own (not the calibration's),
+   and with the calibrated one re-referenced after that homing (aracmm home --rezero).
 3. IK on the calibrated model, batched (picked branch).
 
 Baseline and candidate run in the same process (nominal vs calibrated); medians where
@@ -30,6 +33,7 @@ import numpy as np
 from aracmm import kinematics as K
 from aracmm.calibration import identify as ident
 from aracmm.calibration import model as CM
+from aracmm.calibration import plan as PL
 from aracmm.calibration.planfile import load_plan
 from aracmm.config import data_path, load_model, write_calibration
 from aracmm.errors import AracmmError
@@ -62,14 +66,31 @@ def geometric_world(folder: Path) -> Path:
     return p
 
 
-def measuring_configurations(kin: K.Kinematics, n: int, seed: int) -> np.ndarray:
-    q = ident.random_configurations(kin, 50 * n, seed)
+def measuring_configurations(
+    kin: K.Kinematics, n: int, seed: int, volume: PL.Volume | None = None
+) -> np.ndarray:
+    """``n`` random joint vectors with the probe within 35 deg of down and the ball in
+    ``volume`` (None: anywhere 180-520 mm from the J1 axis, 10-300 mm above the table)."""
+    q = ident.random_configurations(kin, 400 * n, seed)
     t = K.fk(kin, q)
     p = t[:, :3, 3]
-    r = np.hypot(p[:, 0], p[:, 1])
-    keep = (-t[:, 2, 2] > np.cos(np.radians(35))) & (p[:, 2] > 10) & (p[:, 2] < 300)
-    keep &= (r > 180) & (r < 520)
+    keep = -t[:, 2, 2] > np.cos(np.radians(35))
+    if volume is None:
+        r = np.hypot(p[:, 0], p[:, 1])
+        keep &= (p[:, 2] > 10) & (p[:, 2] < 300) & (r > 180) & (r < 520)
+    else:
+        keep &= volume.contains(p) & (p[:, 2] > 10)
+    assert keep.sum() >= n, "not enough configurations drawn"
     return q[keep][:n]
+
+
+def rezero(port: str, config: Path) -> None:
+    """``aracmm home --rezero`` (writes ``config``)."""
+    subprocess.run(
+        [sys.executable, "-m", "aracmm", "home", "--rezero", "--config", str(config), "--port",
+         port, "--json"],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
 
 
 def calibrate(port: str, model_path: Path, plan_path: Path) -> tuple[C.CalibrationRun, Any]:
@@ -111,19 +132,23 @@ def main() -> None:
     port = f"sim://?world={world}&seed=1&homing_seed={args.homing_seed}"
     run, true_arm = calibrate(port, base, PLAN)
     wall = time.perf_counter() - t0
-    q = measuring_configurations(kin, 200, 7)
-    steps = K.angles_to_steps(kin, q)
-    qs = K.steps_to_angles(kin, steps)
-    truth = true_arm.tool_poses(true_arm.joint_angles(steps))[:, :3, 3]
-    e_cal = np.linalg.norm(CM.ball(kin, run.identification.params, qs) - truth, axis=1)
-    e_nom = np.linalg.norm(K.fk(kin, qs)[:, :3, 3] - truth, axis=1)
-    print(f"geometric errors only: nominal {np.sqrt(np.mean(e_nom**2)):.4f} mm RMS"
-          f" (max {e_nom.max():.4f}), calibrated {np.sqrt(np.mean(e_cal**2)):.4f} mm RMS"
-          f" (max {e_cal.max():.4f}); {run.arm_time_s:.0f} s arm, {wall:.1f} s wall")  # fmt: skip
+    volume = PL.calibrated_volume(load_plan(PLAN).centers)
+    for where, vol in (("", volume), ("anywhere_", None)):
+        q = measuring_configurations(kin, 200, 7, vol)
+        steps = K.angles_to_steps(kin, q)
+        qs = K.steps_to_angles(kin, steps)
+        truth = true_arm.tool_poses(true_arm.joint_angles(steps))[:, :3, 3]
+        e_cal = np.linalg.norm(CM.ball(kin, run.identification.params, qs) - truth, axis=1)
+        e_nom = np.linalg.norm(K.fk(kin, qs)[:, :3, 3] - truth, axis=1)
+        name = "in the calibrated volume" if vol else "anywhere in the work volume"
+        print(f"geometric errors only, {name}: nominal {np.sqrt(np.mean(e_nom**2)):.4f} mm RMS"
+              f" (max {e_nom.max():.4f}), calibrated {np.sqrt(np.mean(e_cal**2)):.4f} mm RMS"
+              f" (max {e_cal.max():.4f})")  # fmt: skip
+        figures[f"{where}heldout_rms_mm"] = round(float(np.sqrt(np.mean(e_cal**2))), 4)
+        figures[f"{where}heldout_max_mm"] = round(float(e_cal.max()), 4)
+        figures[f"{where}nominal_rms_mm"] = round(float(np.sqrt(np.mean(e_nom**2))), 4)
+    print(f"calibrated volume {volume.to_dict()}; {run.arm_time_s:.0f} s arm, {wall:.1f} s wall")
     figures.update(
-        heldout_rms_mm=round(float(np.sqrt(np.mean(e_cal**2))), 4),
-        heldout_max_mm=round(float(e_cal.max()), 4),
-        nominal_rms_mm=round(float(np.sqrt(np.mean(e_nom**2))), 4),
         condition_number=float(f"{run.identification.condition:.4g}"),
         arm_time_s=round(run.arm_time_s, 1),
         wall_s=round(wall, 1),
@@ -150,8 +175,13 @@ def main() -> None:
                 continue
             write_calibration(cal_cfg, run.calibration)
             after = ballbar_max_e(bar, cal_cfg)
-            print(f"{preset}, seed 1: ball bar max |e| {before} -> {after:.4f} mm")
-            figures[f"{key}ballbar_max_e_after_mm"] = round(after, 4)
+            # re-referenced after the ball bar's homing (the same homing_seed: the same homing)
+            rezero(f"sim://?world=calibration&errors={preset}&seed=1&homing_seed=2", cal_cfg)
+            after_rz = ballbar_max_e(bar, cal_cfg)
+            print(f"{preset}, seed 1: ball bar max |e| {before} -> {after:.4f} mm calibrated,"
+                  f" {after_rz:.4f} mm re-referenced")  # fmt: skip
+            figures[f"{key}ballbar_max_e_after_mm"] = round(after_rz, 4)
+            figures[f"{key}ballbar_max_e_calibrated_no_rezero_mm"] = round(after, 4)
 
     params = run.identification.params
     poses = K.fk(kin, ident.random_configurations(kin, 100_000, 3))

@@ -310,3 +310,44 @@ def test_contact_center_is_what_the_link_computes(tmp_path):
     check_reachable(model, good, "a point")
     with pytest.raises(RouteUnreachableError, match=r"^two points cannot be probed: X 900 "):
         check_reachable(model, np.vstack([good, [[900.0, 0.0, 60.0]]]), "two points")
+
+
+class _MovingArm(_StillArm):
+    """A still arm whose moves go to their plan's end."""
+
+    def run(self, plan):
+        self._steps = plan.start_steps + plan.steps.sum(axis=0)
+        return self._steps
+
+
+def test_a_refused_move_is_made_in_halves(monkeypatch):
+    """A long line the planner refuses at the wrist singularity is made in halves (down to
+    joint moves once short) and ends where it was asked to; a refusal of another kind is
+    passed on, and so is a short one."""
+    from aracmm import motion
+    from aracmm.machine import ArmMachine
+
+    model = load_model()
+    start = np.array([300.0, 0.0, 120.0])
+    q = K.ik(KIN, tf.approach_poses(start[None], (0, 0, -1))).joints[0]
+    m = ArmMachine(_MovingArm(model, q))
+    real = motion.plan_line
+
+    def refusing(model_, q0, pose, **kw):
+        here = K.fk(KIN, np.asarray(q0)[None])[0, :3, 3]
+        if np.linalg.norm(pose[:3, 3] - here) > 25.0:
+            raise motion.MoveRefusedError("too close to the wrist singularity", kind="singularity")
+        return real(model_, q0, pose, **kw)
+
+    monkeypatch.setattr(motion, "plan_line", refusing)
+    target = np.array([300.0, 0.0, 40.0])
+    m.move(target, 30.0)
+    assert m.split_moves >= 2
+    assert np.linalg.norm(m.position() - target) < 0.2
+
+    def other(model_, q0, pose, **kw):
+        raise motion.MoveRefusedError("outside the joint limits", kind="limit")
+
+    monkeypatch.setattr(motion, "plan_line", other)
+    with pytest.raises(motion.MoveRefusedError, match="joint limits"):
+        m.move(np.array([300.0, 0.0, 120.0]), 30.0)

@@ -17,6 +17,7 @@ from aracmm import kinematics as K
 from aracmm import motion
 from aracmm.calibration import identify as ident
 from aracmm.calibration import model as CM
+from aracmm.calibration.plan import calibrated_volume
 from aracmm.calibration.planfile import load_plan, parse_plan
 from aracmm.cli import main_group
 from aracmm.config import (
@@ -93,6 +94,26 @@ def test_calibration_table_round_trip_and_write(tmp_path: Path) -> None:
     bad = text.replace("dd_mm = [0.1, 0.1", "dd_mm = [99, 0.1")
     with pytest.raises(ConfigError, match=r"calibration\.dd_mm: each value must be finite"):
         parse_model(tomllib.loads(bad), "x")
+    # the re-reference poses and their residuals: both, a rotation and a branch each
+    rot = K.fk(KIN, KIN.q_rest[None])[0, :3, :3]
+    rot9 = tuple(float(f"{x:.9g}") for x in rot.reshape(9))  # what the table keeps
+    poses = ((*rot9, 3), (*np.eye(3).reshape(9), 0))
+    res10 = tuple(0.01 * i for i in range(10))
+    with_ref = _cal(reference_poses=poses, reference_residuals_mm=res10)
+    write_calibration(cfg, with_ref)
+    assert load_model(cfg).calibration == with_ref
+    write_calibration(cfg, _cal())  # and rewritten without them: the table ends where it did
+    assert load_model(cfg).calibration == _cal() and cfg.read_text().count("[calibration]") == 1
+    ref_text = data_path("ar3.toml").read_text() + "\n" + calibration_toml(with_ref)
+    for old, new, what in (
+        (", 3]", ", 8]", "a branch 0..7"),
+        ("[1, 0, 0, 0, 1, 0, 0, 0, 1,", "[1, 0, 0, 0, 1, 0, 0, 0, 2,", "a rotation"),
+        ("reference_residuals_mm = [0,", "reference_residuals_mm = [", "must be 10 numbers"),
+        ("reference_residuals_mm", "xreference_residuals_mm", "needs reference_residuals_mm"),
+    ):
+        assert old in ref_text, old
+        with pytest.raises(ConfigError, match=what):
+            parse_model(tomllib.loads(ref_text.replace(old, new)), "x")
 
 
 # ------------------------------------------------------------------------------ the simulator
@@ -254,9 +275,12 @@ def test_calibration_on_the_simulator_makes_the_arm_closer_to_the_truth(tmp_path
         run = C.run_calibration(m, s, planned)
         true_arm = m.arm.transport.serial_port.board.true_arm  # the truth: tests only
     assert run.after.rms_mm < 0.6 * run.before.rms_mm
-    q = ident.random_configurations(KIN, 20000, 11)
+    # measuring configurations in the calibrated volume (outside it the model extrapolates)
+    q = ident.random_configurations(KIN, 80000, 11)
     t = K.fk(KIN, q)
-    keep = (-t[:, 2, 2] > np.cos(np.radians(35))) & (t[:, 2, 3] > 10) & (t[:, 2, 3] < 300)
+    keep = (-t[:, 2, 2] > np.cos(np.radians(35))) & (t[:, 2, 3] > 10)
+    keep &= calibrated_volume(plan.centers).contains(t[:, :3, 3])
+    assert keep.sum() >= 200
     steps = K.angles_to_steps(KIN, q[keep][:200])
     qs = K.steps_to_angles(KIN, steps)
     truth = true_arm.tool_poses(true_arm.joint_angles(steps))[:, :3, 3]
@@ -310,6 +334,29 @@ def test_calibrate_command(tmp_path: Path) -> None:
     assert r.exit_code == 0, r.output
     z = json.loads(r.output)
     assert z["rms_mm"] <= z["rms_before_mm"] and z["joints"] == [1, 2, 3, 4, 5]
+    # the calibration measured the poses a re-reference repeats: the same rotations, branches
+    cal = load_model(cfg).calibration
+    assert cal is not None and cal.reference_poses is not None
+    assert cal.reference_residuals_mm is not None
+    assert len(cal.reference_residuals_mm) == C.TOUCHES_PER_POSE * len(cal.reference_poses)
+    rz = C.plan_rezero(C.rezero_settings(load_model(cfg), 2.0))
+    assert [p.branch for p in rz.poses] == [int(row[9]) for row in cal.reference_poses]
+    # aracmm home --rezero: homes, re-references on the same connection, writes the config
+    r = runner.invoke(
+        main_group,
+        ["home", "--rezero", "--config", str(cfg), "--json", "--port",
+         "sim://?world=calibration&errors=realistic&seed=3&homing_seed=4"],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    h = json.loads(r.output)["rezero"]
+    assert h["rms_mm"] < h["rms_before_mm"] and Path(h["backup"]).exists()
+    after = load_model(cfg).calibration
+    assert after is not None and after.joints != cal.joints
+    assert after.reference_poses == cal.reference_poses  # only the zeros change
+    plain = tmp_path / "plain.toml"
+    shutil.copy(data_path("ar3.toml"), plain)
+    r = runner.invoke(main_group, ["home", "--rezero", "--config", str(plain)])
+    assert r.exit_code == 2 and "no calibration with a reference sphere" in r.output
 
 
 def test_find_measures_a_sphere_that_is_not_where_the_plan_says(tmp_path: Path) -> None:

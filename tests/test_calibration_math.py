@@ -413,6 +413,47 @@ def test_rezero_recovers_the_joint_zeros(layout, selection):
         )
 
 
+def test_rezero_against_the_calibrations_own_residuals_cancels_unmodelled_effects(
+    layout, selection
+):
+    """Effects the model does not describe (backlash on the side the route leaves it, the
+    arm's yield) bias each touch by a repeatable amount: re-zeroing to zero residuals reads
+    them as zero shifts, re-zeroing to the residuals the same touches had at calibration time
+    cancels them and finds the shift alone."""
+    centres, _, cands = layout
+    calibrated = true_params(5)
+    on_ref = np.nonzero(cands.artefact == 0)[0]
+    sel = PL.select_poses(KIN, cands.take(on_ref), 6, min_per_artefact=0)
+    rng = np.random.default_rng(17)
+    bias = rng.uniform(-0.06, 0.06, 6 * PL.TOUCHES_PER_POSE)  # mm, repeatable per touch
+
+    def touches_of(params: M.CalibrationParams) -> I.Touches:
+        targets = sel.poses.ball_poses.reshape(-1, 4, 4).copy()
+        targets[:, :3, 3] += bias[:, None] * sel.poses.normals.reshape(-1, 3)
+        r = M.refine_ik(KIN, params, targets, sel.poses.joints.reshape(-1, 6))
+        assert r.ok.all()
+        return I.Touches(np.zeros(len(targets), dtype=np.int64), r.joints)
+
+    at_calibration = touches_of(calibrated)
+    p = M.ball(KIN, calibrated, at_calibration.q)
+    residuals = np.linalg.norm(p - centres[0], axis=1) - (R_SPHERE + R_PROBE)
+    assert np.allclose(residuals, bias, atol=1e-9)
+    shift = np.radians([0.04, -0.03, 0.02, 0.05, -0.05])
+    v = calibrated.vector()
+    for j in range(5):
+        v[M.param_index(f"J{j + 1}.dtheta")] += shift[j]
+    after_homing = touches_of(M.CalibrationParams.from_vector(v))
+    args = (KIN, calibrated, after_homing, centres[:1], R_SPHERE)
+    kw = {"probe_radius_mm": R_PROBE, "joints": (0, 1, 2, 3, 4)}
+    plain = I.rezero(*args, **kw)
+    matched = I.rezero(*args, **kw, target_mm=residuals)
+    assert np.allclose(matched.delta_rad, shift, atol=1e-8)
+    assert matched.rms_mm < 1e-6
+    assert np.abs(plain.delta_rad - shift).max() > 100 * np.abs(matched.delta_rad - shift).max()
+    with pytest.raises(I.CalibrationError, match="must repeat the calibration's reference"):
+        I.rezero(*args, **kw, target_mm=residuals[:-5])
+
+
 def test_probe_radius_can_be_fitted_with_ball_bars(layout, selection):
     centres, bars, _ = layout
     true = true_params(11)
@@ -424,3 +465,27 @@ def test_probe_radius_can_be_fitted_with_ball_bars(layout, selection):
     assert abs(res.probe_radius_mm - R_PROBE) < max(4 * res.probe_radius_std_mm, 0.002)
     rms, mx = heldout(true, res.params)
     assert rms <= 0.03 and mx <= 0.08
+
+
+def test_pose_normals_and_the_calibrated_volume(layout):
+    centres, _, cands = layout
+    rot = cands.ball_poses[:, 0, :3, :3]
+    assert np.allclose(PL.pose_normals(rot), cands.normals, atol=1e-12)
+    n = PL.pose_normals(rot)
+    assert np.allclose(np.linalg.norm(n, axis=-1), 1.0)
+    assert np.allclose(np.einsum("pi,pi->p", n[:, 1], -rot[:, :, 2]), np.cos(np.radians(50)))
+    vol = PL.calibrated_volume(centres, margin_mm=30.0, margin_deg=5.0)
+    assert vol.contains(centres).all()
+    az = np.degrees(np.arctan2(centres[:, 1], centres[:, 0]))
+    k = int(np.argmax(az))
+    turn = np.radians(az.max() + 6.0 - az[k])  # just past the widest azimuth's margin
+    c, s_ = np.cos(turn), np.sin(turn)
+    outside = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]]) @ centres[k]
+    assert not vol.contains(outside)[0]
+    turn4 = np.radians(4.0)
+    c4, s4 = np.cos(turn4), np.sin(turn4)
+    inside = np.array([[c4, -s4, 0], [s4, c4, 0], [0, 0, 1.0]]) @ centres[k]
+    assert vol.contains(inside)[0]
+    up = centres[np.argmax(centres[:, 2])] + (0, 0, 31.0)
+    assert not vol.contains(up)[0]
+    assert vol.to_dict()["z_mm"][1] == round(float(centres[:, 2].max()) + 30.0, 1)

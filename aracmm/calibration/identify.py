@@ -614,12 +614,19 @@ def rezero(
     probe_radius_mm: float,
     joints: Sequence[int] = (0, 1, 2, 3, 4, 5),
     max_condition: float = 1e4,
+    target_mm: ArrayLike | None = None,
 ) -> RezeroResult:
     """Re-identify only the joint zeros (``dtheta`` of ``joints``, 0-based) of a calibrated
     model from touches on spheres whose centres are known in the world (e.g. the reference
     sphere's centre from the calibration): homing repeats to a fraction of a degree, the
     geometry does not change. Everything else stays as in ``params``. Refused when the touches
-    do not separate the zeros (condition number above ``max_condition``)."""
+    do not separate the zeros (condition number above ``max_condition``).
+
+    ``target_mm`` ``(M,)``: the residual each touch should have (default 0). A re-reference
+    that repeats the touches of the calibration passes what those touches measured then: the
+    effects the model does not describe (backlash on the side the route leaves it, the arm's
+    yield under the probe's force, the probe's lobing) are the same in both and cancel, and
+    only the change of the zeros remains."""
     centres = np.asarray(centres_mm, dtype=float).reshape(-1, 3)
     radius = np.broadcast_to(np.asarray(radius_mm, dtype=float), (centres.shape[0],))
     js = tuple(int(j) for j in joints)
@@ -632,6 +639,14 @@ def rezero(
     v0 = params.vector()
     c = centres[touches.artefact]
     rr = radius[touches.artefact] + probe_radius_mm
+    if target_mm is not None:
+        target = np.asarray(target_mm, dtype=float).reshape(-1)
+        if target.shape[0] != len(touches):
+            raise CalibrationError(
+                f"{len(touches)} touches for {target.shape[0]} reference residuals: the"
+                " re-reference must repeat the calibration's reference poses"
+            )
+        rr = rr + target
 
     def unpack(x: F64) -> M.CalibrationParams:
         v = v0.copy()

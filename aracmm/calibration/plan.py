@@ -72,6 +72,19 @@ class Poses:
         return np.repeat(self.artefact, TOUCHES_PER_POSE)
 
 
+def pose_normals(rotation: ArrayLike, ring_deg: float = 50.0) -> F64:
+    """``(..., 5, 3)`` the sphere normals of a pose's five touches for tool rotations
+    ``(..., 3, 3)``: the pole (against the probe axis, tool z) and four ``ring_deg`` from it
+    towards tool x, y, -x, -y."""
+    r = np.asarray(rotation, dtype=float)
+    x_t, y_t, pole = r[..., :, 0], r[..., :, 1], -r[..., :, 2]
+    ring = math.radians(ring_deg)
+    return np.stack(
+        [pole] + [math.cos(ring) * pole + math.sin(ring) * d for d in (x_t, y_t, -x_t, -y_t)],
+        axis=-2,
+    )
+
+
 def candidate_poses(
     kin: K.Kinematics,
     centre_mm: ArrayLike,
@@ -113,13 +126,7 @@ def candidate_poses(
     )  # probe axis: pointing from the probe into the sphere
     frame = tf.approach_poses(np.broadcast_to(c, axis.shape), axis)[:, :3, :3]
     spun = frame @ tf.rot_z(spin)  # spin about the tool z axis
-    x_t, y_t = spun[:, :, 0], spun[:, :, 1]
-    ring = math.radians(ring_deg)
-    pole = -axis
-    normals = np.stack(
-        [pole] + [math.cos(ring) * pole + math.sin(ring) * d for d in (x_t, y_t, -x_t, -y_t)],
-        axis=1,
-    )  # (O, 5, 3)
+    normals = pose_normals(spun, ring_deg)  # (O, 5, 3)
     n_o = o.shape[0]
     poses = np.broadcast_to(np.eye(4), (n_o, TOUCHES_PER_POSE, 4, 4)).copy()
     poses[:, :, :3, :3] = spun[:, None]
@@ -284,3 +291,49 @@ def select_poses(
     o1 = float(np.exp(np.mean(np.log(np.maximum(sv, 1e-300)))) / math.sqrt(m))
     sel = np.array(chosen, dtype=np.intp)
     return Selection(cand.take(sel), sel, names, np.array(log_det), cond, o1)
+
+
+@dataclass(frozen=True)
+class Volume:
+    """The part of the work volume a calibration covers: the azimuth (about the J1 axis),
+    radius and height ranges of its artefacts, widened by a margin. Outside it the model
+    extrapolates (docs/calibration.md, "Where the model holds")."""
+
+    azimuth_deg: tuple[float, float]
+    radius_mm: tuple[float, float]
+    z_mm: tuple[float, float]
+
+    def contains(self, points_mm: ArrayLike) -> NDArray[np.bool_]:
+        p = np.atleast_2d(np.asarray(points_mm, dtype=float))
+        az = np.degrees(np.arctan2(p[:, 1], p[:, 0]))
+        rad = np.hypot(p[:, 0], p[:, 1])
+        return np.asarray(
+            (az >= self.azimuth_deg[0])
+            & (az <= self.azimuth_deg[1])
+            & (rad >= self.radius_mm[0])
+            & (rad <= self.radius_mm[1])
+            & (p[:, 2] >= self.z_mm[0])
+            & (p[:, 2] <= self.z_mm[1])
+        )
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {
+            "azimuth_deg": [round(x, 1) for x in self.azimuth_deg],
+            "radius_mm": [round(x, 1) for x in self.radius_mm],
+            "z_mm": [round(x, 1) for x in self.z_mm],
+        }
+
+
+def calibrated_volume(
+    centres_mm: ArrayLike, margin_mm: float = 30.0, margin_deg: float = 5.0
+) -> Volume:
+    """:class:`Volume` of artefact centres ``(K, 3)`` (base frame; azimuths in -180..180, so
+    a layout must not straddle the arm's back)."""
+    c = np.atleast_2d(np.asarray(centres_mm, dtype=float))
+    az = np.degrees(np.arctan2(c[:, 1], c[:, 0]))
+    rad = np.hypot(c[:, 0], c[:, 1])
+    return Volume(
+        (float(az.min() - margin_deg), float(az.max() + margin_deg)),
+        (float(max(rad.min() - margin_mm, 0.0)), float(rad.max() + margin_mm)),
+        (float(c[:, 2].min() - margin_mm), float(c[:, 2].max() + margin_mm)),
+    )

@@ -162,12 +162,42 @@ def _rezero(o: dict[str, Any], model: Any, config: Path, r: float) -> None:
     if o["as_json"]:
         echo_json({**run.to_dict(), "written": str(config) if backup else None})
         return
+    click.echo(_rezero_summary(run))
+    click.echo(f"written into {config}" if backup else "not written (add --write to use it)")
+
+
+def _rezero_summary(run: C.RezeroRun) -> str:
     d = run.to_dict()
     changes = ", ".join(
         f"J{j} {dd:+.4f}°" for j, dd in zip(d["joints"], d["delta_deg"], strict=True)
     )
-    click.echo(
+    return (
         f"re-zeroed on the reference sphere ({run.poses} poses, {run.arm_time_s:.0f} s):"
         f" {changes}; residual {d['rms_before_mm']:.4f} -> {d['rms_mm']:.4f} mm RMS"
     )
-    click.echo(f"written into {config}" if backup else "not written (add --write to use it)")
+
+
+def rezero_plan(model: Any, config: Path) -> tuple[C.CalibrateSettings, C.CalibrationPlanned]:
+    """``aracmm home --rezero``: the re-reference planned and checked before homing (the
+    config must be a file with a calibration that names its reference sphere)."""
+    if not config.is_file():
+        raise AracmmError(f"{config}: --rezero needs a config file to write into")
+    settings = C.rezero_settings(model, model.probe.effective_tip_radius_mm)
+    return settings, C.plan_rezero(settings)
+
+
+def home_rezero(
+    arm: Any, config: Path, planned: tuple[C.CalibrateSettings, C.CalibrationPlanned]
+) -> dict[str, Any]:
+    """After ``aracmm home``: re-reference on the same connection, write the config."""
+    from aracmm.machine import ArmMachine
+
+    settings, poses = planned
+    run = C.run_rezero(ArmMachine(arm), settings, poses)
+    backup = write_calibration(config, run.calibration)
+    return {
+        **run.to_dict(),
+        "written": str(config),
+        "backup": str(backup),
+        "summary": _rezero_summary(run) + f"; written into {config} (old: {backup.name})",
+    }

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import sys
 import urllib.parse
+from pathlib import Path
 from typing import Any
 
 import click
@@ -19,7 +20,7 @@ from aracmm import kinematics as K
 from aracmm import motion
 from aracmm.cli._common import echo_json, main_group
 from aracmm.cli.kin import config_option
-from aracmm.config import load_model
+from aracmm.config import default_config_path, load_model
 from aracmm.link.protocol import Code, StatusFlags
 from aracmm.machine import open_arm
 
@@ -115,26 +116,46 @@ def status_cmd(port: str, config_path: str | None, as_json: bool) -> None:
 @config_option
 @click.option("--no-rest", is_flag=True, help="Stay next to the switches (do not go to rest).")
 @click.option("--allow-disable", is_flag=True, help="May disable the motors to reconfigure.")
+@click.option(
+    "--rezero",
+    is_flag=True,
+    help="Then re-reference the calibrated joint zeros on the config's reference sphere and"
+    " write them into the config (as aracmm calibrate --rezero --write).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def home_cmd(
-    port: str, config_path: str | None, no_rest: bool, allow_disable: bool, as_json: bool
+    port: str,
+    config_path: str | None,
+    no_rest: bool,
+    allow_disable: bool,
+    rezero: bool,
+    as_json: bool,
 ) -> None:
     """Configure the board if needed, enable the motors, home every joint against its limit
     switch, then move to the rest pose.
 
     Example: aracmm home --port /dev/ttyACM0
     """
-    with open_arm(port, load_model(config_path), allow_disable=allow_disable) as arm:
+    from aracmm.cli.calibrate import home_rezero, rezero_plan
+
+    config = Path(config_path) if config_path else default_config_path()
+    model = load_model(config)
+    planned = rezero_plan(model, config) if rezero else None  # checked before anything moves
+    with open_arm(port, model, allow_disable=allow_disable) as arm:
         arm.enable()
         steps = arm.home()
         if not no_rest:
             q = K.steps_to_angles(arm.kin, steps[None])[0]
             steps = arm.run(motion.plan_joint_move(arm.model, q, arm.kin.q_rest))
         q_deg = np.degrees(K.steps_to_angles(arm.kin, steps[None])[0])
+        extra = home_rezero(arm, config, planned) if planned is not None else None
         if as_json:
-            echo_json({"steps": steps, "joints_deg": q_deg, "link": arm.stats.as_dict()})
+            out = {"steps": steps, "joints_deg": q_deg, "link": arm.stats.as_dict()}
+            echo_json({**out, "rezero": extra} if extra is not None else out)
         else:
             click.echo("homed; joints " + " ".join(f"{v:.3f}" for v in q_deg) + " deg")
+            if extra is not None:
+                click.echo(extra["summary"])
 
 
 @main_group.command("sim")

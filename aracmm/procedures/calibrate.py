@@ -14,13 +14,10 @@ Lengths in mm, speeds in mm/s, angles in rad inside (degrees in the reports).
 
 from __future__ import annotations
 
-import hashlib
-import json
-import os
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -29,7 +26,14 @@ from numpy.typing import NDArray
 from aracmm import kinematics as K
 from aracmm.calibration import identify as ident
 from aracmm.calibration import model as CM
-from aracmm.calibration.plan import TOUCHES_PER_POSE, Poses, candidate_poses, select_poses
+from aracmm.calibration.plan import (
+    TOUCHES_PER_POSE,
+    Poses,
+    calibrated_volume,
+    candidate_poses,
+    pose_normals,
+    select_poses,
+)
 from aracmm.calibration.planfile import CalibrationPlan
 from aracmm.config import ArmModel, Calibration
 from aracmm.errors import AracmmError
@@ -40,6 +44,7 @@ from aracmm.machine import (
     check_reachable,
 )
 from aracmm.planning import ProbeCycle
+from aracmm.procedures.calibration_journal import CalibrationJournal, plan_digest
 from aracmm.procedures.cycle import leave, touch
 
 F64 = NDArray[np.float64]
@@ -68,6 +73,10 @@ LIFT_MM = 80.0
 PRIOR_MM = 0.5
 #: Every joint of a pose's route stays this far inside its limits on the nominal model (deg).
 ROUTE_MARGIN_DEG = 3.0
+#: Poses of a re-reference (``--rezero``), and the joint zeros it re-identifies (J6's cannot be
+#: seen with the ball on its axis).
+REZERO_POSES = 6
+REZERO_NAMES = tuple(f"J{j}.dtheta" for j in range(1, 6))
 #: The expected scatter of one touch along the normal (mm): probe repeatability and the
 #: distance the tip covers between two step events at the touch speed (tests/quantization.py).
 TOUCH_NOISE_MM = 0.03
@@ -94,8 +103,10 @@ class CalibrateSettings:
 
 @dataclass(frozen=True)
 class PlannedPose:
-    """One pose to measure: ``kind`` (``id`` or ``heldout``), the artefact, the tool rotation
-    (base frame) and IK branch, and the five touches (sphere normals, unit)."""
+    """One pose to measure: ``kind`` (``id``, ``heldout``, or ``reference``: the
+    re-referencing poses on the reference sphere, measured last and used for the
+    identification too), the artefact, the tool rotation (base frame) and IK branch, and the
+    five touches (sphere normals, unit)."""
 
     kind: str
     artefact: int
@@ -168,6 +179,14 @@ def plan_calibration(s: CalibrateSettings) -> CalibrationPlanned:
     poses += [_planned(cands, i, "heldout") for i in held]
     # measured sphere by sphere (in the order of the plan), each sphere's poses by branch
     poses.sort(key=lambda p: (p.artefact, p.branch, p.kind != "id"))
+    # last, the poses a re-reference repeats (aracmm calibrate --rezero): what they measure
+    # now is the reference for what they measure after a later homing
+    ref = plan.reference
+    on_ref = np.nonzero(cands.artefact == ref)[0]
+    pick = select_poses(
+        kin, cands.take(on_ref), REZERO_POSES, names=REZERO_NAMES, min_per_artefact=0
+    )
+    poses += [_planned(cands, int(on_ref[i]), "reference") for i in pick.index]
     for pp in poses:
         _check_route(s, pp)
     poses = _clear_hops(s, poses)
@@ -279,76 +298,6 @@ def _check_route(s: CalibrateSettings, p: PlannedPose) -> None:
     )  # fmt: skip
 
 
-# ------------------------------------------------------------------------------ the journal
-
-
-def _digest(*texts: str) -> str:
-    h = hashlib.sha256()
-    for t in texts:
-        h.update(t.encode("utf-8"))
-    return h.hexdigest()[:16]
-
-
-def plan_digest(s: CalibrateSettings, planned: CalibrationPlanned) -> str:
-    """What a journal must match to be resumed: the artefacts, the poses and the probe."""
-    art = json.dumps([[a.name, a.center_mm, a.diameter_mm] for a in s.plan.artefacts])
-    poses = json.dumps(
-        [[p.kind, p.artefact, p.branch, np.round(p.rotation, 9).tolist()] for p in planned.poses]
-    )
-    return _digest(art, poses, f"{s.tip_radius_mm:.9f}")
-
-
-class CalibrationJournal:
-    """The measured poses, one JSON line each, fsynced before the next pose moves."""
-
-    def __init__(self, path: Path, digest: str) -> None:
-        self.path = path
-        self.digest = digest
-        self.records: dict[int, dict[str, Any]] = {}
-        if path.exists():
-            self._read()
-        else:
-            self._append({"kind": "aracmm-calibration-journal", "version": 1, "plan": digest})
-
-    def _read(self) -> None:
-        try:
-            lines = self.path.read_text(encoding="utf-8").splitlines()
-            head = json.loads(lines[0]) if lines else {}
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise AracmmError(f"{self.path}: not a calibration journal ({exc})") from None
-        if head.get("kind") != "aracmm-calibration-journal":
-            raise AracmmError(f"{self.path}: not a calibration journal")
-        if head.get("plan") != self.digest:
-            raise AracmmError(
-                f"{self.path}: this journal belongs to another plan, probe or arm model;"
-                " give another --journal or remove it"
-            )
-        for n, line in enumerate(lines[1:], start=2):
-            try:
-                rec = json.loads(line)
-                i = int(rec["pose"])
-                q = np.radians(np.asarray(rec["q_deg"], dtype=float))
-            except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-                if n == len(lines):  # a last line cut short by an interruption
-                    break
-                raise AracmmError(f"{self.path}:{n}: damaged record") from None
-            if q.shape != (TOUCHES_PER_POSE, 6) or not np.all(np.isfinite(q)):
-                raise AracmmError(f"{self.path}:{n}: damaged record (joints)")
-            self.records[i] = {"q": q, "elapsed_s": float(rec.get("elapsed_s", 0.0))}
-
-    def _append(self, obj: dict[str, Any]) -> None:
-        with open(self.path, "a", encoding="utf-8") as f:
-            f.write(json.dumps(obj) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-
-    def add(self, pose: int, q: F64, elapsed_s: float) -> None:
-        self._append(
-            {"pose": pose, "q_deg": np.degrees(q).tolist(), "elapsed_s": round(elapsed_s, 3)}
-        )
-        self.records[pose] = {"q": q, "elapsed_s": elapsed_s}
-
-
 # ------------------------------------------------------------------------------ measuring
 
 
@@ -382,9 +331,14 @@ def measure_pose(
             balls.append(touch(machine, end, -n, s.cycle))
         except ProbeMissed as exc:
             name = s.plan.artefacts[p.artefact].name
+            hint = (
+                "even where the arm found it: its model is off by more than that in this pose"
+                if shift is not None
+                else "add --find"
+            )
             raise AracmmError(
                 f"{exc}: sphere {name!r} is not where the plan says (the searches reach"
-                f" {OVERTRAVEL_MM:g} mm past its nominal surface); add --find"
+                f" {OVERTRAVEL_MM:g} mm past its nominal surface); {hint}"
             ) from None
         qs.append(machine.contact_joints())
         leave(machine, start, TRAVEL_SPEED_MM_S)
@@ -393,17 +347,82 @@ def measure_pose(
     return np.array(qs), np.array(balls)
 
 
-def _find(machine: Machine, s: CalibrateSettings, p: PlannedPose) -> F64:
-    """Where pose ``p``'s sphere is to the uncalibrated arm, minus where the plan says (mm):
-    the pose with waiting points and searches :data:`FIND_MARGIN_MM` longer, its five ball
-    centres fitted (the sphere's radius known). For an arm whose model is millimetres off (a
-    new hand-assembled arm), before its poses are measured around what was found."""
+def _find(machine: Machine, s: CalibrateSettings, p: PlannedPose) -> tuple[F64, F64]:
+    """Where pose ``p``'s sphere is to the uncalibrated arm, minus where the plan says (mm),
+    and the joints of its touches: the pose with waiting points and searches
+    :data:`FIND_MARGIN_MM` longer, its five ball centres fitted (the sphere's radius known).
+    For an arm whose model is millimetres off (a new hand-assembled arm), before its poses are
+    measured around what was found."""
     a = s.plan.artefacts[p.artefact]
     c = np.asarray(a.center_mm, dtype=float)
-    _, balls = measure_pose(machine, s, p, margin=FIND_MARGIN_MM)
+    qs, balls = measure_pose(machine, s, p, margin=FIND_MARGIN_MM)
     r = np.full(1, a.diameter_mm / 2.0)
     found = _fit_centres(balls, np.zeros(len(balls), dtype=np.int64), r, s.tip_radius_mm, 1)[0]
-    return np.asarray(found - c, dtype=float)
+    return np.asarray(found - c, dtype=float), qs
+
+
+class _Aim:
+    """Where to look for each sphere with ``find``: the offset the find pose measured, and
+    from a coarse model of the arm, refitted on every touch so far as the measurement goes
+    on, how much that offset changes from the find pose to the next one on the same sphere (a
+    hand-assembled arm's nominal model is millimetres off, differently in every pose)."""
+
+    REFIT_EVERY = 6
+
+    def __init__(self, s: CalibrateSettings) -> None:
+        self.s = s
+        self.kin = _kin(s.model)
+        self.found: dict[int, tuple[F64, F64]] = {}  # artefact: (offset, find joints)
+        self.q: list[F64] = []
+        self.art: list[int] = []
+        self.params: CM.CalibrationParams | None = None
+        self.since = 0
+
+    def add(self, artefact: int, q: F64) -> None:
+        self.q.append(q)
+        self.art.append(artefact)
+        self.since += 1
+        if self.since >= self.REFIT_EVERY:
+            self.refit()
+
+    def refit(self) -> None:
+        self.since = 0
+        plan = self.s.plan
+        used = sorted(set(self.art))
+        index = {a: i for i, a in enumerate(used)}
+        t = ident.Touches(
+            np.repeat([index[a] for a in self.art], TOUCHES_PER_POSE), np.concatenate(self.q)
+        )
+        bars = tuple(
+            (index[b.a], index[b.b], b.length_mm)
+            for b in plan.bars
+            if b.a in index and b.b in index
+        )
+        art = ident.Artefacts(plan.radii[used], None, bars)
+        try:  # a rough aim only: no refusals on scatter
+            res = ident.identify(
+                self.kin, t, art, probe_radius_mm=self.s.tip_radius_mm, noise_mm=TOUCH_NOISE_MM,
+                prior_mm=PRIOR_MM, max_noise_factor=1e6, max_outlier_fraction=1.0,
+            )  # fmt: skip
+        except ident.CalibrationError:
+            return
+        self.params = res.params
+
+    def _error(self, q: F64) -> F64:
+        """Mean (calibrated - nominal) ball position over joints ``q`` ``(N, 6)``."""
+        assert self.params is not None
+        d = CM.ball(self.kin, self.params, q) - K.fk(self.kin, q)[:, :3, 3]
+        return np.asarray(d.mean(axis=0), dtype=float)
+
+    def shift(self, p: PlannedPose) -> F64:
+        offset, q_found = self.found[p.artefact]
+        if self.params is None:
+            return offset
+        pole = _route(self.s, p, offset)[1]
+        res = K.ik(self.kin, tf_pose(pole, p.rotation), branch=p.branch)
+        if not res.ok[0]:
+            return offset
+        return offset - (self._error(res.joints[:1]) - self._error(q_found))
 
 
 def measure_poses(
@@ -417,15 +436,25 @@ def measure_poses(
     t0 = machine.elapsed_s()
     out = np.zeros((len(planned.poses), TOUCHES_PER_POSE, 6))
     spent = 0.0
-    shifts: dict[int, F64] = {}
+    aim = _Aim(s) if s.find else None
     for i, p in enumerate(planned.poses):
         if journal is not None and i in journal.records:
             out[i] = journal.records[i]["q"]
             spent = max(spent, journal.records[i]["elapsed_s"])
+            if aim is not None:
+                aim.add(p.artefact, out[i])
             continue
-        if s.find and p.artefact not in shifts:
-            shifts[p.artefact] = _find(machine, s, p)
-        out[i] = measure_pose(machine, s, p, shifts.get(p.artefact))[0]
+        shift = None
+        if aim is not None:
+            if p.artefact not in aim.found:
+                offset, q_found = _find(machine, s, p)
+                aim.found[p.artefact] = (offset, q_found)
+                aim.add(p.artefact, q_found)
+                aim.refit()
+            shift = aim.shift(p)
+        out[i] = measure_pose(machine, s, p, shift)[0]
+        if aim is not None:
+            aim.add(p.artefact, out[i])
         if journal is not None:
             journal.add(i, out[i], spent + machine.elapsed_s() - t0)
         if progress is not None:
@@ -488,12 +517,19 @@ class CalibrationRun:
                 f"ball bar lengths: max |error| {float(np.abs(r.bar_errors_mm).max()):.4f} mm"
             )
         lines.append(f"effective probe radius {r.probe_radius_mm:.4f} mm")
+        v = calibrated_volume(r.centres_mm).to_dict()
+        lines.append(
+            f"calibrated volume (measure inside it): azimuth {v['azimuth_deg'][0]:g} to"
+            f" {v['azimuth_deg'][1]:g} deg, {v['radius_mm'][0]:g} to {v['radius_mm'][1]:g} mm"
+            f" from the J1 axis, z {v['z_mm'][0]:g} to {v['z_mm'][1]:g} mm"
+        )
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "poses": self.poses,
             "heldout_poses": self.heldout_poses,
+            "calibrated_volume": calibrated_volume(self.identification.centres_mm).to_dict(),
             "arm_time_s": round(self.arm_time_s, 1),
             "observability_o1": self.planned.o1,
             "identification": self.identification.to_dict(),
@@ -508,8 +544,9 @@ class CalibrationRun:
         }
 
 
-def _touches(planned: CalibrationPlanned, q: F64, kind: str) -> ident.Touches:
-    sel = [i for i, p in enumerate(planned.poses) if p.kind == kind]
+def _touches(planned: CalibrationPlanned, q: F64, *kinds: str) -> ident.Touches:
+    """The touches of the poses of ``kinds``."""
+    sel = [i for i, p in enumerate(planned.poses) if p.kind in kinds]
     art = np.repeat([planned.poses[i].artefact for i in sel], TOUCHES_PER_POSE)
     return ident.Touches(art, q[sel].reshape(-1, 6))
 
@@ -558,7 +595,7 @@ def identify_calibration(
         plan.centers if plan.datum else None,
         tuple((b.a, b.b, b.length_mm) for b in plan.bars),
     )
-    t_id = _touches(planned, q, "id")
+    t_id = _touches(planned, q, "id", "reference")
     t_ho = _touches(planned, q, "heldout")
     res = ident.identify(
         kin, t_id, art, probe_radius_mm=r, noise_mm=TOUCH_NOISE_MM,
@@ -571,10 +608,24 @@ def identify_calibration(
     id_before = _residuals(kin, nominal, t_id, cn, plan.radii, r)
     d = res.params.to_dict()
     ref = plan.reference
+    # the re-reference poses' residuals with the identified model: a later --rezero repeats
+    # these touches and aims at the same residuals (:func:`aracmm.calibration.identify.rezero`)
+    refs = [i for i, p in enumerate(planned.poses) if p.kind == "reference"]
+    q_ref = q[refs].reshape(-1, 6)
+    res_ref = np.linalg.norm(CM.ball(kin, res.params, q_ref) - res.centres_mm[ref], axis=1)
+    # with the radius the re-reference will use: the config's after --write (probe_diameter_mm)
+    res_ref -= plan.radii[ref] + (res.probe_radius_mm if plan.bars else r)
     cal = Calibration(
         date=time.strftime("%Y-%m-%dT%H:%M:%S"),
         reference_center_mm=tuple(float(x) for x in res.centres_mm[ref]),  # type: ignore[arg-type]
         reference_diameter_mm=plan.artefacts[ref].diameter_mm,
+        reference_poses=tuple(
+            (*(float(x) for x in planned.poses[i].rotation.reshape(9)), planned.poses[i].branch)
+            for i in refs
+        ),
+        reference_residuals_mm=tuple(float(x) for x in res_ref),
+        # the model's ball centres are consistent with this radius, not the config's
+        probe_diameter_mm=2.0 * res.probe_radius_mm if plan.bars else None,
         heldout_rms_mm=after.rms_mm,
         heldout_max_mm=after.max_mm,
         condition_number=res.condition,
@@ -673,14 +724,27 @@ def rezero_settings(model: ArmModel, tip_radius_mm: float) -> CalibrateSettings:
     return CalibrateSettings(model, plan, tip_radius_mm)
 
 
-def plan_rezero(s: CalibrateSettings, count: int = 6) -> CalibrationPlanned:
-    """``count`` poses on the reference sphere (:func:`rezero_settings`), chosen for the
-    observability of the joint zeros."""
+def plan_rezero(s: CalibrateSettings, count: int = REZERO_POSES) -> CalibrationPlanned:
+    """The poses on the reference sphere (:func:`rezero_settings`): those the calibration
+    measured for it (``reference_poses``), else ``count`` chosen for the observability of the
+    joint zeros."""
     kin, r = _kin(s.model), s.tip_radius_mm
     a = s.plan.artefacts[0]
+    cal = s.model.calibration
+    if cal is not None and cal.reference_poses is not None:
+        rot = np.array([row[:9] for row in cal.reference_poses]).reshape(-1, 3, 3)
+        normals = pose_normals(rot)
+        repeat = [
+            PlannedPose("id", 0, rot[i], int(row[9]), normals[i])
+            for i, row in enumerate(cal.reference_poses)
+        ]
+        for pp in repeat:
+            _check_route(s, pp)
+        hops = tuple(_clear_hops(s, repeat))
+        return CalibrationPlanned(hops, REZERO_NAMES, math.nan, math.nan, 0)
     cands = candidate_poses(kin, a.center_mm, a.diameter_mm / 2.0, r)
     cands = cands.take(np.nonzero(_routes_reachable(s, cands))[0])
-    names = tuple(f"J{j}.dtheta" for j in range(1, 6))
+    names = REZERO_NAMES
     if len(cands) < count:
         raise CalibrationPlanError(
             f"the reference sphere at {list(a.center_mm)} is reachable from {len(cands)} poses only"
@@ -709,7 +773,7 @@ def run_rezero(
     res = ident.rezero(
         _kin(s.model), params, t, np.array([cal.reference_center_mm]),
         np.array([cal.reference_diameter_mm / 2.0]), probe_radius_mm=s.tip_radius_mm,
-        joints=(0, 1, 2, 3, 4),
+        joints=(0, 1, 2, 3, 4), target_mm=cal.reference_residuals_mm,
     )  # fmt: skip
     new = cal.with_params(res.params.to_dict())
     return RezeroRun(res, new, len(planned.poses), arm_time)

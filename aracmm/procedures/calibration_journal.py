@@ -1,0 +1,89 @@
+"""The calibration journal: every measured pose of ``aracmm calibrate``, one JSON line each,
+fsynced before the next pose moves, so that an interrupted run resumes and measures only what
+is missing; a journal of another plan, probe or arm model is refused (:func:`plan_digest`)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from aracmm.calibration.plan import TOUCHES_PER_POSE
+from aracmm.errors import AracmmError
+
+if TYPE_CHECKING:
+    from aracmm.procedures.calibrate import CalibrateSettings, CalibrationPlanned
+
+F64 = NDArray[np.float64]
+
+
+def _digest(*texts: str) -> str:
+    h = hashlib.sha256()
+    for t in texts:
+        h.update(t.encode("utf-8"))
+    return h.hexdigest()[:16]
+
+
+def plan_digest(s: CalibrateSettings, planned: CalibrationPlanned) -> str:
+    """What a journal must match to be resumed: the artefacts, the poses and the probe."""
+    art = json.dumps([[a.name, a.center_mm, a.diameter_mm] for a in s.plan.artefacts])
+    poses = json.dumps(
+        [[p.kind, p.artefact, p.branch, np.round(p.rotation, 9).tolist()] for p in planned.poses]
+    )
+    return _digest(art, poses, f"{s.tip_radius_mm:.9f}")
+
+
+class CalibrationJournal:
+    """The measured poses, one JSON line each, fsynced before the next pose moves."""
+
+    def __init__(self, path: Path, digest: str) -> None:
+        self.path = path
+        self.digest = digest
+        self.records: dict[int, dict[str, Any]] = {}
+        if path.exists():
+            self._read()
+        else:
+            self._append({"kind": "aracmm-calibration-journal", "version": 1, "plan": digest})
+
+    def _read(self) -> None:
+        try:
+            lines = self.path.read_text(encoding="utf-8").splitlines()
+            head = json.loads(lines[0]) if lines else {}
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise AracmmError(f"{self.path}: not a calibration journal ({exc})") from None
+        if head.get("kind") != "aracmm-calibration-journal":
+            raise AracmmError(f"{self.path}: not a calibration journal")
+        if head.get("plan") != self.digest:
+            raise AracmmError(
+                f"{self.path}: this journal belongs to another plan, probe or arm model;"
+                " give another --journal or remove it"
+            )
+        for n, line in enumerate(lines[1:], start=2):
+            try:
+                rec = json.loads(line)
+                i = int(rec["pose"])
+                q = np.radians(np.asarray(rec["q_deg"], dtype=float))
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+                if n == len(lines):  # a last line cut short by an interruption
+                    break
+                raise AracmmError(f"{self.path}:{n}: damaged record") from None
+            if q.shape != (TOUCHES_PER_POSE, 6) or not np.all(np.isfinite(q)):
+                raise AracmmError(f"{self.path}:{n}: damaged record (joints)")
+            self.records[i] = {"q": q, "elapsed_s": float(rec.get("elapsed_s", 0.0))}
+
+    def _append(self, obj: dict[str, Any]) -> None:
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(obj) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def add(self, pose: int, q: F64, elapsed_s: float) -> None:
+        self._append(
+            {"pose": pose, "q_deg": np.degrees(q).tolist(), "elapsed_s": round(elapsed_s, 3)}
+        )
+        self.records[pose] = {"q": q, "elapsed_s": elapsed_s}

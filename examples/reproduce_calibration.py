@@ -1,0 +1,195 @@
+"""What the kinematic calibration buys, on the simulator's arms: the ball bar, the placed wing
+and single-point articulation, each measured with the nominal model, with the calibrated one
+after a homing the calibration did not see, and with the calibrated one re-referenced on the
+reference sphere after that homing (``aracmm home --rezero``).
+
+For each seed: ``aracmm calibrate`` on the calibration world (its homing: ``homing_seed =
+seed``); then every measurement after a homing of its own (``homing_seed = 1000 + seed``, the
+same homing for the re-reference and the measurements that follow it, as on one connection to a
+real board). Everything runs through the command line, as a user would.
+
+Run:  python examples/reproduce_calibration.py [--preset realistic|as-built] [--seeds N]
+      [--jobs J] [--out DIR] [--docs]
+The table is written to OUT/calibration_results.md (and OUT/calibration_results.json); only with
+``--docs`` also to docs/calibration_results.md (the published figures).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+PLAN = ROOT / "examples" / "calibration" / "plan.toml"
+WING = ROOT / "examples" / "wing" / "naca6409.stl"
+BAR_POSITIONS = ROOT / "examples" / "ballbar" / "positions.csv"
+TO_MODEL = "--init-transform=-250,75,0,0,0,0"  # the wing sits at X 250, Y -75 in the world
+GRID = ["--corner", "263", "-72", "40", "--rows", "20", "--cols", "25", "--pitch", "6",
+        "--max-travel", "40"]  # fmt: skip  (the paper's grid, as in reproduce_paper.py)
+QUICK_GRID = ["--corner", "263", "-72", "40", "--rows", "8", "--cols", "10", "--pitch", "6",
+              "--max-travel", "40"]  # fmt: skip
+POINT_300 = ["--center", "300", "0", "160", "--diameter", "10"]  # configs/sim/points.toml
+MODELS = ("nominal", "calibrated", "rezeroed")
+
+
+def aracmm(*args: Any) -> dict[str, Any]:
+    cmd = [sys.executable, "-m", "aracmm", *map(str, args), "--json"]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    if r.returncode != 0:
+        raise RuntimeError(f"{' '.join(map(str, args))}: {r.stderr.strip().splitlines()[-1:]}")
+    return dict(json.loads(r.stdout))
+
+
+def port(world: str, preset: str, seed: int, homing: int) -> str:
+    return f"sim://?world={world}&errors={preset}&seed={seed}&homing_seed={homing}"
+
+
+def measure(cfg: Path, preset: str, seed: int, homing: int, out: Path, grid: list[str],
+            n_configs: int) -> dict[str, Any]:  # fmt: skip
+    """Ball bar max |e|, placed wing Chamfer distance, L_Dia at 300 mm with config ``cfg``."""
+    res: dict[str, Any] = {}
+    try:
+        bar = aracmm("asme-test", "volumetric", "--positions", BAR_POSITIONS, "--length", "200",
+                     "--diameter", "15", "--mpe", "0.5", "--config", cfg,
+                     "--port", port("ballbar", preset, seed, homing))  # fmt: skip
+        res["ballbar_max_e_mm"] = bar["max_abs_error"]
+    except RuntimeError as exc:
+        res["ballbar_error"] = str(exc)
+    stem = out / f"wing_{cfg.stem}"
+    for old in out.glob(f"{stem.name}.*"):
+        old.unlink()
+    try:
+        aracmm("scan", *grid, "-o", f"{stem}.stl", "--config", cfg,
+               "--port", port("wing", preset, seed, homing))  # fmt: skip
+        cd = aracmm("chamfer", f"{stem}.stl", WING, TO_MODEL, "--mode", "exact")
+        res["wing_cd_mm"] = cd["chamfer"]
+    except RuntimeError as exc:
+        res["wing_error"] = str(exc)
+    try:
+        pt = aracmm("asme-test", "point", *POINT_300, "--configs", str(n_configs),
+                    "--config", cfg, "--port", port("points", preset, seed, homing))  # fmt: skip
+        res["l_dia_300_mm"] = pt["l_dia"]
+    except RuntimeError as exc:
+        res["point_error"] = str(exc)
+    return res
+
+
+def one_seed(seed: int, preset: str, out: Path, grid: list[str], n_configs: int) -> dict[str, Any]:
+    folder = out / f"{preset}_seed{seed}"
+    folder.mkdir(parents=True, exist_ok=True)
+    nominal = folder / "nominal.toml"
+    shutil.copy(ROOT / "aracmm" / "data" / "ar3.toml", nominal)
+    calibrated = folder / "calibrated.toml"
+    shutil.copy(nominal, calibrated)
+    journal = folder / "calibration.journal.jsonl"
+    journal.unlink(missing_ok=True)
+    row: dict[str, Any] = {"seed": seed}
+    t0 = time.perf_counter()
+    extra = ["--find"] if preset == "as-built" else []
+    try:
+        cal = aracmm("calibrate", "--plan", PLAN, "--config", calibrated, "--write", "--journal",
+                     journal, *extra, "--port", port("calibration", preset, seed, seed))  # fmt: skip
+        row["calibration"] = {
+            "heldout_rms_mm": cal["heldout_calibrated"]["rms_mm"],
+            "arm_time_s": cal["arm_time_s"],
+            "wall_s": round(time.perf_counter() - t0, 1),
+        }
+    except RuntimeError as exc:
+        row["calibration_error"] = str(exc)
+    homing = 1000 + seed
+    row["nominal"] = measure(nominal, preset, seed, homing, folder, grid, n_configs)
+    if "calibration_error" in row:
+        return row
+    row["calibrated"] = measure(calibrated, preset, seed, homing, folder, grid, n_configs)
+    rezeroed = folder / "rezeroed.toml"
+    shutil.copy(calibrated, rezeroed)
+    rz = aracmm("home", "--rezero", "--config", rezeroed,
+                "--port", port("calibration", preset, seed, homing))  # fmt: skip
+    row["rezero_arm_time_s"] = rz["rezero"]["arm_time_s"]
+    row["rezeroed"] = measure(rezeroed, preset, seed, homing, folder, grid, n_configs)
+    return row
+
+
+def _cell(row: dict[str, Any], model: str, key: str) -> str:
+    v = row.get(model, {}).get(key)
+    return "failed" if v is None else f"{v:.3f}"
+
+
+def report(rows: list[dict[str, Any]], preset: str, quick: bool) -> str:
+    keys = (("ballbar_max_e_mm", "ball bar max \\|e\\|"), ("wing_cd_mm", "placed wing CD"),
+            ("l_dia_300_mm", "L_Dia at 300 mm"))  # fmt: skip
+    lines = [
+        f"# Calibration on the simulator: the {preset} arms",
+        "",
+        "Generated by `python examples/reproduce_calibration.py --preset"
+        f" {preset}{' --quick' if quick else ''}` (docs/calibration.md explains the method). Each"
+        " arm is calibrated once (`aracmm calibrate`, examples/calibration/plan.toml), then"
+        " measured after a homing of its own with the nominal model, the calibrated model"
+        " (no re-reference) and the calibrated model re-referenced after that homing"
+        " (`aracmm home --rezero`). Figures in mm.",
+        "",
+        "| seed | " + " | ".join(f"{name}: {m}" for _, name in keys for m in MODELS) + " |",
+        "|---|" + "---|" * (len(keys) * len(MODELS)),
+    ]
+    for r in rows:
+        cells = [_cell(r, m, k) for k, _ in keys for m in MODELS]
+        lines.append(f"| {r['seed']} | " + " | ".join(cells) + " |")
+    summary = []
+    for k, _ in keys:
+        for m in MODELS:
+            v = [r[m][k] for r in rows if k in r.get(m, {})]
+            summary.append(f"{max(v):.3f} / {statistics.mean(v):.3f}" if v else "-")
+    lines.append("| max / mean | " + " | ".join(summary) + " |")
+    cal = [r["calibration"] for r in rows if "calibration" in r]
+    if cal:
+        lines += [
+            "",
+            f"Calibration: {len(cal)} of {len(rows)} arms; arm time"
+            f" {statistics.median(c['arm_time_s'] for c in cal):.0f} s (median), wall time"
+            f" {statistics.median(c['wall_s'] for c in cal):.0f} s (median, this machine);"
+            " re-reference arm time"
+            f" {statistics.median(r['rezero_arm_time_s'] for r in rows if 'rezero_arm_time_s' in r):.0f} s.",  # noqa: E501
+        ]
+    failed = [f"seed {r['seed']}: {r['calibration_error']}" for r in rows if "calibration_error" in r]
+    if failed:
+        lines += ["", "Calibrations that refused: " + "; ".join(failed)]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="realistic", choices=("realistic", "as-built"))
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--quick", action="store_true", help="a smaller wing grid, 3 configurations")
+    ap.add_argument("--out", type=Path, default=None, help="folder for the files (default: temp)")
+    ap.add_argument("--docs", action="store_true", help="also write docs/calibration_results.md")
+    a = ap.parse_args(argv)
+    out = a.out or Path(tempfile.mkdtemp(prefix="aracmm_calibration_"))
+    out.mkdir(parents=True, exist_ok=True)
+    grid, n_configs = (QUICK_GRID, 3) if a.quick else (GRID, 8)
+    seeds = list(range(1, a.seeds + 1))
+    with ThreadPoolExecutor(max_workers=max(1, a.jobs)) as pool:
+        rows = list(pool.map(lambda s: one_seed(s, a.preset, out, grid, n_configs), seeds))
+    text = report(rows, a.preset, a.quick)
+    suffix = "" if a.preset == "realistic" else "_asbuilt"
+    (out / f"calibration_results{suffix}.json").write_text(json.dumps(rows, indent=1))
+    (out / f"calibration_results{suffix}.md").write_text(text)
+    if a.docs:
+        (ROOT / "docs" / f"calibration_results{suffix}.md").write_text(text)
+    print(text)
+    print(f"files in {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
