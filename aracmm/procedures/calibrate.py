@@ -41,6 +41,7 @@ from aracmm.machine import (
     TRAVEL_SPEED_MM_S,
     Machine,
     ProbeMissed,
+    ProbeUnexpected,
     check_reachable,
 )
 from aracmm.planning import ProbeCycle
@@ -309,10 +310,34 @@ def measure_pose(
     margin: float = 0.0,
 ) -> tuple[F64, F64]:
     """The five touches of a pose: ``(5, 6)`` joints (rad) at each measuring trigger and the
-    ``(5, 3)`` ball centres there. A joint
-    move takes the ball, turned to the pose, to its point well outside the sphere on the pole;
-    it goes in to the pole's waiting point, and touches each point along its normal from
-    there (straight chords, outside the sphere)."""
+    ``(5, 3)`` ball centres there. A joint move takes the ball, turned to the pose, to its
+    point well outside the sphere on the pole; it goes in to the pole's waiting point, and
+    touches each point along its normal from there (straight chords, outside the sphere).
+    A search that finds nothing, or a contact on the way, is most likely a sphere that is not
+    where the plan says: said in one line, with what to do."""
+    try:
+        return _measure_pose(machine, s, p, shift, margin)
+    except (ProbeMissed, ProbeUnexpected) as exc:
+        name = s.plan.artefacts[p.artefact].name
+        if shift is not None:
+            hint = "even where the arm found it: its model is off by more than that in this pose"
+        elif margin:
+            hint = "even with the longer searches of --find: check the plan's centre"
+        else:
+            hint = "add --find"
+        what = (
+            f"the searches reach {OVERTRAVEL_MM + margin:g} mm past its nominal surface"
+            if isinstance(exc, ProbeMissed)
+            else "the probe touched something on the way to it"
+        )
+        raise AracmmError(
+            f"{exc}: sphere {name!r} is not where the plan says ({what}); {hint}"
+        ) from None
+
+
+def _measure_pose(
+    machine: Machine, s: CalibrateSettings, p: PlannedPose, shift: F64 | None, margin: float
+) -> tuple[F64, F64]:
     safe, pole, starts, ends = _route(s, p, shift, margin)
     if p.lift_mm:
         up = np.array([0.0, 0.0, p.lift_mm])
@@ -327,19 +352,7 @@ def measure_pose(
     qs, balls = [], []
     for n, start, end in zip(p.normals, starts, ends, strict=True):
         machine.move(start, TRAVEL_SPEED_MM_S)
-        try:
-            balls.append(touch(machine, end, -n, s.cycle))
-        except ProbeMissed as exc:
-            name = s.plan.artefacts[p.artefact].name
-            hint = (
-                "even where the arm found it: its model is off by more than that in this pose"
-                if shift is not None
-                else "add --find"
-            )
-            raise AracmmError(
-                f"{exc}: sphere {name!r} is not where the plan says (the searches reach"
-                f" {OVERTRAVEL_MM:g} mm past its nominal surface); {hint}"
-            ) from None
+        balls.append(touch(machine, end, -n, s.cycle))
         qs.append(machine.contact_joints())
         leave(machine, start, TRAVEL_SPEED_MM_S)
         machine.move(pole, TRAVEL_SPEED_MM_S)
