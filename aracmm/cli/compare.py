@@ -162,10 +162,15 @@ def chamfer_cmd(
     (a mesh) or points. Reports both one-sided means, their sum (the Chamfer distance of the
     paper's eq. 12), RMS, Hausdorff and percentiles, in mm.
 
-    Examples:
-      aracmm chamfer scan.stl examples/wing/naca6409.stl --json ;
-      aracmm chamfer scan.csv wing.stl --mode points --density 10 ;
-      aracmm chamfer scan.ply wing.stl --align icp --ply-out dev.ply --png-out dev.png
+    \b
+    Examples (wing.stl, .csv, .ply from `aracmm scan --help`'s example; the simulator's wing
+    sits at X 250, Y -75, so --init-transform brings the scan into the model's frame, and
+    starts ICP there):
+      aracmm chamfer wing.stl examples/wing/naca6409.stl --init-transform=-250,75,0,0,0,0 --json
+      aracmm chamfer wing.csv examples/wing/naca6409.stl --init-transform=-250,75,0,0,0,0 \\
+          --mode points --density 10
+      aracmm chamfer wing.ply examples/wing/naca6409.stl --init-transform=-250,75,0,0,0,0 \\
+          --align icp --ply-out dev.ply --png-out dev.png
     """
     if not density > 0 or not math.isfinite(density):
         raise usage_error(f"--density must be a positive number of points per mm², got {density}")

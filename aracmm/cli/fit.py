@@ -38,7 +38,12 @@ def _common(f: Any) -> Any:
 def fit_sphere_cmd(file: str, as_json: bool) -> None:
     """Least-squares sphere (algebraic start on centred data, then Levenberg-Marquardt).
 
-    Example: aracmm fit sphere tests/data/nist-spheres/sph14.ds --json
+    \b
+    Examples (a 5 x 5 scan of the simulator's 25 mm sphere, then a NIST set in a clone):
+      aracmm scan --corner 290 -10 80 --rows 5 --cols 5 --pitch 5 --max-travel 30 -o ball.stl \\
+          --port "sim://?world=sphere"
+      aracmm fit sphere ball.csv --json
+      aracmm fit sphere tests/data/nist-spheres/sph14.ds --json
     """
     r = fitting.fit_sphere(_points(file))
     out = {
@@ -66,7 +71,10 @@ def fit_sphere_cmd(file: str, as_json: bool) -> None:
 def fit_plane_cmd(file: str, as_json: bool) -> None:
     """Total least-squares plane (exact: the smallest principal axis).
 
-    Example: aracmm fit plane scan.csv
+    \b
+    Example (a 4 x 4 scan of the simulator's table):
+      aracmm scan --corner 280 -20 20 --rows 4 --cols 4 --pitch 10 -o table.stl --port sim://table
+      aracmm fit plane table.csv
     """
     r = fitting.fit_plane(_points(file))
     out = {"point": r.point, "normal": r.normal, "rms": r.rms, "form": r.form,
@@ -87,7 +95,9 @@ def fit_plane_cmd(file: str, as_json: bool) -> None:
 def fit_circle_cmd(file: str, as_json: bool) -> None:
     """Least-squares circle in space (3D orthogonal distances).
 
-    Example: aracmm fit circle bore.xyz --json
+    \b
+    Example (the ball centres of the sphere test's 8 equator touches, examples/README.md):
+      aracmm fit circle examples/fit/ring.xyz --json
     """
     r = fitting.fit_circle(_points(file))
     out = {"center": r.center, "normal": r.normal, "diameter": r.diameter, "rms": r.rms,

@@ -207,7 +207,10 @@ def ik_cmd(
     (R = Rz(rz) Ry(ry) Rx(rx)). Without them the probe points straight down, spun so that
     J4 = J6 = 0 on the front branch (RX RY RZ = 180 0 atan2(Y, X) + 180).
 
-    Examples: aracmm ik 350 0 200 --all ; aracmm ik 300 100 150 180 0 45 --near 0 -60 60 0 30 0
+    \b
+    Examples:
+      aracmm ik 350 0 200 --all
+      aracmm ik 300 100 150 180 0 0 --near 0 -60 60 0 30 0
     """
     if len(pose) not in (3, 6):
         raise usage_error(f"ik needs X Y Z or X Y Z RX RY RZ, got {len(pose)} numbers")

@@ -19,7 +19,7 @@ from aracmm import kinematics as K
 from aracmm import motion
 from aracmm.cli._common import echo_json, main_group
 from aracmm.cli.kin import config_option
-from aracmm.config import load_model
+from aracmm.config import data_path, load_model
 from aracmm.link.protocol import Code, StatusFlags
 from aracmm.machine import open_arm
 
@@ -143,7 +143,9 @@ def home_cmd(
     "--world",
     default="wing",
     show_default=True,
-    help="World file, or a name in configs/sim (wing, table, sphere).",
+    help="World file, or a name in configs/sim ("
+    + ", ".join(sorted(p.stem for p in data_path("sim").glob("*.toml")))
+    + ").",
 )
 @click.option(
     "--errors", default=None, help="Error preset (ideal, realistic); default: the world's."

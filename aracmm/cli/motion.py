@@ -85,7 +85,9 @@ def move_cmd(
     the step-quantization error (the arm's resolution, reported apart) and the peak joint
     speeds. The line keeps the start's IK branch and is refused, with where and why, if any
     pose on it is out of reach, outside the joint limits or too close to a singularity. The
-    rest pose is a wrist singularity (J5 = 0), so from there travel with --joint first.
+    rest pose is nearly an elbow singularity (the arm straight up, J3 = 1.05 deg), so no line
+    starts there: travel with --joint first, or give --from. It only plans for now: --dry-run
+    is required.
 
     \b
     Examples:

@@ -183,8 +183,9 @@ def scan_cmd(**o: Any) -> None:
     as the surface measured around the next point requires. Every point is in the journal on
     disk before the next move: an interrupted scan is completed with --resume JOURNAL.
 
-    Example (the paper's wing on the simulator):
-    aracmm scan --corner 263 -72 40 --rows 20 --cols 25 --pitch 6 --max-travel 40 -o wing.stl
+    \b
+    Example (the first 8 x 10 points of the paper's 20 x 25 wing grid, on the simulator):
+      aracmm scan --corner 263 -72 40 --rows 8 --cols 10 --pitch 6 --max-travel 40 -o wing.stl
     """
     model = load_model(o["config_path"])
     if o["resume"]:
