@@ -25,14 +25,17 @@ Markers, HTML comments (invisible on GitHub), written right before a block:
 
 And right after a block:
 
-- ``<!-- doc-test: expect N KEY=VALUE ... -->``: the N-th command of the block above (from 1)
-  printed JSON in which KEY (dotted, list indices as numbers: ``exact.chamfer``,
-  ``points.0.x``) equals VALUE to the precision VALUE is written with (``0.192``: within
-  0.0005), or within an explicit ``VALUE~TOL``; ``exit=N`` expects that exit code, ``file=NAME``
-  that the file exists afterwards.
+- ``<!-- doc-test: expect N KEY=VALUE ... -->``: the N-th command of the block above (from 1,
+  not counting shell assignments such as ``G="..."``) printed JSON in which KEY (dotted, list
+  indices as numbers: ``exact.chamfer``, ``points.0.x``) equals VALUE to the precision VALUE
+  is written with (``0.192``: within 0.0005), or within an explicit ``VALUE~TOL``;
+  ``exit=N`` expects that exit code, ``file=NAME`` that the file exists afterwards.
 
 A comment on a command (or the comment lines right above it) that says ``writes`` followed by
 file names (``wing.stl, wing.ply``) makes those files expected after the command.
+
+``ARACMM_DOCTEST_SLOW=1`` (``make doctest-slow``) runs the ``slow`` blocks too, with their
+figures.
 
 Documents owned by someone who has not opted in (:data:`OPT_IN`) are checked only, until they
 carry ``<!-- doc-test: run -->``.
@@ -64,6 +67,7 @@ SCRATCH_COPIES = ("examples", "configs", "tests/data")
 #: Help examples that are only checked (the owner's file cannot carry a marker), and why.
 HELP_CHECK_ONLY = {
     "calibrate": "slow (about 40 s of wall time); docs/calibration.md shows it",
+    "asme-test volumetric": "slow (20 positions, about 40 s of wall time)",
     "firmware flash": "hardware (a Mega on /dev/ttyACM0)",
     "home": "hardware (a Mega on /dev/ttyACM0)",
     "status": "hardware (a Mega on /dev/ttyACM0)",
@@ -126,6 +130,8 @@ def parse_markdown(text: str, source: str, run_all: bool = True) -> list[Block]:
                     raise ValueError(f"{source}:{i + 1}: an expect marker before any block")
                 parts = words.split()
                 blocks[-1].expects.append(Expect(int(parts[1]), _pairs(parts[2:]), i + 1))
+            elif kind == "slow" and os.environ.get("ARACMM_DOCTEST_SLOW") == "1":
+                pass  # the slow tier (make doctest-slow) runs them, figures and all
             elif kind in CHECK_ONLY:
                 pending = words
             elif kind != "run":
@@ -357,7 +363,12 @@ def run_blocks(blocks: list[Block], scratch: Path, timeout_s: float = 900) -> li
                 except SyntaxError as exc:
                     failures.append(Failure(where, f"python block does not compile: {exc}"))
             continue
-        commands = block.commands()
+        commands = []
+        for cmd in block.commands():  # assignments (G="...") are kept for the later commands
+            if re.fullmatch(r"[A-Za-z_]\w*=\S.*", cmd.text) and "&&" not in cmd.text:
+                prelude.append(cmd.text)
+            else:
+                commands.append(cmd)
         expects = {e.command: e for e in block.expects}
         for e in block.expects:
             if not 1 <= e.command <= len(commands):
@@ -365,9 +376,6 @@ def run_blocks(blocks: list[Block], scratch: Path, timeout_s: float = 900) -> li
                                         f"{e.command} of {len(commands)}"))  # fmt: skip
         for k, cmd in enumerate(commands, 1):
             cwhere = f"{block.source}:{cmd.line}" if block.line > 1 else block.source
-            if re.fullmatch(r"[A-Za-z_]\w*=\S.*", cmd.text) and "&&" not in cmd.text:
-                prelude.append(cmd.text)
-                continue
             if not block.runs:
                 failures += [Failure(cwhere, f"{w} [{cmd.text}]") for w in
                              check_command(cmd.text, prelude, scratch, env)]  # fmt: skip
