@@ -210,7 +210,7 @@ def ik_cmd(
     \b
     Examples:
       aracmm ik 350 0 200 --all
-      aracmm ik 300 100 150 180 0 30 --near 0 -60 60 0 30 0
+      aracmm ik 300 100 150 180 0 -45 --near 0 -60 60 0 30 0
     """
     if len(pose) not in (3, 6):
         raise usage_error(f"ik needs X Y Z or X Y Z RX RY RZ, got {len(pose)} numbers")
