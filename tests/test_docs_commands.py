@@ -131,7 +131,7 @@ def test_argument_check_uses_the_real_command_line():
     assert check_aracmm_args(["fk", "0", "-90", "1.05", "0", "0", "0"]) is None
     assert check_aracmm_args(["asme-test", "sphere", "--center", "1", "2", "3", "--diameter",
                               "25", "--port", "sim://"]) is None  # fmt: skip
-    assert "no such option" in (check_aracmm_args(["fk", "--nope"]) or "").lower()
+    assert "--nope" in (check_aracmm_args(["scan", "--nope"]) or "")  # unknown: refused
     assert check_aracmm_args(["asme-test", "cube"]) is not None
     assert check_aracmm_args(["scan", "--rows", "x"]) is not None
 
