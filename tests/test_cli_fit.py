@@ -23,6 +23,18 @@ def test_fit_sphere_json_matches_nist(name):
     assert {"center", "diameter", "rms", "form"} <= d.keys()
     assert np.allclose(d["center"], cert[:3], atol=1e-9)
     assert abs(d["diameter"] - cert[3]) < 1e-9
+    # the uncertainties, recomputed here: sigma^2 (J^T J)^-1 with n - 4 degrees of freedom
+    lines = (NIST / f"{name}.ds").read_text().split("\n")[1 : int(d["n"]) + 1]
+    pts = np.array([[float(v) for v in ln.split()] for ln in lines])
+    diff = pts - np.array(d["center"])
+    dist = np.linalg.norm(diff, axis=1)
+    r = dist - d["radius"]
+    jac = np.column_stack([-diff / dist[:, None], -np.ones(len(pts))])
+    cov = np.linalg.inv(jac.T @ jac) * (r @ r) / (len(pts) - 4)
+    np.testing.assert_allclose(d["sigma_center"], np.sqrt(np.diag(cov)[:3]), rtol=1e-6)
+    assert d["sigma_diameter"] == pytest.approx(2 * np.sqrt(cov[3, 3]), rel=1e-6)
+    assert d["rms"] == pytest.approx(np.sqrt(np.mean(r**2)), rel=1e-6)
+    assert d["form"] == pytest.approx(np.ptp(r), rel=1e-6)
 
 
 def test_fit_plane_and_circle_from_csv(tmp_path):

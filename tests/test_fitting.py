@@ -105,6 +105,84 @@ def test_sphere_covariance_matches_scatter():
     assert 0.8 < radii.std() / predicted < 1.25
 
 
+def _noisy_sphere(seed: int = 11, n: int = 12):
+    rng = np.random.default_rng(seed)
+    pattern = rng.uniform([-20, -180], [90, 180], (n, 2))
+    return exact_sphere_points([10, 20, 30], 15.0, pattern) + rng.normal(0, 0.01, (n, 3))
+
+
+def test_sphere_covariance_is_sigma2_inverse_normal_matrix_with_n_minus_k():
+    """The covariance against an independent computation: the sphere's Jacobian written here
+    (d r_i / d(c, R) = (-(p_i - c) / |p_i - c|, -1)), sigma^2 = sum r^2 / (n - 4)."""
+    for n in (5, 8, 12, 40):  # few points: n - k and n differ a lot
+        pts = _noisy_sphere(n, n)
+        fit = F.fit_sphere(pts)
+        d = pts - fit.center
+        dist = np.linalg.norm(d, axis=1)
+        r = dist - fit.radius
+        np.testing.assert_allclose(fit.residuals, r, atol=1e-12)
+        jac = np.column_stack([-d / dist[:, None], -np.ones(n)])
+        expected = np.linalg.inv(jac.T @ jac) * (r @ r) / (n - 4)
+        np.testing.assert_allclose(fit.covariance, expected, rtol=1e-6, atol=1e-18)
+        np.testing.assert_allclose(fit.sigma_center, np.sqrt(np.diag(expected)[:3]), rtol=1e-6)
+        assert fit.sigma_diameter == pytest.approx(2 * np.sqrt(expected[3, 3]), rel=1e-6)
+    # no redundancy: no covariance
+    exact = exact_sphere_points([0, 0, 0], 5.0, [(0, 0), (0, 90), (0, 180), (90, 0)])
+    assert np.isnan(F.fit_sphere(exact).covariance).all()
+
+
+def test_plane_covariance_offset_variance_is_sigma2_over_n():
+    """For the plane through the centroid, the offset's variance is sigma^2 / n exactly (the
+    tilt columns are orthogonal to it), sigma^2 = sum r^2 / (n - 3)."""
+    rng = np.random.default_rng(5)
+    for n in (4, 7, 30):
+        pts = np.column_stack([rng.uniform(-20, 20, (n, 2)), rng.normal(0, 0.05, n)])
+        fit = F.fit_plane(pts)
+        r = (pts - fit.point) @ fit.normal
+        s2 = float(r @ r) / (n - 3)
+        assert fit.covariance[0, 0] == pytest.approx(s2 / n, rel=1e-9)
+        # the tilts: sigma^2 (Q^T Q)^-1 over the in-plane coordinates, any in-plane basis
+        q = pts - fit.point
+        e1, e2 = F.perp_basis(fit.normal)
+        jac = np.column_stack([np.ones(n), -(q @ e1), -(q @ e2)])
+        tr = np.trace(np.linalg.inv(jac.T @ jac)[1:, 1:]) * s2
+        assert np.trace(fit.covariance[1:, 1:]) == pytest.approx(tr, rel=1e-9)
+
+
+def test_circle_covariance_centre_and_radius_with_2n_minus_6():
+    """The circle's residuals are the pairs (h, rho - r) per point (2n of them, 6 parameters).
+    The centre and radius block of sigma^2 (J^T J)^-1 does not depend on how the normal's two
+    tilts are parametrised, so it is recomputed here with a normal of our own (rotation
+    vectors) and a finite-difference Jacobian."""
+    rng = np.random.default_rng(7)
+    n = 9
+    t = rng.uniform(0, 2 * np.pi, n)
+    pts = np.stack([20 * np.cos(t), 20 * np.sin(t), rng.normal(0, 0.05, n)], axis=1)
+    pts = pts @ Rotation.from_rotvec([0.3, -0.2, 0.1]).as_matrix().T + [100, 50, 20]
+    pts[:, :2] += rng.normal(0, 0.05, (n, 2))
+    fit = F.fit_circle(pts)
+
+    def parts(x):
+        c, r = x[:3], x[5]
+        nn = Rotation.from_rotvec([x[3], x[4], 0.0]).apply(fit.normal)
+        d = pts - c
+        h = d @ nn
+        rho = np.linalg.norm(d - h[:, None] * nn, axis=1)
+        return np.concatenate([h, rho - r])
+
+    x = np.array([*fit.center, 0.0, 0.0, fit.radius])
+    res = parts(x)
+    jac = np.empty((2 * n, 6))
+    for k in range(6):
+        e = np.zeros(6)
+        e[k] = 1e-6
+        jac[:, k] = (parts(x + e) - parts(x - e)) / 2e-6
+    cov = np.linalg.inv(jac.T @ jac) * float(res @ res) / (2 * n - 6)
+    keep = [0, 1, 2, 5]
+    np.testing.assert_allclose(fit.covariance[np.ix_(keep, keep)], cov[np.ix_(keep, keep)],
+                               rtol=1e-4)  # fmt: skip
+
+
 def test_plane_fit_exact_and_noisy():
     rng = np.random.default_rng(2)
     n = np.array([0.2, -0.3, 0.93])

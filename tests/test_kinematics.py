@@ -478,3 +478,81 @@ def test_wrist_singularity_split_respects_the_limits():
     assert j[3] + j[5] == pytest.approx(-164.5, abs=1e-6)
     sols, _, _, best = K.ik_one(KIN, K.fk(KIN, q[None])[0])
     assert best >= 0 and np.allclose(sols[best], res.joints[0], atol=1e-9)
+
+
+def _special_case_batch() -> tuple[np.ndarray, np.ndarray]:
+    """Poses at every special case of the closed form, each with several references, in one
+    batch larger than the scalar threshold (``ik``'s ``small``): the wrist singularity with
+    the reference's J4 kept, with J4 moved for the split limits, and the wrist centre on the
+    J1 axis; ``(N, 4, 4)`` poses and ``(N, 6)`` references (rad)."""
+    poses, refs = [], []
+    singular = np.radians(
+        [
+            [20.0, -70.0, 100.0, 35.0, 0.0, -50.0],
+            [-30.0, -60.0, 100.0, -164.5, 0.0, 0.0],  # J4 + J6 beyond J6's range: split
+            [75.0, -95.0, 60.0, 120.0, 0.0, 100.0],  # split the other way
+            [-100.0, -40.0, 130.0, -20.0, 0.0, 140.0],
+        ]
+    )
+    for q in singular:
+        pose = K.fk(KIN, q[None])[0]
+        for j4 in (-1.0, 0.0, 0.3, 1.2, 2.9):
+            poses.append(pose)
+            refs.append([q[0], q[1], q[2], j4, 0.2, -0.7])
+    a1, a2, fa = KIN.a[0], KIN.a[1], -KIN.d[3]
+    for q2_deg, wrist in ((-110.0, (0.2, 0.5, -0.4)), (-100.0, (-1.0, -0.8, 2.0))):
+        q2 = math.radians(q2_deg)
+        q3 = -math.acos(-(a1 + a2 * math.cos(q2)) / fa) - q2
+        pose = K.fk(KIN, np.array([[0.3, q2, q3, *wrist]]))[0]
+        for j1 in (-1.0, 0.0, 0.7, 2.5):
+            poses.append(pose)
+            refs.append([j1, -1.5, 1.5, 0.0, 0.0, 0.0])
+    return np.array(poses), np.array(refs)
+
+
+@pytest.mark.parametrize("chunk", [4096, 5])
+def test_batched_ik_special_cases_agree_with_the_scalar_path(chunk):
+    """Batched IK (more than ``small`` poses: ``_solve_chunk``, in one chunk or many threaded
+    ones) at the wrist singularity, with split limits and on the J1 axis: every branch equals
+    :func:`ik_one`'s for the same pose and reference, the pick is the same, and every valid
+    branch reproduces the pose by FK."""
+    poses, refs = _special_case_batch()
+    n = len(poses)
+    assert n > 8  # the scalar threshold: this is the batched path
+    res = K.ik(KIN, poses, near=refs, chunk=chunk)
+    for i in range(n):
+        sols, reach, lims, best = K.ik_one(KIN, poses[i], refs[i].tolist())
+        r = np.array(reach)
+        diff = np.array(sols)[r] - res.solutions[i][r]
+        assert np.all(np.abs(np.angle(np.exp(1j * diff))) < 1e-9), i
+        assert reach == res.reachable[i].tolist(), i
+        assert lims == res.within_limits[i].tolist(), i
+        assert best == res.branch[i], i
+        assert best >= 0
+        assert np.allclose(res.joints[i], sols[best], atol=1e-9), i
+    idx = np.nonzero(res.valid)
+    back = K.fk(KIN, res.solutions[idx])
+    dp, dr = pose_errors(back, poses[idx[0]])
+    assert dp < 1e-9 and dr < 1e-9
+    # the picks themselves: the pose, the reference's free angle where the split allows it
+    dp, dr = pose_errors(K.fk(KIN, res.joints), poses)
+    assert dp < 1e-9 and dr < 1e-9
+    sing = np.abs(np.sin(res.joints[:, 4])) < K.WRIST_EPS
+    assert sing.sum() == 20  # the four singular wrists, five references each
+    # a split puts J6 on its true limit, well inside the check's slack (LIMIT_EPS_RAD), so that
+    # rounding cannot make the two paths disagree about it
+    assert np.all(res.joints >= KIN.q_min - 1e-12) and np.all(res.joints <= KIN.q_max + 1e-12)
+
+
+def test_batched_ik_at_the_singularity_keeps_reference_j4_and_the_sum():
+    """The singular wrist in a batch: J4 is the reference's where J6 = sum - J4 fits its
+    limits, and J4 + J6 is the pose's (a wrong sign in the batched J6 breaks both)."""
+    q = np.radians([20.0, -70.0, 100.0, 35.0, 0.0, -50.0])
+    j4s = np.linspace(-1.0, 1.2, 12)
+    poses = np.repeat(K.fk(KIN, q[None]), len(j4s), axis=0)
+    refs = np.tile(q, (len(j4s), 1))
+    refs[:, 3] = j4s
+    res = K.ik(KIN, poses, near=refs)
+    assert res.ok.all()
+    np.testing.assert_allclose(res.joints[:, 3], j4s, atol=1e-12)
+    np.testing.assert_allclose(res.joints[:, 3] + res.joints[:, 5], q[3] + q[5], atol=1e-9)

@@ -633,6 +633,31 @@ def test_decoder_rules() -> None:
         assert dec.stats.crc_errors == crc_errors, name
 
 
+def test_decoder_accepts_the_largest_payload_and_no_larger() -> None:
+    """LEN = MAX_PAYLOAD (64) is a frame, in one chunk or byte by byte, with every special byte
+    escaped; LEN = 65 (built by hand: encode_frame refuses it) is a frame error, and the frame
+    after it survives. A smaller ``max_payload`` moves the bound with it."""
+    payload = bytes((0x7E, 0x7D, 0x18, *range(61)))
+    assert len(payload) == P.MAX_PAYLOAD == 64
+    wire = P.encode_frame(9, 0x42, payload)
+    for chunks in ([wire], [wire[i : i + 1] for i in range(len(wire))]):
+        dec = Decoder()
+        items = [it for c in chunks for it in dec.feed(c)]
+        assert items == [Frame(9, 0x42, payload)] and items[0].wire_size == len(wire)
+        assert dec.stats.frames == 1 and dec.stats.frame_errors == 0
+    body = bytes((65, 9, 0x42)) + bytes(65)
+    body += P.crc16(body).to_bytes(2, "little")
+    ping = encode(P.Ping(3), 4)
+    dec = Decoder()
+    items = dec.feed(b"\x7e" + P.escape(body) + b"\x7e" + ping)
+    assert [P.decode_message(i) for i in items if isinstance(i, Frame)] == [P.Ping(3)]
+    assert dec.stats.frame_errors == 1 and dec.stats.crc_errors == 0
+    small = P.encode_frame(1, 0x42, bytes(10))
+    assert Decoder(max_payload=10).feed(small) == [Frame(1, 0x42, bytes(10))]
+    dec = Decoder(max_payload=9)
+    assert dec.feed(small) == [] and dec.stats.frame_errors == 1
+
+
 def test_stop_byte_inside_a_frame_and_inside_an_escape() -> None:
     wire = encode(P.Configure(5, EXAMPLE_CONFIG.parts()[5]), 6)  # has 7D 38 escapes
     k = wire.index(b"\x7d")
@@ -710,13 +735,13 @@ def test_fuzz_random_bytes_never_crash_and_are_never_accepted(data: bytes, cuts:
     points = sorted({0, len(data), *(c % (len(data) + 1) for c in cuts)})
     for a, b in itertools.pairwise(points):
         items += dec.feed(data[a:b])
-    frames = [i for i in items if isinstance(i, Frame)]
-    # random bytes essentially never form a frame (length, delimiters and CRC must all agree);
-    # if one does, it must at least be internally consistent
-    for f in frames:
-        assert len(f.payload) <= P.MAX_PAYLOAD
-    assert len(frames) == 0
+    # random bytes essentially never form a frame (length, delimiters and CRC must all agree)
+    assert not any(isinstance(i, Frame) for i in items)
+    assert [i for i in items if i is P.STOP_BYTE] == [P.STOP_BYTE] * data.count(P.STOP)
+    # every byte is accounted for: a flag, a STOP, dropped, or part of the open candidate
     s = dec.stats
+    pending = dec._raw  # the candidate after the last flag, not judged yet
+    assert s.dropped_bytes + data.count(P.FLAG) + s.stop_bytes + pending == len(data)
     assert s.bytes_in == len(data)
     assert s.stop_bytes == data.count(P.STOP)
 

@@ -18,8 +18,10 @@ from aracmm.planning import (
     next_approach_height,
     touch_statistics,
 )
+from aracmm.procedures.cycle import measure_point
 from aracmm.procedures.scan import (
     Journal,
+    PointRecord,
     ScanError,
     ScanSettings,
     ScanStopped,
@@ -390,3 +392,129 @@ def test_every_machine_satisfies_the_contract():
     assert isinstance(est, Machine)
     assert isinstance(ArmMachine(SimpleNamespace(model=model)), Machine)
     assert not isinstance(SimpleNamespace(position=lambda: None), Machine)
+
+
+# -------------------------------------------------------------------------------- journal and cycle
+
+
+def test_journal_latest_record_of_a_point_wins(tmp_path):
+    """A point measured again (a resume re-measures the point that was in progress) has two
+    records: the last one counts, in memory, after reopening, and in the surface built."""
+    grid = ScanGrid((0.0, 0.0, 20.0), rows=2, cols=2, pitch_row=1.0, pitch_col=1.0)
+    st = settings_for(grid)
+    j = Journal.create(tmp_path / "j.jsonl", journal_params(st, {}))
+    recs = [
+        PointRecord(0, 0, "ok", (0.0, 0.0, 1.0)),
+        PointRecord(0, 1, "failed", None, note="spread"),
+        PointRecord(0, 0, "ok", (0.0, 0.0, 3.0), attempts=2),
+        PointRecord(0, 1, "ok", (0.0, 1.0, 2.0)),
+        PointRecord(1, 1, "ok", (1.0, 1.0, 2.0)),
+        PointRecord(1, 1, "missing", None),
+    ]
+    for r in recs:
+        j.append(r)
+    for journal in (j, Journal.open(j.path)):
+        latest = journal.latest()
+        assert latest == {(0, 0): recs[2], (0, 1): recs[3], (1, 1): recs[5]}
+    surf = build_surface(grid, Journal.open(j.path).latest(), R_TIP)
+    assert surf.centres[0, 0].tolist() == [0.0, 0.0, 3.0]
+    assert surf.status.tolist() == [["ok", "ok"], ["pending", "missing"]]
+
+
+class ScriptedMachine:
+    """A machine whose probe moves return a scripted sequence: a contact (ball centre) or an
+    exception to raise; it records the moves asked of it."""
+
+    def __init__(self, script):
+        self.script = list(script)
+        self.probes: list[tuple[np.ndarray, float]] = []
+        self.moves: list[tuple[np.ndarray, float]] = []
+        self.recovered = 0
+
+    def probe(self, target, speed):
+        self.probes.append((np.asarray(target, float), speed))
+        item = self.script.pop(0)
+        if isinstance(item, type) and issubclass(item, Exception):
+            raise item("scripted")
+        return np.asarray(item, dtype=float)
+
+    def move(self, target, speed):
+        self.moves.append((np.asarray(target, float), speed))
+
+    def recover(self):
+        self.recovered += 1
+
+
+DOWN = np.array([0.0, 0.0, -1.0])
+END = np.array([300.0, 0.0, 0.0])
+
+
+def test_measure_point_repeats_and_median():
+    """Three measuring touches after the search; the centre is their median (not the mean, not
+    the search's contact), per coordinate."""
+    script = [[300, 0, 10.7], [300.0, 0, 10.0], [300.3, 0, 10.02], [299.9, 0, 10.5]]
+    m = ScriptedMachine(script)
+    cyc = ProbeCycle(repeats=3, spread_tol=1.0)
+    res = measure_point(m, END, DOWN, cyc)
+    assert res.status == "ok" and res.attempts == 1 and not m.script
+    np.testing.assert_array_equal(res.centre, [300.0, 0.0, 10.02])
+    np.testing.assert_array_equal(res.touches, script[1:])
+    assert [s for _, s in m.probes] == [cyc.fast_speed] + [cyc.touch_speed] * 3
+    # every repeat backs off from the first contact, against the approach, and touches again
+    for target, _ in m.moves:
+        np.testing.assert_allclose(target, [300, 0, 10.7 + cyc.backoff])
+    for target, _ in m.probes[1:]:
+        np.testing.assert_allclose(target, [300, 0, 10.7 - cyc.backoff])
+    mean = measure_point(
+        ScriptedMachine(script), END, DOWN, ProbeCycle(repeats=3, statistic="mean")
+    )
+    np.testing.assert_allclose(mean.centre, np.mean(script[1:], axis=0))
+
+
+def test_measure_point_spread_is_rejected_and_retried():
+    """Touches 0.5 mm apart along the approach: ok with --spread-tol 0.5 (the bound is
+    inclusive), measured again with 0.4, and failed once the retries are used up; a lateral
+    spread does not count."""
+    wide = [[300, 0, 11.0], [300, 0, 10.0], [300, 0, 10.25], [300, 0, 10.5]]
+    tight = [[300, 0, 11.0], [300, 0, 10.0], [300, 0, 10.125], [300, 0, 10.25]]
+    res = measure_point(ScriptedMachine(wide), END, DOWN, ProbeCycle(repeats=3, spread_tol=0.5))
+    assert res.status == "ok" and res.attempts == 1
+    m = ScriptedMachine(wide + tight)
+    res = measure_point(m, END, DOWN, ProbeCycle(repeats=3, spread_tol=0.4, retries=1))
+    assert res.status == "ok" and res.attempts == 2 and not m.script
+    np.testing.assert_array_equal(res.centre, [300, 0, 10.125])
+    np.testing.assert_array_equal(res.touches, tight[1:])
+    m = ScriptedMachine(wide + wide + wide)
+    res = measure_point(m, END, DOWN, ProbeCycle(repeats=3, spread_tol=0.4, retries=2))
+    assert res.status == "failed" and res.attempts == 3 and res.centre is None and not m.script
+    assert "--spread-tol 0.4 mm after 3 attempts" in res.note
+    np.testing.assert_array_equal(res.touches, wide[1:])
+    lateral = [[300, 0, 11.0], [300, 0, 10.0], [302, 0, 10.0], [300, -3, 10.0]]
+    res = measure_point(ScriptedMachine(lateral), END, DOWN, ProbeCycle(repeats=3, spread_tol=0.01))
+    assert res.status == "ok"
+
+
+def test_measure_point_single_touch_misses_and_early_triggers():
+    """A single touch: the search's contact is the first measurement; a lost repeat is skipped;
+    a miss is "missing" and an early trigger "failed", both recovered from."""
+    m = ScriptedMachine([[300, 0, 10.0], [300, 0, 10.2]])
+    res = measure_point(m, END, DOWN, ProbeCycle(double_touch=False, repeats=2))
+    assert res.status == "ok" and res.touches.tolist() == [[300, 0, 10.0], [300, 0, 10.2]]
+    assert [s for _, s in m.probes] == [5.0, 5.0]  # touch speed, both
+    m = ScriptedMachine([[300, 0, 10.0], ProbeMissed, [300, 0, 10.1]])
+    res = measure_point(m, END, DOWN, ProbeCycle(repeats=2))
+    assert res.status == "ok" and m.recovered == 1 and res.touches.tolist() == [[300, 0, 10.1]]
+    m = ScriptedMachine([ProbeMissed])
+    res = measure_point(m, END, DOWN, ProbeCycle(), note="kept")
+    assert res.status == "missing" and res.note == "kept" and m.recovered == 1
+    assert measure_point(ScriptedMachine([ProbeMissed]), END, DOWN, ProbeCycle()).note == (
+        "no contact within --max-travel"
+    )
+    m = ScriptedMachine([ProbeAlreadyTriggered])
+    res = measure_point(m, END, DOWN, ProbeCycle(retries=3))
+    assert res.status == "failed" and res.attempts == 1 and m.recovered == 1
+    assert "already triggered" in res.note
+    # every repeat lost: the point is measured again, then failed
+    m = ScriptedMachine([[300, 0, 10.0], ProbeMissed, [300, 0, 10.0], ProbeMissed])
+    res = measure_point(m, END, DOWN, ProbeCycle(retries=1))
+    assert res.status == "failed" and res.attempts == 2 and len(res.touches) == 0

@@ -260,6 +260,8 @@ class _Consts:
     wrap_low: tuple[float, ...]
     q_min: tuple[float, ...]
     q_max: tuple[float, ...]
+    split_min: tuple[float, ...]  # the true limits: a split lands inside the slack, not on it
+    split_max: tuple[float, ...]
 
     @classmethod
     def of(cls, kin: Kinematics) -> _Consts:
@@ -274,6 +276,8 @@ class _Consts:
             wrap_low=tuple(kin.wrap_low.tolist()),
             q_min=tuple((kin.q_min - LIMIT_EPS_RAD).tolist()),
             q_max=tuple((kin.q_max + LIMIT_EPS_RAD).tolist()),
+            split_min=tuple(kin.q_min.tolist()),
+            split_max=tuple(kin.q_max.tolist()),
         )
 
 
@@ -371,7 +375,7 @@ def _solve_chunk(
         idx = np.nonzero(sing)
         a11, a21 = r11[idx], r21[idx]
         q4 = _singular_split(
-            np.arctan2(a21, a11) - c.off[3] - c.off[5], ref[idx[1], 3], c.q_min, c.q_max
+            np.arctan2(a21, a11) - c.off[3] - c.off[5], ref[idx[1], 3], c.split_min, c.split_max
         )
         t4 = np.where(r33[idx] > 0.0, q4, ref[idx[1], 3]) + c.off[3]
         c4, s4 = np.cos(t4), np.sin(t4)
@@ -525,8 +529,8 @@ def ik_one(
                         _singular_split(
                             np.array([math.atan2(r21, r11) - off[3] - off[5]]),
                             np.array([ref[3]]),
-                            cache["qmin"],
-                            cache["qmax"],
+                            cache["smin"],
+                            cache["smax"],
                         )[0]
                     )
                 th4 = q4 + off[3]
@@ -577,6 +581,8 @@ def _scalar_cache(kin: Kinematics) -> dict[str, Any]:
             "lot": (kin.wrap_low + kin.theta_offset).tolist(),
             "qmin": (kin.q_min - LIMIT_EPS_RAD).tolist(),
             "qmax": (kin.q_max + LIMIT_EPS_RAD).tolist(),
+            "smin": kin.q_min.tolist(),
+            "smax": kin.q_max.tolist(),
             "rest": kin.q_rest.tolist(),
         }
         _SCALAR_CACHE[key] = c
