@@ -24,6 +24,7 @@ should skip a test that passes simulator-only parameters (faults, worlds) with
 
 from __future__ import annotations
 
+import os
 import urllib.parse
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -31,10 +32,18 @@ from typing import Any
 
 import pytest
 import serial
+from hypothesis import settings
 
 from aracmm.link.arm import Arm
 from aracmm.sim.port import make_link, parse_sim_url, register
 from aracmm.sim.pty import PtyServer
+
+# Hypothesis draws its examples from a seed derived from each test (``derandomize``), so a
+# run is repeatable like every other random draw of the suite; ARACMM_HYPOTHESIS=explore
+# draws fresh examples each run (worth doing now and then: keep what it finds as @example).
+settings.register_profile("repeatable", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("ARACMM_HYPOTHESIS", "repeatable"))
 
 # pyserial learns ``sim://`` once for the whole suite (the link itself knows nothing of the
 # simulator): every test that opens ``Arm("sim://...")`` relies on this.

@@ -403,6 +403,24 @@ def test_cli_json(files: dict[str, Path], scan_kind: str, mode: str) -> None:
     assert data["density_per_mm2"] == 2.0 and data["seed"] == 3 and data["mode"] == mode
     assert data["counts"]["scan_points"] == 300
     assert data["counts"]["ref_samples"] > 0
+    # the command prints the library's figures for the same files and options
+    scan = io.read_points(files[scan_kind])
+    faces = scan.faces if scan.faces is not None and len(scan.faces) else None
+    ref = io.read_mesh(files["ref"], merge=False)
+    lib = C.compare_scan(
+        scan.points, S.Mesh(ref.vertices, ref.faces), faces,
+        C.CompareOptions(mode=mode, density=2.0, seed=3),
+    ).to_dict()  # fmt: skip
+    for key in ("scan_to_ref_mean", "ref_to_scan_mean", "chamfer", "rms", "hausdorff",
+                "scan_to_ref_max", "ref_to_scan_max", "scan_to_ref_std"):  # fmt: skip
+        assert data[key] == pytest.approx(lib[key], rel=1e-12, abs=1e-15), key
+    assert data["counts"] == lib["counts"]
+    if mode == "exact":
+        # and the scan's side is its points' distances to the reference surface (brute force
+        # over the triangles as read back: STL stores float32)
+        d = brute_distance(scan.points, ref.vertices[ref.faces])
+        assert data["scan_to_ref_mean"] == pytest.approx(float(d.mean()), rel=1e-6, abs=1e-9)
+        assert data["scan_to_ref_max"] == pytest.approx(float(d.max()), rel=1e-6, abs=1e-9)
 
 
 def test_cli_human_output_and_outputs(files: dict[str, Path], tmp_path: Path) -> None:

@@ -292,6 +292,30 @@ def moved(board: SimavrBoard, before: list[int]) -> list[int]:
     return [a - b for a, b in zip(board.steps(), before, strict=True)]
 
 
+#: Wall-clock seconds after which a wait on the board is a hang (nothing here takes more than
+#: a fraction of a second of simulated time; the bound only catches a board that stopped).
+HANG_S = 60.0
+
+
+def wait_moving(board: SimavrBoard, before: list[int], joint: int) -> None:
+    """Wait until joint ``joint`` (0-based) has moved from ``before``: the move is under way
+    (the rig's pin counts), however slowly the loaded host runs the simulation."""
+    end = time.monotonic() + HANG_S
+    while moved(board, before)[joint] == 0:
+        assert time.monotonic() < end, "the board never started the move"
+        time.sleep(0.001)
+
+
+def wait_sim(board: SimavrBoard, seconds: float) -> None:
+    """Wait until ``seconds`` of simulated time have passed on the board (a debounce, a halt
+    that must stay a halt), not wall-clock time."""
+    t_end = board.sim_seconds() + seconds
+    end = time.monotonic() + HANG_S
+    while board.sim_seconds() < t_end:
+        assert time.monotonic() < end, "the simulation stopped"
+        time.sleep(0.002)
+
+
 # --------------------------------------------------------------------------------------------
 # handshake and sessions
 
@@ -563,7 +587,7 @@ def test_stop_byte_mid_stream(rt_board: SimavrBoard, rt_link: Link) -> None:
     f1 = P.encode(frames[0], link.seq)
     f2 = P.encode(frames[1], link.seq + 1)
     link.write(f1)
-    time.sleep(0.05)
+    wait_moving(board, before, 0)  # the first frame's segments are running
     link.write(f2[:20] + b"\x18" + f2[20:])
     alarm = link.event(P.AlarmEvent)
     assert alarm.code == Code.STOPPED
@@ -573,8 +597,8 @@ def test_stop_byte_mid_stream(rt_board: SimavrBoard, rt_link: Link) -> None:
     assert isinstance(a1, P.Ack) and a1.code == Code.OK
     assert isinstance(a2, P.Ack) and a2.code == Code.HALTED
     m1 = moved(board, before)
-    time.sleep(0.1)
-    assert moved(board, before) == m1  # motion halted at once
+    wait_sim(board, 0.1)
+    assert moved(board, before) == m1  # motion halted at once, and stays halted
     assert 0 < abs(m1[0]) < 600 * 8
     assert list(link.position().steps) == [MID + d for d in m1]
     assert list(alarm.steps) == [MID + d for d in m1]
@@ -724,7 +748,7 @@ def test_homing_failures(board: SimavrBoard, link: Link) -> None:
     link.ok(P.Clear())
     # phase 1: a stuck switch
     board.set_limit(1, True)
-    time.sleep(0.05)
+    wait_sim(board, 0.05)  # past the debounce
     link.ok(P.Home.sequence(0x01))
     alarm = link.event(P.AlarmEvent)
     assert (alarm.code, alarm.detail) == (Code.HOMING_FAILED, 0x10)
@@ -751,17 +775,18 @@ def test_limit_debounce(rt_board: SimavrBoard, rt_link: Link) -> None:
     send_segments(
         link, 0, [([0, 0, 0, 0, 600, 0], 60_000, SegFlags.CHAIN)] * 3 + [([0] * 6, 100, 0)]
     )
-    time.sleep(0.02)
+    wait_moving(board, before, 4)
     for _ in range(3):
         board.limit_glitch(5, 16 * 1500)  # 1.5 ms
-        time.sleep(0.01)
+        wait_sim(board, 0.01)
     link.event(P.Progress, timeout=10, pred=lambda e: e.status.state == State.IDLE)
     assert moved(board, before)[4] == 1800
     assert not [e for e in link.events if isinstance(e, P.AlarmEvent)]
+    before = board.steps()
     send_segments(
         link, 4, [([0, 0, 0, 0, -450, 0], 60_000, SegFlags.CHAIN)] * 3 + [([0] * 6, 100, 0)]
     )
-    time.sleep(0.01)
+    wait_moving(board, before, 4)
     board.limit_glitch(5, 16 * 6000)  # 6 ms
     alarm = link.event(P.AlarmEvent)
     assert (alarm.code, alarm.detail) == (Code.LIMIT_HIT, 4)
@@ -785,7 +810,7 @@ def test_estop(rt_board: SimavrBoard, rt_link: Link) -> None:
     send_segments(
         link, 0, [([500, 0, 0, 0, 0, 0], 50_000, SegFlags.CHAIN)] * 3 + [([0] * 6, 100, 0)]
     )
-    time.sleep(0.01)
+    wait_moving(board, before, 0)
     board.set_estop(True)
     alarm = link.event(P.AlarmEvent)
     assert alarm.code == Code.ESTOP
@@ -796,7 +821,7 @@ def test_estop(rt_board: SimavrBoard, rt_link: Link) -> None:
     assert board.enable_pin() == 1  # drivers disabled (enable active low)
     assert link.ack(P.Clear()).code == Code.CLEAR_REFUSED
     board.set_estop(False)
-    time.sleep(0.01)
+    wait_sim(board, 0.01)  # past the debounce
     link.ok(P.Clear())
 
 
@@ -820,7 +845,8 @@ def test_disable_while_moving(rt_link: Link) -> None:
 def test_full_speed_stream() -> None:
     """400 short segments, 4 per frame, sent as fast as the flow control allows (the 115200 baud
     link is the bottleneck), in real time: no NAK, no receive overflow, no framing error, exact
-    pin-counted step totals, and the link rate of docs/protocol.md section 15 (simulated time).
+    pin-counted step totals. The link rate of docs/protocol.md section 15 depends on how the
+    host keeps up, so benchmarks/bench_firmware.py measures it, not this test.
 
     The segments are not chained (a host stall on this shared machine then only pauses the
     arm); chained streaming is covered by test_segments_exact_steps and the benchmark.
@@ -837,18 +863,13 @@ def test_full_speed_stream() -> None:
             dur = np.full(n, 1000)
             fl = np.zeros(n, dtype=np.int64)
             before = board.steps()
-            c0 = board.cycles()
             assert lk.stream(steps, dur, fl) == n // 4
             lk.event(P.Progress, timeout=20, pred=lambda e: e.status.done == n)
-            sim_s = (board.cycles() - c0) / 16e6
             assert not [e for e in lk.events if isinstance(e, P.Nak | P.AlarmEvent)]
             assert moved(board, before) == list(steps.sum(axis=0))
             st = lk.status()
             assert st.rx_overflows == 0 and st.crc_errors == 0 and st.frame_errors == 0
             assert st.status.state == State.IDLE and st.next_index == n
-            # segments/s through the link (theory: 668 at 100 %; the benchmark measures ~610;
-            # the margin is for host stalls on a loaded machine)
-            assert n / sim_s > 200
         finally:
             lk.close()
 

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -151,6 +151,10 @@ def test_fk_ik_round_trip_random_poses_in_space():
     st.lists(st.floats(0.0, 1.0, allow_nan=False), min_size=6, max_size=6),
     st.booleans(),
 )
+# J5 = 0 (u = 0.5: the limits are symmetric) with J4 + J6 beyond 180 deg, where the sum is
+# met modulo 360 deg (hypothesis found it; it is kept as an example)
+@example(u=[0.6369616873214543, 0.2697867137638703, 0.04097352393619469, 1.0, 0.5,
+            0.9127555772777217], flange=False)  # fmt: skip
 def test_round_trip_property(u, flange):
     q = KIN.q_min + np.array(u) * (KIN.q_max - KIN.q_min)
     kin = FLANGE if flange else KIN
@@ -161,7 +165,8 @@ def test_round_trip_property(u, flange):
         # wrist singularity: only J4 + J6 is defined; J4 comes from the reference (rest)
         sols = res.solutions[0]
         same = np.max(np.abs(sols[:, [0, 1, 2, 4]] - q[[0, 1, 2, 4]]), axis=1) < 1e-7
-        sums = np.abs(sols[:, 3] + sols[:, 5] - (q[3] + q[5])) < 1e-7
+        # the sum as an angle: J4 + J6 = 286.8 deg is met by J4 = 0, J6 = -73.2 deg
+        sums = np.abs(np.angle(np.exp(1j * (sols[:, 3] + sols[:, 5] - (q[3] + q[5]))))) < 1e-7
         assert np.any(same & sums)
     else:
         assert np.min(np.max(np.abs(res.solutions[0] - q), axis=1)) < 1e-7

@@ -172,9 +172,7 @@ def test_boot_id_tells_a_reset_between_sessions(transport):
 
 def test_config_mismatch_refused_without_permission(transport):
     arm = transport.arm(world="table")
-    board = transport.require_sim()
     arm.close()
-    del board
     # a board with no configuration, a host that may not configure it
     with pytest.raises(E.ConfigMismatchError, match="no configuration"):
         transport.arm({"configure": False}, world="table")
@@ -358,7 +356,8 @@ def test_probe_errors(transport):
 
 
 def test_command_errors(transport):
-    arm = transport.arm(world="table", queue=8)
+    # a small queue fills quickly on the simulator; the firmware's is what it is (64)
+    arm = transport.arm(world="table", **({} if transport.name == "simavr" else {"queue": 8}))
     # unknown command, bad length: refused, the reply carries the detail
     r = arm.send_raw(0x3E)
     assert isinstance(r, P.Ack) and r.code is Code.UNKNOWN_COMMAND and r.detail == 0x3E
@@ -406,13 +405,27 @@ def test_command_errors(transport):
         arm.transact(rec)
     check_message(ei.value, Code.SEGMENT_INDEX)
     assert ei.value.detail == nxt & 0xFF
-    big = [P.Segments.from_arrays(nxt + 4 * k, np.zeros((4, 6), int), 60_000) for k in range(3)]
-    pend = [arm.transport.send(m) for m in big]
-    replies = [arm.transport.wait_reply(p) for p in pend]
-    codes = [r.code for r in replies]  # type: ignore[attr-defined]
-    assert codes[:2] == [Code.OK, Code.OK] and codes[2] is Code.QUEUE_FULL
-    check_message(E.error_for(codes[2], replies[2].detail), Code.QUEUE_FULL)  # type: ignore[attr-defined]
-    arm._next_index = (nxt + 8) & 0xFFFF
+    q = arm.info.queue_size
+    assert q == (64 if transport.name == "simavr" else 8)
+
+    def frame(k):
+        return P.Segments.from_arrays(nxt + 4 * k, np.zeros((4, 6), int), 60_000)
+
+    # an empty queue takes q / 4 frames of 4 (pipelined, as the driver streams) ...
+    pend = [arm.transport.send(frame(k)) for k in range(q // 4)]
+    assert [arm.transport.wait_reply(p).code for p in pend] == [Code.OK] * (q // 4)  # type: ignore[attr-defined]
+    # ... and then refuses more until segments have run (each takes 60 ms: a few may finish
+    # while the frames go out, and make room for one more frame)
+    k = q // 4
+    while True:
+        r = arm.transport.wait_reply(arm.transport.send(frame(k)))
+        if r.code is not Code.OK:  # type: ignore[attr-defined]
+            break
+        k += 1
+        assert k < q // 4 + 40, "the queue never filled"
+    assert r.code is Code.QUEUE_FULL  # type: ignore[attr-defined]
+    check_message(E.error_for(r.code, r.detail), Code.QUEUE_FULL)  # type: ignore[attr-defined]
+    arm._next_index = (nxt + 4 * k) & 0xFFFF
     arm.wait_idle()
     pos = arm.position()
     too_fast = motion.SegmentPlan(pos, [[0, 0, 0, 0, 0, 500]], [10_000], [0])
@@ -488,12 +501,16 @@ def test_watchdog(transport):
     arm = transport.arm({"board_config": cfg}, world="table")
     arm.enable()
     arm.set_position(HOME_END)  # homing would trip the watchdog too (no frame for seconds)
-    # the host keeps the watchdog fed while it waits (a PING every watchdog_ms / 4)
+    # the host keeps the watchdog fed while it waits: a PING once no frame went out for
+    # watchdog_ms / 4 (10 ms), no sooner; ten of them take at least 90 ms, however busy the
+    # machine (the 60 s bound only catches a host that stopped pinging)
     sent0 = arm.stats.frames_sent
-    t_end = time.monotonic() + 0.2
-    while time.monotonic() < t_end:
+    t0 = time.monotonic()
+    while arm.stats.frames_sent - sent0 < 10:
+        assert time.monotonic() - t0 < 60.0, "the host stopped feeding the watchdog"
         arm.transport.service()
-    assert arm.stats.frames_sent - sent0 >= 10
+    assert time.monotonic() - t0 >= 9 * 0.010
+    assert arm.status().state is State.IDLE  # and the board's watchdog did not fire
     # but the simulator's watchdog runs on simulated time: a long simulated move fires it
     plan = random_plan(arm.position(), 40, amp=2, dur=50_000)  # 2 s with no host frame
     with pytest.raises(E.WatchdogError) as ei:

@@ -19,10 +19,34 @@ from aracmm.metrology import (
 
 
 def test_patterns_have_the_right_points():
-    assert len(PAPER_9) == 9 and len(ISO_25) == 25
-    assert len(set(ISO_25)) == 25
-    for pattern in (PAPER_9, ISO_25):
-        assert all(-90 <= lat <= 90 for lat, _ in pattern)
+    """The paper's 9 points (4 on the equator, 4 at 45 deg, the pole; 90 deg apart) and ISO
+    10360-5's 25 (the pole, rings of 4, 8, 4, 8 at 67.5, 45, 22.5 and 0 deg, evenly spaced,
+    each ring turned against the one above), written out here."""
+    assert sorted(PAPER_9) == sorted(
+        [(0, 0), (0, 90), (0, 180), (0, -90), (45, 0), (45, 90), (45, 180), (45, -90), (90, 0)]
+    )
+    assert len(ISO_25) == 25 and len(set(ISO_25)) == 25
+    rings: dict[float, list[float]] = {}
+    for lat, lon in ISO_25:
+        rings.setdefault(float(lat), []).append(float(lon) % 360.0)
+    assert {lat: len(v) for lat, v in rings.items()} == {90.0: 1, 67.5: 4, 45.0: 8, 22.5: 4, 0.0: 8}
+    first = {}
+    for lat, lons in rings.items():
+        if lat == 90.0:
+            continue
+        lons = sorted(lons)
+        step = 360.0 / len(lons)
+        assert np.allclose(np.diff(lons), step), lat  # evenly spaced around the ring
+        first[lat] = lons[0]
+    # neighbouring rings are turned against each other (no point right below one above)
+    for upper, lower in ((67.5, 45.0), (45.0, 22.5), (22.5, 0.0)):
+        assert not set(rings[upper]) & set(rings[lower]), (upper, lower)
+    # and the touches are where the latitudes say, on a sphere of any size
+    c, d = np.array([1.0, 2.0, 3.0]), 20.0
+    for pattern, name in ((PAPER_9, "9"), (ISO_25, "25")):
+        pts = sphere_pattern(c, d, 2.0, name)
+        lat = np.degrees(np.arcsin([(p.surface - c)[2] / (d / 2) for p in pts]))
+        assert sorted(lat.round(9).tolist()) == sorted(float(a) for a, _ in pattern)
 
 
 @pytest.mark.parametrize("pattern", ["9", "25"])
@@ -202,5 +226,19 @@ def test_joint_path_clearance_analytic():
     p = K.fk(kin, q[None])[0, :3, 3]
     sph = [[*(p + [30.0, 40.0, 0.0]), 10.0]]  # 50 mm away, radius 10
     assert joint_path_clearance(kin, q, q, sph) == pytest.approx(40.0, abs=1e-9)
+    # turning J1 only swings the ball centre about the base's z axis: the clearance is the
+    # least distance of the rotated point from the sphere's centre at the sampled angles
     q2 = q + np.radians([20.0, 0, 0, 0, 0, 0])
-    assert joint_path_clearance(kin, q, q2, sph) <= 40.0 + 1e-9
+    samples = 24
+    phi = np.radians(20.0) * np.linspace(0.0, 1.0, samples)
+    cos, sin = np.cos(phi), np.sin(phi)
+    rot = np.stack([cos * p[0] - sin * p[1], sin * p[0] + cos * p[1], np.full(samples, p[2])], 1)
+    for centre, radius in ((p + [30.0, 40.0, 0.0], 10.0), (rot[13] + [0.0, 0.0, 25.0], 5.0)):
+        expected = float(np.min(np.linalg.norm(rot - centre, axis=1))) - radius
+        got = joint_path_clearance(kin, q, q2, [[*centre, radius]], samples=samples)
+        assert got == pytest.approx(expected, abs=1e-9)
+    # the second sphere sits 25 mm above the 14th sample: that is where the path comes closest
+    assert got == pytest.approx(20.0, abs=1e-9)
+    # of several spheres, the nearest counts
+    both = [[*(p + [30.0, 40.0, 0.0]), 10.0], [*(rot[13] + [0.0, 0.0, 25.0]), 5.0]]
+    assert joint_path_clearance(kin, q, q2, both) == pytest.approx(20.0, abs=1e-9)

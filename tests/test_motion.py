@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from hypothesis import HealthCheck, assume, event, given, settings
+from hypothesis import HealthCheck, assume, event, example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -338,6 +338,16 @@ def _pose(xyz, tilt):
 
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(a=reachable_xyz, b=reachable_xyz, ta=tilt_deg, tb=tilt_deg)
+# random lines in this box are almost always planned (about 1 in 400 is refused), so the
+# refusal branch gets lines known to be refused, at J6's lower and upper, J5's and J1's limits
+@example(a=(270.0, -42.0, 105.0), b=(352.0, -72.0, 132.0), ta=(-6.0, -12.0, 14.5),
+         tb=(4.5, 3.0, -28.0))  # fmt: skip
+@example(a=(300.0, -100.0, 60.0), b=(300.0, 100.0, 60.0), ta=(0.0, 14.0, 0.0),
+         tb=(0.0, -14.0, 0.0))  # fmt: skip
+@example(a=(-150.0, -150.0, 400.0), b=(150.0, 150.0, 400.0), ta=(0.0, 0.0, 0.0),
+         tb=(0.0, 0.0, 0.0))  # fmt: skip
+@example(a=(-300.0, 100.0, 150.0), b=(-300.0, -100.0, 150.0), ta=(0.0, 0.0, 0.0),
+         tb=(0.0, 0.0, 0.0))  # fmt: skip
 def test_random_lines(a, b, ta, tb):
     start, target = _pose(a, ta), _pose(b, tb)
     r = K.ik(KIN, np.stack([start, target]))
@@ -716,22 +726,22 @@ def test_line_starting_exactly_on_the_wrist_singularity():
     q0 = K.ik(KIN, down((300, 0, z_sing))[None]).joints[0]
     q0[4] = 0.0
     tip = K.fk(KIN, q0[None])[0, :3, 3]
-    plan = M.plan_line(MODEL, q0, down(tip + [0, 0, 1.0]), speed_mm_s=5.0)
-    assert plan.n_segments > 0
+    target = down(tip + [0, 0, 1.0])
+    plan = M.plan_line(MODEL, q0, target, speed_mm_s=5.0)
+    check_plan(plan, q0, target, tool_speed=5.0)  # on the line, within every limit, at the end
     assert np.all(np.abs(plan.ends_q[:, [3, 5]] - q0[[3, 5]]) < 1e-9)
 
 
-def test_line_whose_orientation_turns_at_the_wrist_singularity_is_refused_quickly():
+def test_line_whose_orientation_turns_at_the_wrist_singularity_is_planned_without_a_swing():
     """A horizontal line at the singular height whose probe spin follows the azimuth needs a
-    tiny turn about the aligned axes exactly where they align: J4/J6 would swing; refused
-    (kind singularity), not split forever."""
-    import time
-
+    tiny turn about the aligned axes just where they align. The planner splits it into a
+    bounded number of segments (a split that never ends would show as thousands: the bound is
+    not a timing), keeps the tip on the line and J4 and J6 still (no swing through the
+    singularity); a refusal would have to be of kind singularity or branch."""
     z_sing = _wrist_singular_z(300.0)
     q0 = start_at((294, -60, z_sing))
-    t0 = time.perf_counter()
-    try:
-        M.plan_line(MODEL, q0, down((306, -60, z_sing)), speed_mm_s=60.0)
-    except M.MoveRefusedError as err:
-        assert err.kind in {"singularity", "branch"}
-    assert time.perf_counter() - t0 < 20.0
+    target = down((306, -60, z_sing))
+    plan = M.plan_line(MODEL, q0, target, speed_mm_s=60.0)
+    check_plan(plan, q0, target, tool_speed=60.0)
+    assert plan.n_segments < 100
+    assert np.ptp(plan.ends_q[:, [3, 5]], axis=0).max() < math.radians(0.1)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import itertools
 import re
-import time
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -852,16 +851,22 @@ def test_pack_segments_checks_the_contract() -> None:
     assert P.pack_segments(0, np.zeros((0, 6)), 10) == []
 
 
-def test_pack_segments_is_fast() -> None:
+def test_pack_segments_of_a_long_plan() -> None:
+    """100,000 segments: 4 per frame, every one back from the wire, about 17.25 bytes each
+    (its speed, about 1 us per segment, is benchmarks/bench_wallclock.py's to measure)."""
     n = 100_000
     rng = np.random.default_rng(6)
     steps = rng.integers(-20, 21, (n, 6))
-    t = time.perf_counter()
     frames = P.pack_segments(0, steps, 5000, SegFlags.CHAIN)
+    assert len(frames) == n // 4
     wire = [encode(f, i & 0xFF) for i, f in enumerate(frames)]
-    dt = time.perf_counter() - t
-    assert dt / n < 20e-6, f"{dt / n * 1e6:.1f} us per segment"  # ~1 us on a laptop
     assert sum(map(len, wire)) / n < 17.25 * 1.01
+    back = [m for w in wire[:: n // 400] for _, m in P.decode(w)]
+    k = np.arange(0, n // 4, n // 400)
+    np.testing.assert_array_equal(
+        np.concatenate([np.asarray(m.steps) for m in back]),
+        steps.reshape(-1, 4, 6)[k].reshape(-1, 6),
+    )
 
 
 def test_escape_overhead_of_a_synthetic_ar3_plan_is_under_one_percent() -> None:

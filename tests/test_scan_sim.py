@@ -107,7 +107,7 @@ def test_resume_after_link_loss_gives_identical_outputs(tmp_path):
     assert code == 0, err
     lost = tmp_path / "part.stl"
     rep = json.loads((tmp_path / "full.report.json").read_text())
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(22)  # seeded: the same moment of the scan on every run
     # the board's clock at a random moment of the scan (after homing and the first travel)
     t_loss = rep["arm_clock_start_s"] + float(rng.uniform(0.15, 0.85)) * rep["arm_time_s"]
     code, _, err = run(

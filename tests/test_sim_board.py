@@ -7,7 +7,6 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -132,12 +131,12 @@ def test_virtual_clock_and_bresenham_steps():
     n = 500
     steps = np.tile([[7, 3, -5, 0, 2, -1]], (n, 1))
     plan = motion.SegmentPlan(start, steps, np.full(n, 20_000), np.zeros(n, np.uint8))
-    t0, w0 = board.stats.sim_time_us, time.perf_counter()
+    t0 = board.stats.sim_time_us
     arm.run(plan)
-    wall = time.perf_counter() - w0
     sim = (board.stats.sim_time_us - t0) * 1e-6
-    assert sim == pytest.approx(10.0, abs=0.05)  # 500 x 20 ms of simulated motion
-    assert wall < sim / 5  # much faster than real time
+    # 500 x 20 ms of simulated motion (how much faster than real time that runs is
+    # benchmarks/bench_wallclock.py's figure, not a test's)
+    assert sim == pytest.approx(10.0, abs=0.05)
     assert board.stats.steps_issued >= n * 18
     # the step states of a queued segment are the reference Bresenham schedule
     seg_steps = np.array([[9, -4, 0, 3, 0, 1]])
@@ -301,16 +300,23 @@ def test_cli_status_and_home_json():
     assert np.allclose(d["joints_deg"], rest, atol=0.05)
 
 
-def test_spy_url_traces_a_pty(tmp_path):
+def test_spy_url_traces_a_pty(tmp_path, monkeypatch):
     from aracmm.sim.port import make_link
     from aracmm.sim.pty import PtyServer
 
+    waits: list[float] = []
+    real_wait = Arm._wait_boot
+
+    def wait_boot(self, timeout_s):
+        waits.append(timeout_s)
+        return real_wait(self, timeout_s)
+
+    monkeypatch.setattr(Arm, "_wait_boot", wait_boot)
     trace = tmp_path / "spy.txt"
     with PtyServer(make_link(parse_sim_url("sim://table"))) as server:
-        t0 = time.perf_counter()
         with Arm(f"spy://{server.path}?file={trace}") as arm:
             assert arm.status().state is State.IDLE
-        assert time.perf_counter() - t0 < 2.0  # a pty cannot reset the board: no BOOT wait
+    assert waits == [0.0]  # a pty cannot reset the board: no BOOT wait
     assert "7E" in trace.read_text().upper()
 
 

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
 
 from aracmm import kinematics as K
 from aracmm.config import load_model
-from aracmm.errors import ConfigError
+from aracmm.errors import AracmmError, ConfigError
 from aracmm.io import write_stl
+from aracmm.io.files import FileFormatError
 from aracmm.shapes import icosphere
 from aracmm.sim.physics import PRESETS, TrueArm, _held_directions
 from aracmm.sim.world import load_world
@@ -127,21 +129,27 @@ def test_world_file_places_meshes_and_validates(tmp_path):
     hit = w.contact.first_contact([[300, 0, 60], [300, 0, 0]], radius=2.0)
     assert hit is not None and hit.source >= 0
     assert hit.center[2] == pytest.approx(22.0, abs=0.2)  # top of the ball at z = 20, r = 2
-    for text, needle in [
-        ('name = "x"\nerrors = "bogus"\n', "errors: must be one of"),
-        ('name = "x"\nerrors = "ideal"\ncolour = 1\n', "colour: unknown key"),
+    for text, needle, kind in [
+        ('name = "x"\nerrors = "bogus"\n', "errors: must be one of", ConfigError),
+        ('name = "x"\nerrors = "ideal"\ncolour = 1\n', "colour: unknown key", ConfigError),
         (
             'name = "x"\nerrors = "ideal"\n[error_overrides]\nbacklash_deg = 1\n',
             "error_overrides.backlash_deg: must be a list of 6",
+            ConfigError,
         ),
-        ('name = "x"\nerrors = "ideal"\n[[object]]\nname = "b"\nmesh = "nope.stl"\n', "nope.stl"),
+        (
+            'name = "x"\nerrors = "ideal"\n[[object]]\nname = "b"\nmesh = "nope.stl"\n',
+            "nope.stl: no such file",
+            FileFormatError,
+        ),
     ]:
         bad = tmp_path / "bad.toml"
         bad.write_text(text)
-        with pytest.raises(Exception) as err:
+        with pytest.raises(kind, match=re.escape(needle)) as err:
             load_world(bad)
-        assert needle in str(err.value)
-        assert isinstance(err.value, ConfigError) or "nope" in needle
+        # one of ours (the CLI turns it into one line and exit code 2), naming the file
+        assert isinstance(err.value, AracmmError)
+        assert str(tmp_path) in str(err.value)
 
 
 def test_trigger_delay_shrinks_the_trigger_ball_with_speed():
