@@ -561,3 +561,58 @@ def test_batched_ik_at_the_singularity_keeps_reference_j4_and_the_sum():
     assert res.ok.all()
     np.testing.assert_allclose(res.joints[:, 3], j4s, atol=1e-12)
     np.testing.assert_allclose(res.joints[:, 3] + res.joints[:, 5], q[3] + q[5], atol=1e-9)
+
+
+def test_explain_failure_names_the_branch_nearest_to_its_limits():
+    """Poses reachable only outside the limits: the message names the branch whose angles
+    exceed the limits least in total (recomputed here), with the joints it needs."""
+    rng = np.random.default_rng(31)
+    q = rng.uniform(-math.pi, math.pi, (4000, 6))
+    poses = K.fk(KIN, q)
+    res = K.ik(KIN, poses)
+    idx = np.nonzero(~res.ok & res.reachable.any(axis=1))[0]
+    assert len(idx) > 50
+    for i in idx[:60]:
+        msg = K.explain_failure(KIN, res, int(i))
+        excess = [
+            np.sum(np.maximum(KIN.q_min - s, 0) + np.maximum(s - KIN.q_max, 0))
+            if res.reachable[i, b]
+            else np.inf
+            for b, s in enumerate(res.solutions[i])
+        ]
+        best = int(np.argmin(excess))
+        assert f"nearest branch {K.BRANCH_NAMES[best]} needs J" in msg, (msg, excess)
+        broken = [j for j in range(6) if not (KIN.q_min[j] - 1e-9 <= res.solutions[i, best, j]
+                                              <= KIN.q_max[j] + 1e-9)]  # fmt: skip
+        assert [f"J{j + 1} =" in msg for j in range(6)] == [j in broken for j in range(6)]
+    # a named branch: its own reason
+    b = int(np.nonzero(res.reachable[idx[0]])[0][0])
+    msg = K.explain_failure(KIN, res, int(idx[0]), branch=b)
+    assert msg.startswith(f"branch {K.BRANCH_NAMES[b]} needs J")
+
+
+def test_constant_caches_ignore_a_stale_entry_of_a_reused_id():
+    """The batched and scalar solvers cache per-arm constants by ``id(kin)``; an entry left by
+    another (since freed) arm under the same id must not be used."""
+    from aracmm.kinematics import inverse as inv
+
+    import dataclasses
+
+    a = KIN.a.copy()
+    a[1] += 40.0  # another arm: a longer upper arm
+    other = dataclasses.replace(KIN, a=a)
+    inv._consts(other)
+    inv._scalar_cache(other)
+    q = np.radians([[10.0, -60.0, 90.0, 20.0, 40.0, -30.0]] * 12)
+    poses = K.fk(KIN, q)
+    try:
+        inv._CONSTS[id(KIN)] = inv._CONSTS[id(other)]  # as if KIN's id had been other's
+        inv._SCALAR_CACHE[id(KIN)] = inv._SCALAR_CACHE[id(other)]
+        for n in (12, 1):  # batched, scalar
+            res = K.ik(KIN, poses[:n])
+            assert res.ok.all()
+            dp, dr = pose_errors(K.fk(KIN, res.joints), poses[:n])
+            assert dp < 1e-9 and dr < 1e-9
+    finally:
+        inv._CONSTS.pop(id(KIN), None)
+        inv._SCALAR_CACHE.pop(id(KIN), None)

@@ -482,8 +482,12 @@ def test_queue_underrun_and_disable_while_moving(transport):
     check_message(ei.value, Code.QUEUE_UNDERRUN)
     arm.clear()
     nxt = arm.status().next_index
-    arm.transact(P.Segments.from_arrays(nxt, np.ones((4, 6), int), 60_000, SegFlags.CHAIN))
-    arm._next_index = (nxt + 4) & 0xFFFF
+    # 16 chained segments, 1 s of motion: on simavr, which runs on its own clock (faster than
+    # real time), the DISABLE must still arrive mid-move on a loaded machine
+    for k in range(4):
+        seg = P.Segments.from_arrays(nxt + 4 * k, np.ones((4, 6), int), 65_000, SegFlags.CHAIN)
+        arm.transact(seg)
+    arm._next_index = (nxt + 16) & 0xFFFF
     arm.disable()  # while moving: halts, and every reference is lost
     with pytest.raises(E.DisabledWhileMovingError) as ei:
         arm.wait_idle()
@@ -525,7 +529,8 @@ def test_no_session_and_protocol_mismatch(transport):
     # before any HELLO the board answers NO_SESSION
     arm.transport.write(P.encode(P.QueryStatus(), 0))
     raw = b""
-    for _ in range(100):
+    end = time.monotonic() + 60.0  # only a board that never answers takes this long
+    while time.monotonic() < end:
         raw += arm.port.read(64)
         acks = (
             [m for _, m in P.decode(raw) if isinstance(m, P.Ack)] if raw.endswith(b"\x7e") else []

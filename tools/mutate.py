@@ -370,7 +370,12 @@ class Outcome:
 
 
 def run_module(
-    name: str, max_n: int | None, seed: int, timeout: float | None, verbose: bool
+    name: str,
+    max_n: int | None,
+    seed: int,
+    timeout: float | None,
+    verbose: bool,
+    only: list[str] | None = None,
 ) -> dict[str, object]:
     files, tests = MODULES[name]
     tests = [t for t in tests if t.startswith("-") or (ROOT / t.split("::")[0]).exists()]
@@ -380,6 +385,8 @@ def run_module(
     rng = random.Random(f"{seed}:{name}")
     sample = list(all_sites)
     rng.shuffle(sample)
+    if only:
+        sample = [(k, m) for k, m in sample if any(o in k for o in only)]
     if max_n is not None:
         sample = sample[:max_n]
     equivalent = load_equivalent()
@@ -539,6 +546,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=22, help="seed of the sample")
     ap.add_argument("--timeout", type=float, default=None, help="seconds per mutant")
     ap.add_argument("--list", action="store_true", help="list the mutation sites, run nothing")
+    ap.add_argument(
+        "--only",
+        action="append",
+        default=None,
+        help="run only the mutants whose key contains this text (repeatable; keys: --list)",
+    )
     ap.add_argument("--planted", action="store_true", help="run issue 22's planted bugs")
     ap.add_argument("--json", default=None, help="write the full report here")
     ap.add_argument("-v", "--verbose", action="store_true", help="print every mutant's result")
@@ -559,7 +572,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     reports = []
     for n in names:
-        r = run_module(n, a.max, a.seed, a.timeout, a.verbose)
+        r = run_module(n, a.max, a.seed, a.timeout, a.verbose, a.only)
         reports.append(r)
         share = r["killed_share_of_non_equivalent"]
         print(
