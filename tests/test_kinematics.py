@@ -594,9 +594,9 @@ def test_explain_failure_names_the_branch_nearest_to_its_limits():
 def test_constant_caches_ignore_a_stale_entry_of_a_reused_id():
     """The batched and scalar solvers cache per-arm constants by ``id(kin)``; an entry left by
     another (since freed) arm under the same id must not be used."""
-    from aracmm.kinematics import inverse as inv
-
     import dataclasses
+
+    from aracmm.kinematics import inverse as inv
 
     a = KIN.a.copy()
     a[1] += 40.0  # another arm: a longer upper arm
@@ -616,3 +616,57 @@ def test_constant_caches_ignore_a_stale_entry_of_a_reused_id():
     finally:
         inv._CONSTS.pop(id(KIN), None)
         inv._SCALAR_CACHE.pop(id(KIN), None)
+
+
+def test_singularity_measures_against_geometry():
+    """The three distances recomputed from FK's frames: |sin| of the angle between axes 4 and
+    6, |sin| of the angle between the upper arm (J2 axis to J3 axis) and the forearm (J3 axis
+    to the wrist centre), and the wrist centre's distance from the J1 axis (from the hand-derived
+    planar geometry)."""
+    rng = np.random.default_rng(41)
+    q = random_joints(rng, 50)
+    s = K.singularity(KIN, q)
+    fr = K.fk_frames(KIN, q)  # (N, 7, 4, 4): base, then after each joint
+    z4, z6 = fr[:, 3, :3, 2], fr[:, 5, :3, 2]
+    np.testing.assert_allclose(s.wrist, np.linalg.norm(np.cross(z4, z6), axis=1), atol=1e-12)
+    o2, o3 = fr[:, 1, :3, 3], fr[:, 2, :3, 3]
+    wc = np.array([wrist_centre_analytic(np.degrees(qi)) for qi in q])
+    upper, fore = o3 - o2, wc - o3
+    sin_phi = np.linalg.norm(np.cross(upper, fore), axis=1) / (
+        np.linalg.norm(upper, axis=1) * np.linalg.norm(fore, axis=1)
+    )
+    np.testing.assert_allclose(s.elbow, sin_phi, atol=1e-12)
+    np.testing.assert_allclose(s.shoulder_mm, np.hypot(wc[:, 0], wc[:, 1]), atol=1e-9)
+
+
+def test_a_single_pose_is_a_batch_of_one():
+    q = np.radians([15.0, -70.0, 95.0, 10.0, 30.0, -20.0])
+    pose = K.fk(KIN, q[None])[0]
+    one, batch = K.ik(KIN, pose), K.ik(KIN, pose[None])
+    assert one.solutions.shape == (1, 8, 6) and one.ok.tolist() == [True]
+    np.testing.assert_array_equal(one.joints, batch.joints)
+    np.testing.assert_allclose(one.joints[0], q, atol=1e-9)
+
+
+def test_scalar_and_batched_paths_agree_with_a_tilted_offset_tool():
+    """A tool frame turned and offset in every axis (the default probe's is only a translation
+    along the flange's z): the scalar path's hand-written tool product must match the
+    batched matmul, and both reproduce the poses."""
+    flange_T_tool = np.eye(4)
+    flange_T_tool[:3, :3] = Rotation.from_rotvec([0.3, -0.5, 0.8]).as_matrix()
+    flange_T_tool[:3, 3] = [12.0, -7.0, 95.0]
+    kin = KIN.with_tool(flange_T_tool)
+    rng = np.random.default_rng(43)
+    q = random_joints(rng, 200)
+    poses = K.fk(kin, q)
+    res = K.ik(kin, poses, small=0)
+    for i in range(len(q)):
+        sols, reach, lims, best = K.ik_one(kin, poses[i])
+        r = np.array(reach)
+        diff = np.array(sols)[r] - res.solutions[i][r]
+        assert np.all(np.abs(np.angle(np.exp(1j * diff))) < 1e-9), i
+        assert lims == res.within_limits[i].tolist(), i
+        assert best == res.branch[i], i
+    assert res.ok.all()
+    dp, dr = pose_errors(K.fk(kin, res.joints), poses)
+    assert dp < 1e-9 and dr < 1e-9
