@@ -285,3 +285,23 @@ def test_fit_errors_are_clean():
         F.fit_sphere(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [np.nan, 1, 0.0]]))
     with pytest.raises(F.FitError, match=r"shape \(N, 3\)"):
         F.fit_circle(np.zeros((5, 2)))
+
+
+def test_sphere_fit_from_a_far_start_converges_to_the_same_optimum():
+    """Levenberg-Marquardt iterates to the optimum, not one Gauss-Newton step from the start:
+    from a centre 6 mm off (radius 15) it lands where the algebraic start does."""
+    pts = _noisy_sphere(13, 20)
+    base = F.fit_sphere(pts)
+    far = F.fit_sphere(pts, center0=base.center + [4.0, -3.0, 3.0])
+    assert far.iterations > 2
+    np.testing.assert_allclose(far.center, base.center, atol=1e-9)
+    assert far.radius == pytest.approx(base.radius, abs=1e-9)
+    # the optimum: residuals orthogonal to the Jacobian's columns
+    d = pts - far.center
+    u = d / np.linalg.norm(d, axis=1, keepdims=True)
+    assert np.max(np.abs(u.T @ far.residuals)) < 1e-12 and abs(far.residuals.sum()) < 1e-12
+
+
+def test_algebraic_sphere_of_coincident_points_is_an_error():
+    with pytest.raises(F.FitError, match="degenerate"):
+        F.sphere_algebraic(np.full((5, 3), 7.0))

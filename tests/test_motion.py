@@ -149,6 +149,13 @@ def check_plan(
     chord = np.diff(ends, axis=0) / dt[:, None]
     v_tool = mot.tool_max_speed_mm_s if tool_speed is None else tool_speed
     assert np.linalg.norm(chord, axis=1).max() <= v_tool * (1 + 1e-9)
+    # the plan's own figures are the ones recomputed here
+    assert plan.peak_tool_speed_mm_s == pytest.approx(np.linalg.norm(chord, axis=1).max())
+    assert plan.length_mm == pytest.approx(length, abs=1e-6)
+    start_rot = K.fk(kin, q0[None])[0, :3, :3]
+    turn = tf.rotation_angle_between(start_rot, target[:3, :3])[0]
+    assert plan.rotation_deg == pytest.approx(math.degrees(turn), abs=1e-6)
+    assert plan.tolerance_mm == tol
     assert np.linalg.norm(discrete_accel(chord, dt), axis=1).max() <= mot.tool_max_accel_mm_s2
     rot = K.fk(kin, q)[:, :3, :3]
     w = tf.rotation_angle_between(rot[:-1], rot[1:]) / dt
@@ -745,3 +752,16 @@ def test_line_whose_orientation_turns_at_the_wrist_singularity_is_planned_withou
     check_plan(plan, q0, target, tool_speed=60.0)
     assert plan.n_segments < 100
     assert np.ptp(plan.ends_q[:, [3, 5]], axis=0).max() < math.radians(0.1)
+
+
+def test_a_long_line_cruises_at_the_speed_asked():
+    """The time law is not slower than it must be: a 200 mm line at 40 mm/s cruises at 40 mm/s
+    (the peak chord speed of its segments), and takes about its length over that speed plus
+    the ramps."""
+    q0 = start_at((280, -100, 150))
+    target = down((280, 100, 150))
+    plan = M.plan_line(MODEL, q0, target, speed_mm_s=40.0)
+    check_plan(plan, q0, target, tool_speed=40.0)
+    assert plan.peak_tool_speed_mm_s > 0.99 * 40.0
+    ramps = 40.0 / MODEL.motion.tool_max_accel_mm_s2  # accelerating and braking, s
+    assert plan.total_duration_s < 200.0 / 40.0 + ramps + 0.1

@@ -1084,3 +1084,17 @@ def test_error_details_in_words() -> None:
         E.error_for(Code.OK)
     with pytest.raises(E.ProbeNoContactError):
         raise E.error_for(Code.PROBE_NO_CONTACT)
+
+
+def test_int_ranges_are_the_struct_types() -> None:
+    """Each wire integer type's range is exactly what struct packs (little-endian, standard
+    sizes): its ends pack, one past them does not."""
+    import struct
+
+    assert set(P.INT_RANGES) == {"B", "H", "I", "h", "i"}
+    for code, (lo, hi) in P.INT_RANGES.items():
+        for v in (lo, hi):
+            assert struct.unpack("<" + code, struct.pack("<" + code, v))[0] == v
+        for v in (lo - 1, hi + 1):
+            with pytest.raises(struct.error):
+                struct.pack("<" + code, v)

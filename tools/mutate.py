@@ -378,7 +378,8 @@ def run_module(
     only: list[str] | None = None,
 ) -> dict[str, object]:
     files, tests = MODULES[name]
-    tests = [t for t in tests if t.startswith("-") or (ROOT / t.split("::")[0]).exists()]
+    # test files not written yet are left out; options and their values are kept
+    tests = [t for t in tests if not t.startswith("tests/") or (ROOT / t.split("::")[0]).exists()]
     all_sites: list[tuple[str, Mutant]] = []
     for f in files:
         all_sites += keyed(sites(f))
