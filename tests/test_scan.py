@@ -507,14 +507,51 @@ def test_measure_point_single_touch_misses_and_early_triggers():
     m = ScriptedMachine([ProbeMissed])
     res = measure_point(m, END, DOWN, ProbeCycle(), note="kept")
     assert res.status == "missing" and res.note == "kept" and m.recovered == 1
+    assert res.touches.shape == (0, 3) and res.centre is None
     assert measure_point(ScriptedMachine([ProbeMissed]), END, DOWN, ProbeCycle()).note == (
         "no contact within --max-travel"
     )
     m = ScriptedMachine([ProbeAlreadyTriggered])
     res = measure_point(m, END, DOWN, ProbeCycle(retries=3))
     assert res.status == "failed" and res.attempts == 1 and m.recovered == 1
-    assert "already triggered" in res.note
+    assert "already triggered" in res.note and res.touches.shape == (0, 3)
     # every repeat lost: the point is measured again, then failed
     m = ScriptedMachine([[300, 0, 10.0], ProbeMissed, [300, 0, 10.0], ProbeMissed])
     res = measure_point(m, END, DOWN, ProbeCycle(retries=1))
     assert res.status == "failed" and res.attempts == 2 and len(res.touches) == 0
+
+
+def test_touch_is_the_second_contact_of_a_double_touch():
+    """``touch``: a double touch searches fast, backs off and returns the slow second contact;
+    a single touch returns the search's contact at the touch speed."""
+    from aracmm.procedures.cycle import touch
+
+    m = ScriptedMachine([[300, 0, 10.4], [300, 0, 10.1]])
+    c = touch(m, END, DOWN, ProbeCycle())
+    np.testing.assert_array_equal(c, [300, 0, 10.1])
+    assert [s for _, s in m.probes] == [30.0, 5.0] and len(m.moves) == 1
+    m = ScriptedMachine([[300, 0, 10.4]])
+    c = touch(m, END, DOWN, ProbeCycle(double_touch=False))
+    np.testing.assert_array_equal(c, [300, 0, 10.4])
+    assert [s for _, s in m.probes] == [5.0] and not m.moves
+
+
+def test_outputs_report_json_and_binary_stl(tmp_path):
+    """The report's numpy arrays, numpy scalars and paths become JSON lists, numbers and
+    strings; the STL is binary unless ASCII is asked for."""
+    world, _ = plane_world()
+    grid = ScanGrid((280.0, -20.0, 40.0), rows=3, cols=3, pitch_row=5.0, pitch_col=4.0)
+    latest, _, _ = scan(world, grid, tmp_path)
+    surf = build_surface(grid, latest, R_TIP)
+    report = {"a": np.array([1.5, 2.0]), "n": np.int64(3), "x": np.float64(0.25),
+              "p": tmp_path / "x.stl"}  # fmt: skip
+    paths = write_outputs(surf, tmp_path / "o.stl", report=report)
+    back = json.loads(paths["report"].read_text())
+    assert back == {"a": [1.5, 2.0], "n": 3, "x": 0.25, "p": str(tmp_path / "x.stl")}
+    n_faces = 2 * 2 * 2
+    data = paths["stl"].read_bytes()
+    assert len(data) == 84 + 50 * n_faces and int.from_bytes(data[80:84], "little") == n_faces
+    paths = write_outputs(surf, tmp_path / "a.stl", ascii_stl=True)
+    assert paths["stl"].read_text().startswith("solid ")
+    with pytest.raises(TypeError):
+        write_outputs(surf, tmp_path / "b.stl", report={"bad": object()})
