@@ -227,6 +227,12 @@ def test_missing_points_leave_holes_not_bad_triangles(tmp_path):
     paths = write_outputs(surf, tmp_path / "box.stl")
     rows = (tmp_path / "box.csv").read_text().splitlines()
     assert rows[0].startswith("row,col,status") and sum(",missing," in r for r in rows) == 6
+    for r in rows[1:]:  # a missing point's coordinates are empty cells, an ok one's numbers
+        cells = r.split(",")[3:12]
+        if ",missing," in r:
+            assert cells == [""] * 9, r
+        else:
+            assert all(np.isfinite(float(c)) for c in cells), r
     assert paths["centres_ply"].exists()
 
 
@@ -555,3 +561,22 @@ def test_outputs_report_json_and_binary_stl(tmp_path):
     assert paths["stl"].read_text().startswith("solid ")
     with pytest.raises(TypeError):
         write_outputs(surf, tmp_path / "b.stl", report={"bad": object()})
+
+
+def test_two_touches_are_checked_for_spread_too():
+    two = [[300, 0, 11.0], [300, 0, 10.0], [300, 0, 10.5]]
+    res = measure_point(ScriptedMachine(two), END, DOWN, ProbeCycle(repeats=2, spread_tol=0.4))
+    assert res.status == "failed" and len(res.touches) == 2
+    res = measure_point(ScriptedMachine(two), END, DOWN, ProbeCycle(repeats=2, spread_tol=0.5))
+    assert res.status == "ok"
+    np.testing.assert_array_equal(res.centre, [300, 0, 10.25])  # the median of two
+
+
+def test_point_record_defaults_and_round_trip():
+    """A record written without the optional fields (an older journal) reads with the
+    dataclass's defaults; a full one round-trips through its JSON line."""
+    bare = PointRecord.from_dict({"i": 2, "k": 3, "status": "missing", "centre": None})
+    assert bare == PointRecord(2, 3, "missing", None, (), 1, 0.0, "")
+    assert PointRecord(2, 3, "missing", None) == bare  # the same defaults in the dataclass
+    full = PointRecord(1, 0, "ok", (1.0, 2.0, 3.5), ((1.0, 2.0, 3.5),), 2, 0.75, "retried")
+    assert PointRecord.from_dict(json.loads(full.to_json())) == full
