@@ -540,7 +540,14 @@ def run_planted(timeout: float) -> list[dict[str, object]]:
 # -------------------------------------------------------------------------------- main
 
 
+def _exit_on_sigterm(signum: int, frame: object) -> None:
+    raise SystemExit(f"mutate: stopped by signal {signum}")  # the sandbox is removed on the way
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--module", default="all", help=f"one of {', '.join(MODULES)}, or all")
     ap.add_argument("--max", type=int, default=None, help="sample size per module (default all)")
