@@ -431,6 +431,7 @@ def test_command_errors(transport):
     too_fast = motion.SegmentPlan(pos, [[0, 0, 0, 0, 0, 500]], [10_000], [0])
     with pytest.raises(E.TooFastError, match="J6") as ei:
         arm.run(too_fast)  # checked on the host before sending
+    transport.close()  # one board at a time: two simavr processes starve each other when busy
     loose = transport.arm({"validate": False}, world="table")
     loose.enable()
     loose.home()
