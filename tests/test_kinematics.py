@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -151,6 +151,10 @@ def test_fk_ik_round_trip_random_poses_in_space():
     st.lists(st.floats(0.0, 1.0, allow_nan=False), min_size=6, max_size=6),
     st.booleans(),
 )
+# J5 = 0 (u = 0.5: the limits are symmetric) with J4 + J6 beyond 180 deg, where the sum is
+# met modulo 360 deg (hypothesis found it; it is kept as an example)
+@example(u=[0.6369616873214543, 0.2697867137638703, 0.04097352393619469, 1.0, 0.5,
+            0.9127555772777217], flange=False)  # fmt: skip
 def test_round_trip_property(u, flange):
     q = KIN.q_min + np.array(u) * (KIN.q_max - KIN.q_min)
     kin = FLANGE if flange else KIN
@@ -161,7 +165,8 @@ def test_round_trip_property(u, flange):
         # wrist singularity: only J4 + J6 is defined; J4 comes from the reference (rest)
         sols = res.solutions[0]
         same = np.max(np.abs(sols[:, [0, 1, 2, 4]] - q[[0, 1, 2, 4]]), axis=1) < 1e-7
-        sums = np.abs(sols[:, 3] + sols[:, 5] - (q[3] + q[5])) < 1e-7
+        # the sum as an angle: J4 + J6 = 286.8 deg is met by J4 = 0, J6 = -73.2 deg
+        sums = np.abs(np.angle(np.exp(1j * (sols[:, 3] + sols[:, 5] - (q[3] + q[5]))))) < 1e-7
         assert np.any(same & sums)
     else:
         assert np.min(np.max(np.abs(res.solutions[0] - q), axis=1)) < 1e-7
@@ -478,3 +483,190 @@ def test_wrist_singularity_split_respects_the_limits():
     assert j[3] + j[5] == pytest.approx(-164.5, abs=1e-6)
     sols, _, _, best = K.ik_one(KIN, K.fk(KIN, q[None])[0])
     assert best >= 0 and np.allclose(sols[best], res.joints[0], atol=1e-9)
+
+
+def _special_case_batch() -> tuple[np.ndarray, np.ndarray]:
+    """Poses at every special case of the closed form, each with several references, in one
+    batch larger than the scalar threshold (``ik``'s ``small``): the wrist singularity with
+    the reference's J4 kept, with J4 moved for the split limits, and the wrist centre on the
+    J1 axis; ``(N, 4, 4)`` poses and ``(N, 6)`` references (rad)."""
+    poses, refs = [], []
+    singular = np.radians(
+        [
+            [20.0, -70.0, 100.0, 35.0, 0.0, -50.0],
+            [-30.0, -60.0, 100.0, -164.5, 0.0, 0.0],  # J4 + J6 beyond J6's range: split
+            [75.0, -95.0, 60.0, 120.0, 0.0, 100.0],  # split the other way
+            [-100.0, -40.0, 130.0, -20.0, 0.0, 140.0],
+        ]
+    )
+    for q in singular:
+        pose = K.fk(KIN, q[None])[0]
+        for j4 in (-1.0, 0.0, 0.3, 1.2, 2.9):
+            poses.append(pose)
+            refs.append([q[0], q[1], q[2], j4, 0.2, -0.7])
+    a1, a2, fa = KIN.a[0], KIN.a[1], -KIN.d[3]
+    for q2_deg, wrist in ((-110.0, (0.2, 0.5, -0.4)), (-100.0, (-1.0, -0.8, 2.0))):
+        q2 = math.radians(q2_deg)
+        q3 = -math.acos(-(a1 + a2 * math.cos(q2)) / fa) - q2
+        pose = K.fk(KIN, np.array([[0.3, q2, q3, *wrist]]))[0]
+        for j1 in (-1.0, 0.0, 0.7, 2.5):
+            poses.append(pose)
+            refs.append([j1, -1.5, 1.5, 0.0, 0.0, 0.0])
+    return np.array(poses), np.array(refs)
+
+
+@pytest.mark.parametrize("chunk", [4096, 5])
+def test_batched_ik_special_cases_agree_with_the_scalar_path(chunk):
+    """Batched IK (more than ``small`` poses: ``_solve_chunk``, in one chunk or many threaded
+    ones) at the wrist singularity, with split limits and on the J1 axis: every branch equals
+    :func:`ik_one`'s for the same pose and reference, the pick is the same, and every valid
+    branch reproduces the pose by FK."""
+    poses, refs = _special_case_batch()
+    n = len(poses)
+    assert n > 8  # the scalar threshold: this is the batched path
+    res = K.ik(KIN, poses, near=refs, chunk=chunk)
+    for i in range(n):
+        sols, reach, lims, best = K.ik_one(KIN, poses[i], refs[i].tolist())
+        r = np.array(reach)
+        diff = np.array(sols)[r] - res.solutions[i][r]
+        assert np.all(np.abs(np.angle(np.exp(1j * diff))) < 1e-9), i
+        assert reach == res.reachable[i].tolist(), i
+        assert lims == res.within_limits[i].tolist(), i
+        assert best == res.branch[i], i
+        assert best >= 0
+        assert np.allclose(res.joints[i], sols[best], atol=1e-9), i
+    idx = np.nonzero(res.valid)
+    back = K.fk(KIN, res.solutions[idx])
+    dp, dr = pose_errors(back, poses[idx[0]])
+    assert dp < 1e-9 and dr < 1e-9
+    # the picks themselves: the pose, the reference's free angle where the split allows it
+    dp, dr = pose_errors(K.fk(KIN, res.joints), poses)
+    assert dp < 1e-9 and dr < 1e-9
+    sing = np.abs(np.sin(res.joints[:, 4])) < K.WRIST_EPS
+    assert sing.sum() == 20  # the four singular wrists, five references each
+    # a split puts J6 on its true limit, well inside the check's slack (LIMIT_EPS_RAD), so that
+    # rounding cannot make the two paths disagree about it
+    assert np.all(res.joints >= KIN.q_min - 1e-12) and np.all(res.joints <= KIN.q_max + 1e-12)
+
+
+def test_batched_ik_at_the_singularity_keeps_reference_j4_and_the_sum():
+    """The singular wrist in a batch: J4 is the reference's where J6 = sum - J4 fits its
+    limits, and J4 + J6 is the pose's (a wrong sign in the batched J6 breaks both)."""
+    q = np.radians([20.0, -70.0, 100.0, 35.0, 0.0, -50.0])
+    j4s = np.linspace(-1.0, 1.2, 12)
+    poses = np.repeat(K.fk(KIN, q[None]), len(j4s), axis=0)
+    refs = np.tile(q, (len(j4s), 1))
+    refs[:, 3] = j4s
+    res = K.ik(KIN, poses, near=refs)
+    assert res.ok.all()
+    np.testing.assert_allclose(res.joints[:, 3], j4s, atol=1e-12)
+    np.testing.assert_allclose(res.joints[:, 3] + res.joints[:, 5], q[3] + q[5], atol=1e-9)
+
+
+def test_explain_failure_names_the_branch_nearest_to_its_limits():
+    """Poses reachable only outside the limits: the message names the branch whose angles
+    exceed the limits least in total (recomputed here), with the joints it needs."""
+    rng = np.random.default_rng(31)
+    q = rng.uniform(-math.pi, math.pi, (4000, 6))
+    poses = K.fk(KIN, q)
+    res = K.ik(KIN, poses)
+    idx = np.nonzero(~res.ok & res.reachable.any(axis=1))[0]
+    assert len(idx) > 50
+    for i in idx[:60]:
+        msg = K.explain_failure(KIN, res, int(i))
+        excess = [
+            np.sum(np.maximum(KIN.q_min - s, 0) + np.maximum(s - KIN.q_max, 0))
+            if res.reachable[i, b]
+            else np.inf
+            for b, s in enumerate(res.solutions[i])
+        ]
+        best = int(np.argmin(excess))
+        assert f"nearest branch {K.BRANCH_NAMES[best]} needs J" in msg, (msg, excess)
+        broken = [j for j in range(6) if not (KIN.q_min[j] - 1e-9 <= res.solutions[i, best, j]
+                                              <= KIN.q_max[j] + 1e-9)]  # fmt: skip
+        assert [f"J{j + 1} =" in msg for j in range(6)] == [j in broken for j in range(6)]
+    # a named branch: its own reason
+    b = int(np.nonzero(res.reachable[idx[0]])[0][0])
+    msg = K.explain_failure(KIN, res, int(idx[0]), branch=b)
+    assert msg.startswith(f"branch {K.BRANCH_NAMES[b]} needs J")
+
+
+def test_constant_caches_ignore_a_stale_entry_of_a_reused_id():
+    """The batched and scalar solvers cache per-arm constants by ``id(kin)``; an entry left by
+    another (since freed) arm under the same id must not be used."""
+    import dataclasses
+
+    from aracmm.kinematics import inverse as inv
+
+    a = KIN.a.copy()
+    a[1] += 40.0  # another arm: a longer upper arm
+    other = dataclasses.replace(KIN, a=a)
+    inv._consts(other)
+    inv._scalar_cache(other)
+    q = np.radians([[10.0, -60.0, 90.0, 20.0, 40.0, -30.0]] * 12)
+    poses = K.fk(KIN, q)
+    try:
+        inv._CONSTS[id(KIN)] = inv._CONSTS[id(other)]  # as if KIN's id had been other's
+        inv._SCALAR_CACHE[id(KIN)] = inv._SCALAR_CACHE[id(other)]
+        for n in (12, 1):  # batched, scalar
+            res = K.ik(KIN, poses[:n])
+            assert res.ok.all()
+            dp, dr = pose_errors(K.fk(KIN, res.joints), poses[:n])
+            assert dp < 1e-9 and dr < 1e-9
+    finally:
+        inv._CONSTS.pop(id(KIN), None)
+        inv._SCALAR_CACHE.pop(id(KIN), None)
+
+
+def test_singularity_measures_against_geometry():
+    """The three distances recomputed from FK's frames: |sin| of the angle between axes 4 and
+    6, |sin| of the angle between the upper arm (J2 axis to J3 axis) and the forearm (J3 axis
+    to the wrist centre), and the wrist centre's distance from the J1 axis (from the hand-derived
+    planar geometry)."""
+    rng = np.random.default_rng(41)
+    q = random_joints(rng, 50)
+    s = K.singularity(KIN, q)
+    fr = K.fk_frames(KIN, q)  # (N, 7, 4, 4): base, then after each joint
+    z4, z6 = fr[:, 3, :3, 2], fr[:, 5, :3, 2]
+    np.testing.assert_allclose(s.wrist, np.linalg.norm(np.cross(z4, z6), axis=1), atol=1e-12)
+    o2, o3 = fr[:, 1, :3, 3], fr[:, 2, :3, 3]
+    wc = np.array([wrist_centre_analytic(np.degrees(qi)) for qi in q])
+    upper, fore = o3 - o2, wc - o3
+    sin_phi = np.linalg.norm(np.cross(upper, fore), axis=1) / (
+        np.linalg.norm(upper, axis=1) * np.linalg.norm(fore, axis=1)
+    )
+    np.testing.assert_allclose(s.elbow, sin_phi, atol=1e-12)
+    np.testing.assert_allclose(s.shoulder_mm, np.hypot(wc[:, 0], wc[:, 1]), atol=1e-9)
+
+
+def test_a_single_pose_is_a_batch_of_one():
+    q = np.radians([15.0, -70.0, 95.0, 10.0, 30.0, -20.0])
+    pose = K.fk(KIN, q[None])[0]
+    one, batch = K.ik(KIN, pose), K.ik(KIN, pose[None])
+    assert one.solutions.shape == (1, 8, 6) and one.ok.tolist() == [True]
+    np.testing.assert_array_equal(one.joints, batch.joints)
+    np.testing.assert_allclose(one.joints[0], q, atol=1e-9)
+
+
+def test_scalar_and_batched_paths_agree_with_a_tilted_offset_tool():
+    """A tool frame turned and offset in every axis (the default probe's is only a translation
+    along the flange's z): the scalar path's hand-written tool product must match the
+    batched matmul, and both reproduce the poses."""
+    flange_T_tool = np.eye(4)
+    flange_T_tool[:3, :3] = Rotation.from_rotvec([0.3, -0.5, 0.8]).as_matrix()
+    flange_T_tool[:3, 3] = [12.0, -7.0, 95.0]
+    kin = KIN.with_tool(flange_T_tool)
+    rng = np.random.default_rng(43)
+    q = random_joints(rng, 200)
+    poses = K.fk(kin, q)
+    res = K.ik(kin, poses, small=0)
+    for i in range(len(q)):
+        sols, reach, lims, best = K.ik_one(kin, poses[i])
+        r = np.array(reach)
+        diff = np.array(sols)[r] - res.solutions[i][r]
+        assert np.all(np.abs(np.angle(np.exp(1j * diff))) < 1e-9), i
+        assert lims == res.within_limits[i].tolist(), i
+        assert best == res.branch[i], i
+    assert res.ok.all()
+    dp, dr = pose_errors(K.fk(kin, res.joints), poses)
+    assert dp < 1e-9 and dr < 1e-9

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import itertools
 import re
-import time
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -633,6 +632,31 @@ def test_decoder_rules() -> None:
         assert dec.stats.crc_errors == crc_errors, name
 
 
+def test_decoder_accepts_the_largest_payload_and_no_larger() -> None:
+    """LEN = MAX_PAYLOAD (64) is a frame, in one chunk or byte by byte, with every special byte
+    escaped; LEN = 65 (built by hand: encode_frame refuses it) is a frame error, and the frame
+    after it survives. A smaller ``max_payload`` moves the bound with it."""
+    payload = bytes((0x7E, 0x7D, 0x18, *range(61)))
+    assert len(payload) == P.MAX_PAYLOAD == 64
+    wire = P.encode_frame(9, 0x42, payload)
+    for chunks in ([wire], [wire[i : i + 1] for i in range(len(wire))]):
+        dec = Decoder()
+        items = [it for c in chunks for it in dec.feed(c)]
+        assert items == [Frame(9, 0x42, payload)] and items[0].wire_size == len(wire)
+        assert dec.stats.frames == 1 and dec.stats.frame_errors == 0
+    body = bytes((65, 9, 0x42)) + bytes(65)
+    body += P.crc16(body).to_bytes(2, "little")
+    ping = encode(P.Ping(3), 4)
+    dec = Decoder()
+    items = dec.feed(b"\x7e" + P.escape(body) + b"\x7e" + ping)
+    assert [P.decode_message(i) for i in items if isinstance(i, Frame)] == [P.Ping(3)]
+    assert dec.stats.frame_errors == 1 and dec.stats.crc_errors == 0
+    small = P.encode_frame(1, 0x42, bytes(10))
+    assert Decoder(max_payload=10).feed(small) == [Frame(1, 0x42, bytes(10))]
+    dec = Decoder(max_payload=9)
+    assert dec.feed(small) == [] and dec.stats.frame_errors == 1
+
+
 def test_stop_byte_inside_a_frame_and_inside_an_escape() -> None:
     wire = encode(P.Configure(5, EXAMPLE_CONFIG.parts()[5]), 6)  # has 7D 38 escapes
     k = wire.index(b"\x7d")
@@ -710,13 +734,13 @@ def test_fuzz_random_bytes_never_crash_and_are_never_accepted(data: bytes, cuts:
     points = sorted({0, len(data), *(c % (len(data) + 1) for c in cuts)})
     for a, b in itertools.pairwise(points):
         items += dec.feed(data[a:b])
-    frames = [i for i in items if isinstance(i, Frame)]
-    # random bytes essentially never form a frame (length, delimiters and CRC must all agree);
-    # if one does, it must at least be internally consistent
-    for f in frames:
-        assert len(f.payload) <= P.MAX_PAYLOAD
-    assert len(frames) == 0
+    # random bytes essentially never form a frame (length, delimiters and CRC must all agree)
+    assert not any(isinstance(i, Frame) for i in items)
+    assert [i for i in items if i is P.STOP_BYTE] == [P.STOP_BYTE] * data.count(P.STOP)
+    # every byte is accounted for: a flag, a STOP, dropped, or part of the open candidate
     s = dec.stats
+    pending = dec._raw  # the candidate after the last flag, not judged yet
+    assert s.dropped_bytes + data.count(P.FLAG) + s.stop_bytes + pending == len(data)
     assert s.bytes_in == len(data)
     assert s.stop_bytes == data.count(P.STOP)
 
@@ -827,16 +851,22 @@ def test_pack_segments_checks_the_contract() -> None:
     assert P.pack_segments(0, np.zeros((0, 6)), 10) == []
 
 
-def test_pack_segments_is_fast() -> None:
+def test_pack_segments_of_a_long_plan() -> None:
+    """100,000 segments: 4 per frame, every one back from the wire, about 17.25 bytes each
+    (its speed, about 1 us per segment, is benchmarks/bench_wallclock.py's to measure)."""
     n = 100_000
     rng = np.random.default_rng(6)
     steps = rng.integers(-20, 21, (n, 6))
-    t = time.perf_counter()
     frames = P.pack_segments(0, steps, 5000, SegFlags.CHAIN)
+    assert len(frames) == n // 4
     wire = [encode(f, i & 0xFF) for i, f in enumerate(frames)]
-    dt = time.perf_counter() - t
-    assert dt / n < 20e-6, f"{dt / n * 1e6:.1f} us per segment"  # ~1 us on a laptop
     assert sum(map(len, wire)) / n < 17.25 * 1.01
+    back = [m for w in wire[:: n // 400] for _, m in P.decode(w)]
+    k = np.arange(0, n // 4, n // 400)
+    np.testing.assert_array_equal(
+        np.concatenate([np.asarray(m.steps) for m in back]),
+        steps.reshape(-1, 4, 6)[k].reshape(-1, 6),
+    )
 
 
 def test_escape_overhead_of_a_synthetic_ar3_plan_is_under_one_percent() -> None:
@@ -1054,3 +1084,17 @@ def test_error_details_in_words() -> None:
         E.error_for(Code.OK)
     with pytest.raises(E.ProbeNoContactError):
         raise E.error_for(Code.PROBE_NO_CONTACT)
+
+
+def test_int_ranges_are_the_struct_types() -> None:
+    """Each wire integer type's range is exactly what struct packs (little-endian, standard
+    sizes): its ends pack, one past them does not."""
+    import struct
+
+    assert set(P.INT_RANGES) == {"B", "H", "I", "h", "i"}
+    for code, (lo, hi) in P.INT_RANGES.items():
+        for v in (lo, hi):
+            assert struct.unpack("<" + code, struct.pack("<" + code, v))[0] == v
+        for v in (lo - 1, hi + 1):
+            with pytest.raises(struct.error):
+                struct.pack("<" + code, v)
