@@ -243,10 +243,23 @@ def _register_sim() -> None:
     register()
 
 
+def check_port(port: str) -> str:
+    """``port`` if it names a port; an empty or blank one (an unset variable in a script) is an
+    error, never the simulator (which is only ever chosen by name: ``sim://``)."""
+    if not isinstance(port, str) or not port.strip():
+        raise AracmmError(
+            "the port is empty (is $ARACMM_PORT set to an empty string?): give --port with a"
+            " device (/dev/ttyACM0), a pyserial URL, or sim:// for the simulator"
+        )
+    return port
+
+
 def open_arm(port: str, model: Any, **options: Any) -> Any:
     """A connected :class:`aracmm.link.arm.Arm` on ``port`` (a device, a pyserial URL or
-    ``sim://...``, whose handler is registered here) for ``model``; ``options`` go to the
-    Arm (``configure``, ``allow_disable``). The one way to open an arm."""
+    ``sim://...``, whose handler is registered here; an empty one is an error:
+    :func:`check_port`) for ``model``; ``options`` go to the Arm (``configure``,
+    ``allow_disable``). The one way to open an arm."""
+    check_port(port)
     if port.startswith("sim://"):
         _register_sim()
     from aracmm.link.arm import Arm
@@ -266,13 +279,36 @@ def ensure_ready(arm: Any) -> None:
         arm.home()
 
 
+def leave_clear(arm: Any, *, stop: bool = False) -> None:
+    """Best effort after a failure or an interrupt: stop the arm (``stop``) and clear a halted
+    board, so that the next command finds it ready (a lost link: nothing to do)."""
+    from aracmm.link.protocol import State
+
+    with contextlib.suppress(Exception):
+        if stop:
+            arm.stop()
+        if arm.status().state is State.HALTED:
+            arm.clear()
+
+
 @contextlib.contextmanager
 def machine_session(port: str, model: Any, approach: ArrayLike = DOWN) -> Iterator[ArmMachine]:
     """:func:`open_arm`, :func:`ensure_ready`, and an :class:`ArmMachine` with the probe along
-    ``approach``; the port is closed at the end."""
+    ``approach``; the port is closed at the end. An error or an interrupt (Ctrl-C, SIGTERM)
+    inside stops the arm and leaves the board cleared (:func:`leave_clear`), not halted."""
+    from aracmm.signals import deferred_interrupts
+
     with open_arm(port, model) as arm:
-        ensure_ready(arm)
-        yield ArmMachine(arm, approach)
+        try:
+            ensure_ready(arm)
+            yield ArmMachine(arm, approach)
+        except KeyboardInterrupt:
+            with deferred_interrupts():
+                leave_clear(arm, stop=True)
+            raise
+        except BaseException:
+            leave_clear(arm)
+            raise
 
 
 def planning_model(model: Any) -> Any:

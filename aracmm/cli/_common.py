@@ -1,9 +1,12 @@
-"""Shared pieces of the command line: the group, error handling, output helpers."""
+"""Shared pieces of the command line: the group, error handling, parameter types, output
+helpers."""
 
 from __future__ import annotations
 
+import errno
 import json
 import math
+import os
 import sys
 from typing import Any
 
@@ -12,13 +15,84 @@ import numpy as np
 
 from aracmm import __version__
 from aracmm.errors import AracmmError
+from aracmm.signals import interrupts_as_keyboard
 
 #: Accept negative numbers as positional arguments (``aracmm fk 0 -90 1.05 0 0 0``).
 NUMBERS = {"ignore_unknown_options": True}
 
+#: The largest magnitude a number on the command line may have (mm, deg, mm/s, ...): a
+#: kilometre is far beyond any arm; bigger values are typing errors.
+MAX_MAGNITUDE = 1e6
+
+
+class FiniteFloat(click.ParamType):
+    """A float that is finite and at most :data:`MAX_MAGNITUDE` in size (no nan, inf, 1e300)."""
+
+    name = "number"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        if isinstance(value, float | int) and not isinstance(value, bool):
+            v = float(value)
+        else:
+            try:
+                v = float(str(value).strip())
+            except ValueError:
+                self.fail(f"{value!r} is not a number", param, ctx)
+        if not math.isfinite(v):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        if abs(v) > MAX_MAGNITUDE:
+            self.fail(f"{value!r} is too large (at most {MAX_MAGNITUDE:g} in size)", param, ctx)
+        return v
+
+
+#: Use as ``type=FINITE`` for every float option and argument.
+FINITE = FiniteFloat()
+
+
+def os_error_message(exc: OSError) -> str:
+    """One line for an OS error: the file, what went wrong (``No space left on device``)."""
+    what = exc.strerror or str(exc) or type(exc).__name__
+    if exc.errno == errno.ENAMETOOLONG:
+        what = "file name too long"
+    name = exc.filename
+    if name is not None:
+        shown = os.fsdecode(name) if isinstance(name, bytes | os.PathLike) else str(name)
+        return f"{shown}: {what}"
+    return what
+
 
 class AracmmGroup(click.Group):
-    """Turns :class:`AracmmError` into ``aracmm: <message>`` on stderr and exit code 2."""
+    """Every failure a user can cause as ``aracmm: <message>`` on stderr and exit code 2:
+    :class:`AracmmError`, click's usage errors, OS errors (a full disk, a read-only folder),
+    running out of memory; Ctrl-C, SIGTERM and SIGHUP end a command as an interrupt."""
+
+    def main(
+        self,
+        args: Any = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        **kwargs: Any,
+    ) -> Any:
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, False, **kwargs)
+        code = 0
+        try:
+            with interrupts_as_keyboard():
+                rv = super().main(args, prog_name, complete_var, False, **kwargs)
+            code = rv if isinstance(rv, int) and not isinstance(rv, bool) else 0
+        except click.UsageError as exc:
+            ctx = exc.ctx
+            hint = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+            click.echo(f"aracmm: {exc.format_message()}{hint}", err=True)
+            code = 2
+        except click.ClickException as exc:
+            click.echo(f"aracmm: {exc.format_message()}", err=True)
+            code = exc.exit_code
+        except (click.Abort, KeyboardInterrupt, EOFError):
+            click.echo("aracmm: interrupted", err=True)
+            code = 2
+        sys.exit(code)
 
     def invoke(self, ctx: click.Context) -> Any:
         try:
@@ -28,6 +102,12 @@ class AracmmGroup(click.Group):
             sys.exit(2)
         except BrokenPipeError:  # e.g. `aracmm ... | head`
             sys.exit(0)
+        except OSError as exc:
+            click.echo(f"aracmm: {os_error_message(exc)}", err=True)
+            sys.exit(2)
+        except MemoryError:
+            click.echo("aracmm: out of memory: the request is too large", err=True)
+            sys.exit(2)
 
 
 @click.group(cls=AracmmGroup, context_settings={"help_option_names": ["-h", "--help"]})

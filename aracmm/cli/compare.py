@@ -19,7 +19,7 @@ import numpy as np
 from aracmm import compare as cmp
 from aracmm import io
 from aracmm import transforms as tf
-from aracmm.cli._common import NUMBERS, echo_json, main_group, usage_error
+from aracmm.cli._common import FINITE, NUMBERS, echo_json, main_group, usage_error
 from aracmm.compare.options import Align, Crop, Mode
 from aracmm.shapes import Mesh
 
@@ -111,7 +111,7 @@ def _read_scan(path: str) -> tuple[np.ndarray, np.ndarray | None, str]:
 @click.option(
     "--approach",
     nargs=3,
-    type=float,
+    type=FINITE,
     default=cmp.DEFAULT_APPROACH,
     show_default=True,
     metavar="DX DY DZ",
@@ -119,7 +119,7 @@ def _read_scan(path: str) -> tuple[np.ndarray, np.ndarray | None, str]:
 )
 @click.option(
     "--density",
-    type=float,
+    type=FINITE,
     default=cmp.DEFAULT_DENSITY,
     show_default=True,
     metavar="PTS_PER_MM2",

@@ -10,7 +10,7 @@ import numpy as np
 
 from aracmm import kinematics as K
 from aracmm import transforms as tf
-from aracmm.cli._common import NUMBERS, echo_json, main_group, usage_error
+from aracmm.cli._common import FINITE, NUMBERS, echo_json, main_group, usage_error
 from aracmm.config import ArmModel, default_config_path, load_model
 from aracmm.errors import UnreachableError
 
@@ -135,7 +135,7 @@ def _pose_fields(t: np.ndarray) -> dict[str, Any]:
 
 
 @main_group.command("fk", context_settings=NUMBERS)
-@click.argument("joints", nargs=-1, type=float, metavar="J1 J2 J3 J4 J5 J6")
+@click.argument("joints", nargs=-1, type=FINITE, metavar="J1 J2 J3 J4 J5 J6")
 @click.option("--flange", is_flag=True, help="Pose of the flange instead of the probe tip.")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @config_option
@@ -173,11 +173,11 @@ def fk_cmd(joints: tuple[float, ...], flange: bool, as_json: bool, config_path: 
 
 
 @main_group.command("ik", context_settings=NUMBERS)
-@click.argument("pose", nargs=-1, type=float, metavar="X Y Z [RX RY RZ]")
+@click.argument("pose", nargs=-1, type=FINITE, metavar="X Y Z [RX RY RZ]")
 @click.option(
     "--near",
     nargs=6,
-    type=float,
+    type=FINITE,
     default=None,
     metavar="J1..J6",
     help="Reference joint angles (deg); the nearest valid solution is chosen. Default: rest.",

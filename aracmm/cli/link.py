@@ -8,6 +8,7 @@ simulator (``sim://?world=configs/sim/wing.toml&errors=realistic&seed=1``); the 
 
 from __future__ import annotations
 
+import os
 import sys
 import urllib.parse
 from typing import Any
@@ -17,23 +18,41 @@ import numpy as np
 
 from aracmm import kinematics as K
 from aracmm import motion
-from aracmm.cli._common import echo_json, main_group
+from aracmm.cli._common import echo_json, main_group, usage_error
 from aracmm.cli.kin import config_option
 from aracmm.config import load_model
-from aracmm.link.protocol import Code, StatusFlags
+from aracmm.link.protocol import Code, State, StatusFlags
 from aracmm.machine import open_arm
 
 DEFAULT_PORT = "sim://"
 
 
+def _checked_port(ctx: click.Context, param: click.Parameter, value: str) -> str:
+    """An empty ``--port`` or ``$ARACMM_PORT`` is an error (an unset variable in a script must
+    not silently mean the simulator)."""
+    source = ctx.get_parameter_source(param.name or "port")
+    env = os.environ.get("ARACMM_PORT")
+    if source is not None and source.name == "DEFAULT" and env is not None and not env.strip():
+        raise usage_error(
+            "$ARACMM_PORT is set but empty: set it to a port (sim:// for the simulator) or unset it"
+        )
+    if not value.strip():
+        raise usage_error(
+            "--port is empty: give a device (/dev/ttyACM0), a pyserial URL, or sim:// for the"
+            " simulator"
+        )
+    return value
+
+
 def port_option(f: Any) -> Any:
-    """``--port URL`` (default ``$ARACMM_PORT``, else the simulator)."""
+    """``--port URL`` (default ``$ARACMM_PORT``, else the simulator; empty: an error)."""
     return click.option(
         "--port",
         "port",
         envvar="ARACMM_PORT",
         default=DEFAULT_PORT,
         show_default=True,
+        callback=_checked_port,
         help="Serial device or pyserial URL of the arm (/dev/ttyACM0, socket://h:p, spy://...,"
         " sim://?world=...). Default: $ARACMM_PORT, else the simulator.",
     )(f)
@@ -119,12 +138,14 @@ def status_cmd(port: str, config_path: str | None, as_json: bool) -> None:
 def home_cmd(
     port: str, config_path: str | None, no_rest: bool, allow_disable: bool, as_json: bool
 ) -> None:
-    """Configure the board if needed, enable the motors, home every joint against its limit
-    switch, then move to the rest pose.
+    """Configure the board if needed, clear it if it is halted, enable the motors, home every
+    joint against its limit switch, then move to the rest pose.
 
     Example: aracmm home --port /dev/ttyACM0
     """
     with open_arm(port, load_model(config_path), allow_disable=allow_disable) as arm:
+        if arm.status().state is State.HALTED:
+            arm.clear()  # a stop, a missed touch or an alarm before: home clears it
         arm.enable()
         steps = arm.home()
         if not no_rest:
@@ -135,6 +156,39 @@ def home_cmd(
             echo_json({"steps": steps, "joints_deg": q_deg, "link": arm.stats.as_dict()})
         else:
             click.echo("homed; joints " + " ".join(f"{v:.3f}" for v in q_deg) + " deg")
+
+
+@main_group.command("clear")
+@port_option
+@config_option
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+def clear_cmd(port: str, config_path: str | None, as_json: bool) -> None:
+    """Clear a halted board so that it accepts motion again; moves nothing.
+
+    A board halts after a stop (Ctrl-C), a probe contact it did not expect, a search without
+    contact or an alarm, and then refuses every motion until cleared. This command clears it
+    and says why it was halted; `aracmm home` clears it too before homing.
+
+    Example: aracmm clear --port /dev/ttyACM0
+    """
+    with open_arm(port, load_model(config_path), configure=None) as arm:
+        st = arm.status()
+        halted = st.state is State.HALTED
+        why = st.halt_message if halted and st.halt_code is not Code.OK else None
+        if halted:
+            arm.clear()
+        after = arm.status()
+        if as_json:
+            echo_json(
+                {"was_halted": halted, "halt": why, "state": after.state.name, "homed": after.homed}
+            )
+            return
+        if not halted:
+            click.echo(f"not halted (state {after.state.name}): nothing to clear")
+            return
+        click.echo(f"cleared (it was halted: {why or 'stopped'}); state {after.state.name}")
+        if not after.homed:
+            click.echo("not homed: run aracmm home before measuring")
 
 
 @main_group.command("sim")

@@ -9,7 +9,7 @@ from typing import Any
 import click
 import numpy as np
 
-from aracmm.cli._common import NUMBERS, echo_json, main_group
+from aracmm.cli._common import FINITE, NUMBERS, echo_json, main_group
 from aracmm.cli.kin import config_option
 from aracmm.cli.link import port_option
 from aracmm.config import load_model
@@ -33,11 +33,11 @@ def _find_option(f: Any) -> Any:
 
 def _sphere_options(f: Any) -> Any:
     f = _find_option(f)
-    f = click.option("--diameter", type=float, required=True, help="Calibrated diameter (mm).")(f)
+    f = click.option("--diameter", type=FINITE, required=True, help="Calibrated diameter (mm).")(f)
     return click.option(
         "--center",
         nargs=3,
-        type=float,
+        type=FINITE,
         required=True,
         metavar="X Y Z",
         help="Nominal centre of the reference sphere (mm).",
@@ -65,14 +65,14 @@ def asme_group() -> None:
 )
 @click.option(
     "--azimuth",
-    type=float,
+    type=FINITE,
     default=0.0,
     show_default=True,
     help="Longitude 0 of the pattern, from the base +X axis (deg).",
 )
 @click.option(
     "--touch-speed",
-    type=float,
+    type=FINITE,
     default=SP.TOUCH_SPEED_MM_S,
     show_default=True,
     help="Measuring touch speed (mm/s).",
@@ -125,7 +125,7 @@ def asme_sphere_cmd(**o: Any) -> None:
 @click.option("--pattern", type=click.Choice(["9", "25"]), default="25", show_default=True)
 @click.option(
     "--touch-speed",
-    type=float,
+    type=FINITE,
     default=SP.TOUCH_SPEED_MM_S,
     show_default=True,
     help="Measuring touch speed (mm/s): qualify at the speed you will measure at.",
@@ -205,7 +205,7 @@ def qualify_cmd(**o: Any) -> None:
     help="How many arm configurations to measure the sphere from (2 or more).",
 )
 @click.option(
-    "--touch-speed", type=float, default=SP.TOUCH_SPEED_MM_S, show_default=True, help="mm/s."
+    "--touch-speed", type=FINITE, default=SP.TOUCH_SPEED_MM_S, show_default=True, help="mm/s."
 )
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @port_option
@@ -272,10 +272,10 @@ def asme_point_cmd(**o: Any) -> None:
     required=True,
     help="CSV of the bar's positions: ax ay az bx by bz per row (nominal ball centres, mm).",
 )
-@click.option("--length", type=float, required=True, help="Calibrated ball-centre distance (mm).")
-@click.option("--diameter", type=float, required=True, help="Diameter of the bar's balls (mm).")
+@click.option("--length", type=FINITE, required=True, help="Calibrated ball-centre distance (mm).")
+@click.option("--diameter", type=FINITE, required=True, help="Diameter of the bar's balls (mm).")
 @click.option(
-    "--mpe", type=float, required=True, help="Maximum permissible length error (mm), by agreement."
+    "--mpe", type=FINITE, required=True, help="Maximum permissible length error (mm), by agreement."
 )
 @click.option(
     "--output",
@@ -291,7 +291,7 @@ def asme_point_cmd(**o: Any) -> None:
     " the simulator, whose world holds every position at once).",
 )
 @click.option(
-    "--touch-speed", type=float, default=SP.TOUCH_SPEED_MM_S, show_default=True, help="mm/s."
+    "--touch-speed", type=FINITE, default=SP.TOUCH_SPEED_MM_S, show_default=True, help="mm/s."
 )
 @_find_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")

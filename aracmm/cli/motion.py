@@ -11,7 +11,7 @@ import numpy as np
 from aracmm import kinematics as K
 from aracmm import motion as M
 from aracmm import transforms as tf
-from aracmm.cli._common import NUMBERS, echo_json, main_group, usage_error
+from aracmm.cli._common import FINITE, NUMBERS, echo_json, main_group, usage_error
 from aracmm.cli.kin import DOWN, config_option
 from aracmm.config import load_model
 from aracmm.errors import UnreachableError
@@ -25,7 +25,7 @@ NO_LINK = (
 @main_group.command(
     "move", context_settings=NUMBERS, options_metavar="--to X Y Z [RX RY RZ] [OPTIONS]"
 )
-@click.argument("pose", nargs=-1, type=float, metavar="")
+@click.argument("pose", nargs=-1, type=FINITE, metavar="")
 @click.option(
     "--to",
     "to_flag",
@@ -37,7 +37,7 @@ NO_LINK = (
     "--from",
     "from_deg",
     nargs=6,
-    type=float,
+    type=FINITE,
     default=None,
     metavar="J1..J6",
     help="Start joint angles (deg). Default: the rest pose.",
@@ -45,14 +45,14 @@ NO_LINK = (
 @click.option("--joint", is_flag=True, help="Joint-interpolated move (travel) instead of a line.")
 @click.option(
     "--speed",
-    type=float,
+    type=FINITE,
     default=None,
     metavar="MM_S",
     help="Tip speed along the line (mm/s). Default: motion.tool_max_speed_mm_s.",
 )
 @click.option(
     "--tolerance",
-    type=float,
+    type=FINITE,
     default=None,
     metavar="MM",
     help="Largest deviation from the line (mm). Default: motion.line_tolerance_mm.",

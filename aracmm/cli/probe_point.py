@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from aracmm.cli._common import NUMBERS, echo_json, main_group
+from aracmm.cli._common import FINITE, NUMBERS, echo_json, main_group
 from aracmm.cli.kin import config_option
 from aracmm.cli.link import port_option
 from aracmm.config import load_model
@@ -23,7 +23,7 @@ _TOUCH_SPEED = ProbeCycle().touch_speed  # the default, one source: aracmm.plann
     "--at",
     "at",
     nargs=3,
-    type=float,
+    type=FINITE,
     required=True,
     metavar="X Y Z",
     help="The expected surface point (mm).",
@@ -31,7 +31,7 @@ _TOUCH_SPEED = ProbeCycle().touch_speed  # the default, one source: aracmm.plann
 @click.option(
     "--direction",
     nargs=3,
-    type=float,
+    type=FINITE,
     default=(0.0, 0.0, -1.0),
     show_default=True,
     metavar="DX DY DZ",
@@ -40,21 +40,21 @@ _TOUCH_SPEED = ProbeCycle().touch_speed  # the default, one source: aracmm.plann
 @click.option("--repeat", type=int, default=1, show_default=True, help="Number of touches.")
 @click.option(
     "--standoff",
-    type=float,
+    type=FINITE,
     default=P.STANDOFF_MM,
     show_default=True,
     help="Start this far before the expected point (mm).",
 )
 @click.option(
     "--max-travel",
-    type=float,
+    type=FINITE,
     default=P.MAX_TRAVEL_MM,
     show_default=True,
     help="Search this far past the expected point (mm).",
 )
 @click.option(
     "--speed",
-    type=float,
+    type=FINITE,
     default=_TOUCH_SPEED,
     show_default=True,
     help="Measuring touch speed (mm/s).",

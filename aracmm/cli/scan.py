@@ -10,7 +10,7 @@ from typing import Any
 
 import click
 
-from aracmm.cli._common import NUMBERS, echo_json, main_group, usage_error
+from aracmm.cli._common import FINITE, NUMBERS, echo_json, main_group, usage_error
 from aracmm.cli.kin import config_option
 from aracmm.cli.link import port_option
 from aracmm.config import load_model
@@ -54,18 +54,18 @@ class _Progress:
 @click.option(
     "--corner",
     nargs=3,
-    type=float,
+    type=FINITE,
     metavar="X Y Z",
     help="The first grid point (mm); its Z is where approaches start.",
 )
 @click.option("--rows", type=int, help="Points along each column (along +X).")
 @click.option("--cols", type=int, help="Number of columns (along +Y).")
-@click.option("--pitch", type=float, help="Grid pitch in both directions (mm).")
-@click.option("--pitch-row", type=float, help="Pitch between rows, along +X (mm).")
-@click.option("--pitch-col", type=float, help="Pitch between columns, along +Y (mm).")
+@click.option("--pitch", type=FINITE, help="Grid pitch in both directions (mm).")
+@click.option("--pitch-row", type=FINITE, help="Pitch between rows, along +X (mm).")
+@click.option("--pitch-col", type=FINITE, help="Pitch between columns, along +Y (mm).")
 @click.option(
     "--max-travel",
-    type=float,
+    type=FINITE,
     default=_GRID_MAX_TRAVEL,
     show_default=True,
     help="How far below the corner height the probe searches before a point counts"
@@ -74,7 +74,7 @@ class _Progress:
 @click.option(
     "--approach",
     nargs=3,
-    type=float,
+    type=FINITE,
     default=(0.0, 0.0, -1.0),
     show_default=True,
     metavar="DX DY DZ",
@@ -87,28 +87,28 @@ class _Progress:
 )
 @click.option(
     "--fast-speed",
-    type=float,
+    type=FINITE,
     default=_CYCLE.fast_speed,
     show_default=True,
     help="First (searching) touch speed of a double touch (mm/s).",
 )
 @click.option(
     "--touch-speed",
-    type=float,
+    type=FINITE,
     default=_CYCLE.touch_speed,
     show_default=True,
     help="Measuring touch speed (mm/s).",
 )
 @click.option(
     "--backoff",
-    type=float,
+    type=FINITE,
     default=_CYCLE.backoff,
     show_default=True,
     help="Back-off before the slow touch (mm).",
 )
 @click.option(
     "--travel-speed",
-    type=float,
+    type=FINITE,
     default=TRAVEL_SPEED_MM_S,
     show_default=True,
     help="Speed between points (mm/s).",
@@ -123,7 +123,7 @@ class _Progress:
 )
 @click.option(
     "--spread-tol",
-    type=float,
+    type=FINITE,
     default=None,
     help="Re-measure a point whose touches spread more than this (mm).",
 )
@@ -140,7 +140,7 @@ class _Progress:
 )
 @click.option(
     "--clearance",
-    type=float,
+    type=FINITE,
     default=_RETRACT.clearance,
     show_default=True,
     help="Retract this far above the surface measured around the next point (mm).",
@@ -159,7 +159,21 @@ class _Progress:
     "--resume",
     "resume",
     type=click.Path(dir_okay=False),
-    help="Complete an interrupted scan from its journal (other grid options ignored).",
+    help="Complete an interrupted scan from its journal (other grid options ignored); the"
+    " outputs go beside the journal unless -o is given.",
+)
+@click.option(
+    "--outputs-only",
+    is_flag=True,
+    help="With --resume: write the outputs from the journal alone, without an arm (points not"
+    " measured yet are 'pending' in the CSV).",
+)
+@click.option(
+    "--force",
+    "--overwrite",
+    "force",
+    is_flag=True,
+    help="Overwrite outputs that already exist (never a journal).",
 )
 @click.option(
     "--dry-run",
@@ -168,7 +182,7 @@ class _Progress:
 )
 @click.option(
     "--expect-z",
-    type=float,
+    type=FINITE,
     default=None,
     help="Height of the part for --dry-run's estimate (default: half the search).",
 )
@@ -187,38 +201,110 @@ def scan_cmd(**o: Any) -> None:
     aracmm scan --corner 263 -72 40 --rows 20 --cols 25 --pitch 6 --max-travel 40 -o wing.stl
     """
     model = load_model(o["config_path"])
+    ctx = click.get_current_context()
+    if o["outputs_only"] and not o["resume"]:
+        raise usage_error("--outputs-only needs --resume JOURNAL (the journal to write from)")
     if o["resume"]:
         # the journal's port unless one was given on the command line or in $ARACMM_PORT
-        given = click.get_current_context().get_parameter_source("port")
-        explicit = given is not None and given.name != "DEFAULT"
-        job = S.resume_job(model, o["resume"], o["port"], explicit)
+        explicit = _given(ctx, "port")
+        output = o["output"] if _given(ctx, "output") else None
+        job = S.resume_job(
+            model, o["resume"], o["port"], explicit, output=output, overwrite=o["force"],
+            outputs_only=o["outputs_only"], world_digest=_world_digest,
+        )  # fmt: skip
     else:
         settings = _settings_from_options(o)
-        job = S.new_job(model, settings, o["output"], o["port"], o["ascii_stl"])
-    S.check_job(model, job)
-    if o["dry_run"]:
-        _dry_run(model, job, o["expect_z"], o["as_json"])
-        return
-    job = S.create_journal(job)
-    wall0 = time.monotonic()
+        job = S.new_job(
+            model, settings, o["output"], o["port"], o["ascii_stl"], overwrite=o["force"],
+            world_sha256=_world_digest(o["port"]), dry_run=o["dry_run"],
+        )  # fmt: skip
     try:
-        with machine_session(job.port, model, job.settings.grid.approach_unit) as machine:
-            progress = _Progress(sys.stderr.isatty() and not o["as_json"])
-            run = S.run_job(machine, job, progress, wall_start=wall0)
-    except AracmmError as exc:
-        raise job.interrupted(exc) from None
-    result = S.write_results(job, run)
+        if o["outputs_only"]:
+            result = S.write_results(job, S.outputs_only_run(job))
+        else:
+            S.check_job(model, job)
+            if o["dry_run"]:
+                _dry_run(model, job, o["expect_z"], o["as_json"])
+                return
+            result = _run(model, job, o["as_json"])
+    finally:
+        job.close()
     if o["as_json"]:
         echo_json(result.to_dict())
         return
     counts, n = result.counts, result.points
+    pending = n - sum(counts.values())
+    arm = f"; arm time {result.arm_time_s:.1f} s" if math.isfinite(result.arm_time_s) else ""
     click.echo(
         f"scanned {n} points: {counts['ok']} ok, {counts['missing']} missing,"
-        f" {counts['failed']} failed; {result.triangles} triangles; arm time"
-        f" {result.arm_time_s:.1f} s"
+        f" {counts['failed']} failed"
+        + (f", {pending} pending" if pending else "")
+        + f"; {result.triangles} triangles{arm}"
     )
-    for k in ("stl", "ply", "centres_ply", "csv", "report"):
-        click.echo(f"  {result.files[k]}")
+    if "stl" not in result.files:
+        click.echo("  no STL: no triangle can be made (fewer than 2 x 2 neighbouring points)")
+    for k in S.OUTPUT_KINDS:
+        if k in result.files:
+            click.echo(f"  {result.files[k]}")
+
+
+def _given(ctx: click.Context, name: str) -> bool:
+    """Whether option ``name`` came from the command line or the environment."""
+    source = ctx.get_parameter_source(name)
+    return source is not None and source.name != "DEFAULT"
+
+
+def _world_digest(port: str) -> str | None:
+    """The SHA-256 of the world file a ``sim://`` port simulates (None for other ports): a
+    resume notices a world changed under the same name."""
+    if not port.lower().startswith("sim:"):
+        return None
+    from aracmm.sim.port import parse_sim_url, world_path
+
+    try:
+        return S.file_digest(world_path(parse_sim_url(port).world))
+    except AracmmError:
+        return None  # a bad URL: opening the port says what is wrong
+
+
+def _run(model: Any, job: S.ScanJob, as_json: bool) -> S.ScanResult:
+    """The job on the arm: the port opened, then the journal created (a port that cannot be
+    opened leaves no journal behind), every point measured, the outputs written."""
+    wall0 = time.monotonic()
+    try:
+        with machine_session(job.port, model, job.settings.grid.approach_unit) as machine:
+            job = S.create_journal(job)
+            progress = _Progress(sys.stderr.isatty() and not as_json)
+            run = S.run_job(machine, job, progress, wall_start=wall0)
+    except (AracmmError, KeyboardInterrupt) as exc:
+        err = job.interrupted(exc)
+        if job.journal is not None and _complete(job):
+            # every point is on disk: a failure after the last one (the final retract) must
+            # not cost the outputs
+            try:
+                S.write_results(job, S.outputs_only_run(job))
+                err = S.ScanError(f"{exc} (every point was measured; the outputs are written)")
+            except AracmmError:
+                pass
+        job.close()
+        raise err from None
+    try:
+        return S.write_results(job, run)
+    except AracmmError as exc:
+        raise S.ScanError(
+            f"{exc}; every point is in {job.journal_path}: write the outputs with aracmm scan"
+            f" --resume {job.journal_path} --outputs-only"
+        ) from None
+    finally:
+        job.close()
+
+
+def _complete(job: S.ScanJob) -> bool:
+    assert job.journal is not None
+    latest = job.journal.latest()
+    return len(latest) == job.settings.grid.n_points and all(
+        r.status in ("ok", "missing") for r in latest.values()
+    )
 
 
 def _settings_from_options(o: dict[str, Any]) -> S.ScanSettings:

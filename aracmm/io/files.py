@@ -49,23 +49,49 @@ def read_bytes(path: Source) -> bytes:
     return data
 
 
+def current_umask() -> int:
+    """The process's file mode creation mask (read by setting it and putting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _new_file_mode(target: Path) -> int:
+    """The mode a rewritten ``target`` gets: its own if it exists (an overwrite keeps it),
+    else what a plain ``open(path, "w")`` would give (0666 less the umask)."""
+    try:
+        return os.stat(target).st_mode & 0o7777
+    except OSError:
+        return 0o666 & ~current_umask()
+
+
 def atomic_write(path: Source, write: Callable[[IO[bytes]], None]) -> None:
     """Call ``write(f)`` on a temporary file beside ``path``, fsync it, then rename it over
-    ``path``. On any error the temporary file is removed and ``path`` is left untouched."""
+    ``path``. On any error the temporary file is removed and ``path`` is left untouched. The
+    file gets the mode of the one it replaces, or a new file's mode under the umask (not
+    ``mkstemp``'s 0600). An OS error (a full disk, a read-only folder) is a
+    :class:`FileFormatError` naming ``path``."""
     target = Path(path)
     directory = target.parent if str(target.parent) else Path(".")
     if not directory.is_dir():
         raise fail(path, f"cannot write: directory {os.fspath(directory)!r} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
+    mode = _new_file_mode(target)
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
+    except OSError as exc:
+        raise fail(path, f"cannot write: {exc.strerror or exc}") from None
+    try:
+        os.fchmod(fd, mode)
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and not isinstance(exc, AracmmError):
+            raise fail(path, f"cannot write: {exc.strerror or exc}") from None
         raise
     with contextlib.suppress(OSError):  # make the rename itself durable (not on every OS)
         dfd = os.open(directory, os.O_RDONLY)

@@ -200,7 +200,12 @@ class Arm:
         self.config_matches = False
         self._url = port if isinstance(port, str) else None
         if port is None:
-            self._url = os.environ.get("ARACMM_PORT") or "sim://"
+            env = os.environ.get("ARACMM_PORT")
+            if env is not None and not env.strip():
+                raise PortOpenError("$ARACMM_PORT is empty: set it to a port, or unset it")
+            self._url = env or "sim://"
+        elif isinstance(port, str) and not port.strip():
+            raise PortOpenError("the port is empty: give a device, a pyserial URL or sim://")
         #: the frames to and from the board (sequence numbers, resends, window, dispatch)
         self.transport = Transport(
             None if isinstance(port, str | None) else port,

@@ -15,7 +15,9 @@ session; :meth:`ScanJob.interrupted` says how to resume after an error) and
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 import tempfile
 import time
 from collections.abc import Callable
@@ -35,21 +37,52 @@ from aracmm.motion import MoveRefusedError
 from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid, iter_points, next_approach_height
 from aracmm.procedures.cycle import measure_point
 from aracmm.procedures.scan_files import (
+    OUTPUT_KINDS,
     Journal,
     PointRecord,
     ScanError,
     ScanSurface,
     build_surface,
+    check_outputs,
     output_paths,
     write_outputs,
 )
+from aracmm.signals import deferred_interrupts
 
 __all__ = [
-    "DryRunResult", "Journal", "PointProblem", "PointRecord", "ScanError", "ScanJob",
-    "ScanProgress", "ScanResult", "ScanRun", "ScanSettings", "ScanStopped", "ScanSurface",
-    "build_surface", "check_grid", "check_job", "create_journal", "describe_problems",
-    "dry_run", "journal_params", "new_job", "output_paths", "resume_job", "run_job",
-    "run_scan", "write_outputs", "write_results",
+    "MAX_POINTS",
+    "MIN_PROBE_SPEED_MM_S",
+    "OUTPUT_KINDS",
+    "DryRunResult",
+    "Journal",
+    "PointProblem",
+    "PointRecord",
+    "ScanError",
+    "ScanJob",
+    "ScanProgress",
+    "ScanResult",
+    "ScanRun",
+    "ScanSettings",
+    "ScanStopped",
+    "ScanSurface",
+    "build_surface",
+    "check_grid",
+    "check_job",
+    "check_outputs",
+    "check_settings",
+    "create_journal",
+    "describe_problems",
+    "dry_run",
+    "file_digest",
+    "journal_params",
+    "new_job",
+    "output_paths",
+    "outputs_only_run",
+    "resume_job",
+    "run_job",
+    "run_scan",
+    "write_outputs",
+    "write_results",
 ]  # fmt: skip
 
 F64 = NDArray[np.float64]
@@ -185,7 +218,16 @@ def run_scan(
                 tuple(tuple(float(v) for v in t) for t in res.touches),  # type: ignore[misc]
                 res.attempts, machine.elapsed_s(), res.note,
             )  # fmt: skip
-            journal.append(rec)  # on disk before the next motion
+            try:
+                journal.append(rec)  # on disk before the next motion
+            except OSError as exc:
+                _retract(machine, grid, top, settings.travel_speed)
+                raise ScanStopped(
+                    f"cannot write the journal {journal.path}: {exc.strerror or exc}; the arm"
+                    f" retracted and the point row {i} col {k} was not saved. {len(done)} of"
+                    f" {total} points are in {journal.path}: fix that and resume with aracmm"
+                    f" scan --resume {journal.path}"
+                ) from None
             latest[(i, k)] = rec
             if rec.status == "ok" and rec.centre is not None:
                 heights[i, k] = float(np.asarray(rec.centre) @ (-a))
@@ -203,15 +245,27 @@ def run_scan(
         here = machine.position()
         machine.move(_at_height(grid, here, top), settings.travel_speed)
     except KeyboardInterrupt:
-        machine.stop()
-        machine.recover()
-        here = machine.position()
-        machine.move(_at_height(grid, here, max(top, float(here @ (-a)))), settings.travel_speed)
+        # a second Ctrl-C (or SIGTERM) while stopping waits for the retract
+        with deferred_interrupts("stopping and retracting the probe"):
+            problem = ""
+            try:
+                machine.stop()
+                machine.recover()
+                _retract(machine, grid, top, settings.travel_speed)
+            except AracmmError as exc:
+                problem = f" (the arm could not retract: {exc}; clear it with aracmm clear)"
         raise ScanStopped(
-            f"interrupted; {len(done)} of {total} points are in {journal.path}: "
+            f"interrupted{problem}; {len(done)} of {total} points are in {journal.path}: "
             f"resume with aracmm scan --resume {journal.path}"
         ) from None
     return latest
+
+
+def _retract(machine: Machine, grid: ScanGrid, top: float, speed: float) -> None:
+    """Up along the approach to the corner's height (or stay, if higher already)."""
+    here = machine.position()
+    up = -grid.approach_unit
+    machine.move(_at_height(grid, here, max(top, float(here @ up))), speed)
 
 
 def _travel(machine: Machine, grid: ScanGrid, start: F64, speed: float, lift: float) -> None:
@@ -308,10 +362,77 @@ def describe_problems(problems: list[PointProblem], limit: int = 3) -> str:
 # -------------------------------------------------------------------------------- jobs
 
 
+#: The most points a grid may have (a 300 x 300 grid: days of arm time already).
+MAX_POINTS = 90_000
+#: The slowest probing speed (mm/s): below it the arm's whole steps, not the speed asked for,
+#: set how fast the ball moves.
+MIN_PROBE_SPEED_MM_S = 0.5
+
+
+def check_settings(model: Any, settings: ScanSettings) -> None:
+    """Every value of a scan checked before the port is opened: the grid's size, speeds
+    within the arm's straight-line limit (``motion.tool_max_speed_mm_s``) and above
+    :data:`MIN_PROBE_SPEED_MM_S`, a back-off inside the search, a finite clearance, sane
+    repeats. Raises :class:`ScanError` (one line); a resumed journal's values are checked the
+    same way."""
+    g, c, r = settings.grid, settings.cycle, settings.retract
+    if g.n_points > MAX_POINTS:
+        raise ScanError(
+            f"--rows {g.rows} x --cols {g.cols} = {g.n_points} points: at most {MAX_POINTS}"
+            " points per scan (split the part into several scans)"
+        )
+    vmax = float(model.motion.tool_max_speed_mm_s)
+    speeds = [("--travel-speed", settings.travel_speed), ("--touch-speed", c.touch_speed)]
+    if c.double_touch:
+        speeds.append(("--fast-speed", c.fast_speed))
+    for name, v in speeds:
+        if not (math.isfinite(v) and v > 0):
+            raise ScanError(f"{name} must be a positive number of mm/s, got {v:g}")
+        if v > vmax:
+            raise ScanError(
+                f"{name} {v:g} mm/s is faster than the arm's straight-line limit {vmax:g} mm/s"
+                f" (motion.tool_max_speed_mm_s in {model.source})"
+            )
+    for name, v in (("--touch-speed", c.touch_speed), ("--fast-speed", c.fast_speed)):
+        if (name == "--touch-speed" or c.double_touch) and v < MIN_PROBE_SPEED_MM_S:
+            raise ScanError(
+                f"{name} {v:g} mm/s is slower than the arm can probe ({MIN_PROBE_SPEED_MM_S:g}"
+                " mm/s: below that its whole steps, not the speed, set how it moves)"
+            )
+    if c.double_touch and not (math.isfinite(c.backoff) and 0 < c.backoff <= g.max_travel):
+        raise ScanError(
+            f"--backoff must be positive and at most --max-travel ({g.max_travel:g} mm),"
+            f" got {c.backoff:g}"
+        )
+    if not (math.isfinite(r.clearance) and 0 < r.clearance <= 1000.0):
+        raise ScanError(f"--clearance must be between 0 and 1000 mm, got {r.clearance:g}")
+    for name, v in (("slope_factor", r.slope_factor), ("lift", r.lift)):
+        if not (math.isfinite(v) and 0 <= v <= 1000.0):
+            raise ScanError(f"the retract's {name} must be between 0 and 1000, got {v:g}")
+    if not 1 <= c.repeats <= 1000:
+        raise ScanError(f"--repeat must be between 1 and 1000, got {c.repeats}")
+    if not 0 <= c.retries <= 100:
+        raise ScanError(f"--retries must be between 0 and 100, got {c.retries}")
+    if not (c.spread_tol > 0):
+        raise ScanError(f"--spread-tol must be positive, got {c.spread_tol:g}")
+
+
+def file_digest(path: str | os.PathLike[str] | None) -> str | None:
+    """The SHA-256 of a file's bytes (hex), or None when there is no such file."""
+    if path is None:
+        return None
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
 @dataclass(frozen=True)
 class ScanJob:
     """A scan to run: its settings, where its outputs go (``stl``; the rest beside it), the
-    port, binary or ASCII STL, the tip radius (mm) and, once created or opened, its journal."""
+    port, binary or ASCII STL, the tip radius (mm), the config file, the digests of the config
+    and of the simulator's world file (None: not a simulator's port) and, once created or
+    opened, its journal. ``overwrite``: existing outputs may be replaced."""
 
     settings: ScanSettings
     stl: str
@@ -320,43 +441,168 @@ class ScanJob:
     tip_radius_mm: float
     config: str
     journal: Journal | None = None
+    config_sha256: str | None = None
+    world_sha256: str | None = None
+    overwrite: bool = False
 
-    def interrupted(self, exc: Exception) -> ScanError:
+    @property
+    def journal_path(self) -> Path:
+        return self.journal.path if self.journal is not None else output_paths(self.stl)["journal"]
+
+    def interrupted(self, exc: BaseException) -> AracmmError:
         """The error to raise when ``exc`` stops the job: how much is in the journal and how to
-        resume."""
-        assert self.journal is not None
+        resume (or, before the journal was created, that nothing was measured)."""
+        if isinstance(exc, ScanStopped):
+            return exc  # says how much is saved and how to resume already
+        what = str(exc) if not isinstance(exc, KeyboardInterrupt) else "interrupted"
+        if self.journal is None:
+            return ScanError(
+                f"{what} (before the first point: nothing was measured; run the command again"
+                " once that is fixed)"
+            )
         done = len(self.journal.latest())
         return ScanError(
-            f"{exc} ({done} of {self.settings.grid.n_points} points are in {self.journal.path}; "
-            f"resume with aracmm scan --resume {self.journal.path})"
+            f"{what} ({done} of {self.settings.grid.n_points} points are in {self.journal.path};"
+            f" resume with aracmm scan --resume {self.journal.path})"
         )
 
+    def close(self) -> None:
+        """Release the journal (its lock)."""
+        if self.journal is not None:
+            self.journal.close()
 
-def new_job(model: Any, settings: ScanSettings, output: str, port: str, ascii_stl: bool) -> ScanJob:
-    """A new scan writing ``output`` (its journal not created yet: :func:`create_journal`)."""
+
+def new_job(
+    model: Any,
+    settings: ScanSettings,
+    output: str,
+    port: str,
+    ascii_stl: bool,
+    *,
+    overwrite: bool = False,
+    world_sha256: str | None = None,
+    dry_run: bool = False,
+) -> ScanJob:
+    """A new scan writing ``output`` (its journal not created yet: :func:`create_journal`):
+    the settings checked (:func:`check_settings`), the outputs' names and folder checked, no
+    output overwritten unless ``overwrite``, no journal of that name already there (``dry_run``:
+    only the names, a dry run writes nothing)."""
+    check_settings(model, settings)
+    paths = output_paths(output) if dry_run else check_outputs(output, overwrite=overwrite)
+    if dry_run:
+        return ScanJob(
+            settings, str(output), port, ascii_stl, model.probe.effective_tip_radius_mm,
+            str(model.source),
+        )  # fmt: skip
+    if paths["journal"].exists():
+        j = paths["journal"]
+        raise ScanError(
+            f"{j}: a journal already exists: resume it with aracmm scan --resume {j}"
+            " (--port to use another port), or remove it to start over"
+        )
     return ScanJob(
-        settings, output, port, ascii_stl, model.probe.effective_tip_radius_mm, str(model.source)
-    )
+        settings, str(output), port, ascii_stl, model.probe.effective_tip_radius_mm,
+        str(model.source), None, file_digest(model.source), world_sha256, overwrite,
+    )  # fmt: skip
 
 
-def resume_job(model: Any, journal_path: str, port: str, port_explicit: bool) -> ScanJob:
-    """The interrupted scan of the journal at ``journal_path``: its settings, outputs and
-    format; its port unless ``port_explicit`` (given on the command line or in
-    ``$ARACMM_PORT``). The journal must have been made with ``model``'s config file."""
-    journal = Journal.open(journal_path)
-    params = journal.params
-    settings = ScanSettings.from_params(params)
-    stl = params.get("output", str(Path(journal_path).with_suffix("")) + ".stl")
-    port = port if port_explicit else params.get("port", port)
-    ascii_stl = bool(params.get("ascii", False))
+def _stl_beside(journal_path: Path, params: dict[str, Any]) -> str:
+    """Where a resumed scan's outputs go: beside its journal, named as the journal is."""
+    name = journal_path.name
+    if name.endswith(".journal.jsonl") and len(name) > len(".journal.jsonl"):
+        return str(journal_path.with_name(name[: -len(".journal.jsonl")] + ".stl"))
+    out = params.get("output")
+    base = Path(out).name if isinstance(out, str) and out.lower().endswith(".stl") else "scan.stl"
+    return str(journal_path.with_name(base))
+
+
+def _header_settings(path: Path, params: dict[str, Any]) -> ScanSettings:
+    try:
+        return ScanSettings.from_params(params)
+    except (KeyError, TypeError, ValueError, AttributeError, AracmmError) as exc:
+        why = f"no {exc}" if isinstance(exc, KeyError) else str(exc)
+        raise ScanError(f"{path}: line 1 (the header) is damaged: {why}") from None
+
+
+def resume_job(
+    model: Any,
+    journal_path: str,
+    port: str,
+    port_explicit: bool,
+    *,
+    output: str | None = None,
+    overwrite: bool = False,
+    outputs_only: bool = False,
+    world_digest: Callable[[str], str | None] | None = None,
+) -> ScanJob:
+    """The interrupted scan of the journal at ``journal_path``, opened, checked record by
+    record and locked (:class:`Journal`): its settings (checked as a new scan's are), its
+    format, its port unless ``port_explicit`` (given on the command line or in
+    ``$ARACMM_PORT``). The outputs go beside the journal unless ``output`` names them. The
+    journal must have been made with ``model``'s config file, and with the same content of it
+    and of the simulator's world (``world_sha256``, for the journal's own port) when the
+    journal recorded them (``world_digest(port)``: the digest of a port's world file).
+    ``outputs_only``: only the outputs will be written (the journal may be read-only)."""
+    jp = Path(journal_path)
+    journal = Journal.open(jp, lock=True, writable=not outputs_only)
+    try:
+        return _resumed(
+            model, journal, port, port_explicit, output, overwrite, outputs_only, world_digest
+        )
+    except BaseException:
+        journal.close()
+        raise
+
+
+def _resumed(
+    model: Any,
+    journal: Journal,
+    port: str,
+    port_explicit: bool,
+    output: str | None,
+    overwrite: bool,
+    outputs_only: bool,
+    world_digest: Callable[[str], str | None] | None,
+) -> ScanJob:
+    jp, params = journal.path, journal.params
+    settings = _header_settings(jp, params)
+    try:
+        check_settings(model, settings)
+    except ScanError as exc:
+        raise ScanError(f"{jp}: the journal's scan cannot run: {exc}") from None
+    journal.check_grid(settings.grid.rows, settings.grid.cols)
+    for key, kind in (("port", str), ("config", str), ("ascii", bool), ("output", str)):
+        if key in params and not isinstance(params[key], kind):
+            raise ScanError(f"{jp}: line 1 (the header) is damaged: {key} {params[key]!r}")
     if params.get("config") != str(model.source):
         raise ScanError(
-            f"{journal_path}: the journal was made with {params.get('config')}, not "
+            f"{jp}: the journal was made with {params.get('config')}, not "
             f"{model.source}; pass --config {params.get('config')}"
         )
+    digest = file_digest(model.source)
+    if not outputs_only and params.get("config_sha256") not in (None, digest):
+        raise ScanError(
+            f"{jp}: {model.source} has changed since the scan began (its arm model would"
+            " not match the points measured): put the old file back to resume"
+        )
+    journal_port = params.get("port", port)
+    port = port if port_explicit else journal_port
+    world_sha256 = world_digest(port) if world_digest is not None else None
+    if (
+        not outputs_only
+        and port == journal_port
+        and params.get("world_sha256") not in (None, world_sha256)
+    ):
+        raise ScanError(
+            f"{jp}: the simulator's world of {port} has changed since the scan began: put the"
+            " old world file back to resume"
+        )
+    stl = output if output is not None else _stl_beside(jp, params)
+    check_outputs(stl, overwrite=overwrite)
+    ascii_stl = bool(params.get("ascii", False))
     return ScanJob(
         settings, stl, port, ascii_stl, model.probe.effective_tip_radius_mm, str(model.source),
-        journal,
+        journal, digest, world_sha256, overwrite,
     )  # fmt: skip
 
 
@@ -368,22 +614,26 @@ def check_job(model: Any, job: ScanJob) -> None:
 
 
 def create_journal(job: ScanJob) -> ScanJob:
-    """The job with its journal: a resumed job's, or a new one beside the STL (its folder
-    made), whose header holds what a resume needs."""
+    """The job with its journal: a resumed job's, or a new, locked one beside the STL (its
+    folder made), whose header holds what a resume needs. Called once the port is open."""
     if job.journal is not None:
         return job
     paths = output_paths(job.stl)
-    Path(paths["stl"]).parent.mkdir(parents=True, exist_ok=True)
+    try:
+        Path(paths["stl"]).parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ScanError(f"{paths['stl'].parent}: cannot make the folder: {exc.strerror}") from None
     extra = {
         "output": str(job.stl),
         "port": job.port,
         "ascii": job.ascii_stl,
         "config": job.config,
+        "config_sha256": job.config_sha256,
+        "world_sha256": job.world_sha256,
         "tip_radius_mm": job.tip_radius_mm,
     }
-    return replace(
-        job, journal=Journal.create(paths["journal"], journal_params(job.settings, extra))
-    )
+    journal = Journal.create(paths["journal"], journal_params(job.settings, extra), lock=True)
+    return replace(job, journal=journal)
 
 
 @dataclass(frozen=True)
@@ -440,9 +690,20 @@ class ScanResult:
         }
 
 
-def write_results(job: ScanJob, run: ScanRun) -> ScanResult:
-    """The surface from the journal's records, the report, and every output file."""
+def outputs_only_run(job: ScanJob) -> ScanRun:
+    """A :class:`ScanRun` from the journal alone (``--outputs-only``: no arm, no link)."""
     assert job.journal is not None
+    now = time.monotonic()
+    stats = {"link": None, "moves": None, "firmware": None, "outputs_only": True}
+    return ScanRun(job.journal.latest(), math.nan, math.nan, now, stats)
+
+
+def write_results(job: ScanJob, run: ScanRun) -> ScanResult:
+    """The surface from the journal's records, the report (with this session's port), and
+    every output file (:func:`write_outputs`; outputs that exist are replaced only when the
+    job may overwrite: checked again here, after the scan)."""
+    assert job.journal is not None
+    check_outputs(job.stl, overwrite=job.overwrite)
     grid = job.settings.grid
     latest = run.latest
     surf = build_surface(grid, latest, job.tip_radius_mm)
@@ -450,15 +711,18 @@ def write_results(job: ScanJob, run: ScanRun) -> ScanResult:
     report = {
         "kind": "aracmm-scan-report",
         "parameters": job.journal.params,
+        "journal": str(job.journal.path),
+        "port": job.port,
+        "outputs_only": bool(run.stats.get("outputs_only", False)),
         "counts": counts,
         "triangles": len(surf.faces),
         "tip_radius_mm": job.tip_radius_mm,
         "arm_time_s": run.arm_time_s,
         "arm_clock_start_s": run.arm_clock_start_s,
         "wall_time_s": time.monotonic() - run.wall_start,
-        "link": run.stats["link"],
-        "moves": run.stats["moves"],
-        "firmware": run.stats["firmware"],
+        "link": run.stats.get("link"),
+        "moves": run.stats.get("moves"),
+        "firmware": run.stats.get("firmware"),
         "points": [
             {
                 "row": r.i,

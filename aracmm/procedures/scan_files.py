@@ -7,6 +7,8 @@ STL, PLY and CSV as an uninterrupted one of the same points.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import math
 import os
@@ -56,6 +58,9 @@ class PointRecord:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PointRecord:
+        """A record from its JSON form, every field checked (:func:`check_record`); a
+        ``ValueError`` says what is wrong."""
+        check_record(d)
         c = d.get("centre")
         return cls(
             int(d["i"]),
@@ -69,72 +74,225 @@ class PointRecord:
         )
 
 
+#: The statuses a record may have.
+STATUSES = ("ok", "missing", "failed")
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _is_xyz(v: Any) -> bool:
+    return isinstance(v, list | tuple) and len(v) == 3 and all(_is_number(x) for x in v)
+
+
+def check_record(d: Any) -> None:
+    """A journal record's JSON form: whole row and column numbers (not 1.7, not ``true``), a
+    known status, an ``ok`` record with a finite centre (no NaN, no inf), finite touches, a
+    whole number of attempts, a finite time, a text note. Raises ``ValueError`` (what is
+    wrong); the grid's bounds are checked by the caller, who knows the grid."""
+    if not isinstance(d, dict):
+        raise ValueError(f"a record must be a JSON object, got {type(d).__name__}")
+    for key in ("i", "k"):
+        if key not in d:
+            raise ValueError(f"no {key!r}")
+        if not _is_int(d[key]) or d[key] < 0:
+            raise ValueError(f"{key!r} must be a whole number >= 0, got {d[key]!r}")
+    if d.get("status") not in STATUSES:
+        raise ValueError(f"status must be one of {', '.join(STATUSES)}, got {d.get('status')!r}")
+    c = d.get("centre")
+    if c is not None and not _is_xyz(c):
+        raise ValueError(f"centre must be three finite numbers or null, got {c!r}")
+    if d["status"] == "ok" and c is None:
+        raise ValueError("an ok record needs its centre")
+    touches = d.get("touches", [])
+    if not isinstance(touches, list) or not all(_is_xyz(t) for t in touches):
+        raise ValueError("touches must be a list of three finite numbers each")
+    attempts = d.get("attempts", 1)
+    if not _is_int(attempts) or not 0 <= attempts <= 1_000_000:
+        raise ValueError(f"attempts must be a whole number >= 0, got {attempts!r}")
+    if not _is_number(d.get("time_s", 0.0)):
+        raise ValueError(f"time_s must be a finite number, got {d.get('time_s')!r}")
+    if not isinstance(d.get("note", ""), str):
+        raise ValueError("note must be text")
+
+
+def _lock(fd: int, p: Path) -> None:
+    """An exclusive lock on the journal while a command uses it (released when closed)."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise ScanError(
+            f"{p}: the journal is in use by another aracmm command (a scan or a resume);"
+            " wait for it to finish"
+        ) from None
+    except OSError:  # a file system without locks: go on unlocked
+        pass
+
+
 @dataclass
 class Journal:
     """An append-only JSON-lines file: a header with the scan's parameters, then one line per
-    measured point, each flushed and fsynced before the scan moves on."""
+    measured point, each flushed and fsynced before the scan moves on.
+
+    Opened or created with ``lock=True`` (as a scan does), the journal stays open and
+    exclusively locked (``flock``) until :meth:`close`: a second command on the same journal
+    is refused instead of measuring the same points twice."""
 
     path: Path
     params: dict[str, Any]
     records: list[PointRecord] = field(default_factory=list)
     truncated_tail: bool = False
+    fd: int | None = field(default=None, repr=False, compare=False)
 
     @classmethod
-    def create(cls, path: str | os.PathLike[str], params: dict[str, Any]) -> Journal:
+    def create(
+        cls, path: str | os.PathLike[str], params: dict[str, Any], *, lock: bool = False
+    ) -> Journal:
         p = Path(path)
-        if p.exists():
+        header = {"kind": JOURNAL_KIND, "version": JOURNAL_VERSION, "params": params}
+        line = (json.dumps(header, separators=(",", ":")) + "\n").encode()
+        try:
+            fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o666)
+        except FileExistsError:
             raise ScanError(
                 f"{p}: a journal already exists; resume it with --resume {p}, or remove it"
-            )
-        header = {"kind": JOURNAL_KIND, "version": JOURNAL_VERSION, "params": params}
-        with open(p, "x", encoding="utf-8") as f:
-            f.write(json.dumps(header, separators=(",", ":")) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        return cls(p, params)
+            ) from None
+        except OSError as exc:
+            raise ScanError(f"{p}: cannot create the journal: {exc.strerror or exc}") from None
+        try:
+            if lock:
+                _lock(fd, p)
+            _write_all(fd, line, p)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+            with contextlib.suppress(OSError):
+                p.unlink()
+            raise
+        if not lock:
+            os.close(fd)
+            return cls(p, params)
+        return cls(p, params, fd=fd)
 
     @classmethod
-    def open(cls, path: str | os.PathLike[str]) -> Journal:
+    def open(
+        cls, path: str | os.PathLike[str], *, lock: bool = False, writable: bool = True
+    ) -> Journal:
+        """Read and check the journal at ``path``, record by record (a line that is not a valid
+        record is an error naming it; a torn last line, from a crash in the middle of a write,
+        is dropped). ``lock``: keep it open and locked (see the class); ``writable``: it will
+        be appended to (a read-only journal is refused now, before anything moves)."""
         p = Path(path)
+        fd: int | None = None
         try:
+            if p.is_dir():
+                raise ScanError(f"{p}: is a directory, not a journal")
+            if lock:
+                fd = os.open(p, (os.O_RDWR | os.O_APPEND) if writable else os.O_RDONLY)
+                _lock(fd, p)
+            elif writable and not os.access(p, os.W_OK) and p.exists():
+                raise PermissionError(13, "Permission denied", str(p))
             raw = p.read_bytes()
         except FileNotFoundError:
             raise ScanError(f"{p}: no such journal") from None
+        except PermissionError:
+            if fd is not None:
+                os.close(fd)
+            hint = " (to write its outputs only: --outputs-only)" if writable else ""
+            raise ScanError(
+                f"{p}: cannot open the journal for writing: permission denied{hint}"
+            ) from None
         except OSError as exc:
+            if fd is not None:
+                os.close(fd)
             raise ScanError(f"{p}: cannot read: {exc.strerror or exc}") from None
+        try:
+            j = cls._parse(p, raw, fd)
+        except BaseException:
+            if fd is not None:
+                os.close(fd)
+            raise
+        if j.truncated_tail and writable:
+            # drop the torn line so that the next append starts on a clean line
+            keep = len(raw) - len(raw.split(b"\n")[-1])
+            try:
+                if fd is not None:
+                    os.ftruncate(fd, keep)
+                else:
+                    with open(p, "r+b") as f:
+                        f.truncate(keep)
+            except OSError as exc:
+                j.close()
+                raise ScanError(f"{p}: cannot repair the torn last line: {exc.strerror}") from None
+        return j
+
+    @classmethod
+    def _parse(cls, p: Path, raw: bytes, fd: int | None) -> Journal:
         lines = raw.split(b"\n")
         truncated = bool(lines and lines[-1].strip())  # a last line without its newline
-        if truncated:
-            lines = lines[:-1]
+        lines = lines[:-1]  # the torn line, or the empty string after the last newline
         try:
             header = json.loads(lines[0]) if lines and lines[0].strip() else None
-        except (json.JSONDecodeError, UnicodeDecodeError):
+        except (ValueError, RecursionError):
             header = None
         if not isinstance(header, dict) or header.get("kind") != JOURNAL_KIND:
             raise ScanError(f"{p}: not an aracmm scan journal")
         if header.get("version") != JOURNAL_VERSION:
-            raise ScanError(f"{p}: journal version {header.get('version')} is not supported")
+            raise ScanError(f"{p}: journal version {header.get('version')!r} is not supported")
+        if not isinstance(header.get("params"), dict):
+            raise ScanError(f"{p}: line 1 (the header) is damaged: no parameters")
         records = []
         for n, line in enumerate(lines[1:], start=2):
             if not line.strip():
                 continue
             try:
                 records.append(PointRecord.from_dict(json.loads(line)))
-            except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-                raise ScanError(f"{p}: line {n} is corrupt") from None
-        j = cls(p, header["params"], records, truncated)
-        if truncated:
-            # drop the torn line so that the next append starts on a clean line
-            with open(p, "r+b") as f:
-                f.truncate(len(b"\n".join(lines)) + 1)
-        return j
+            except (ValueError, RecursionError, TypeError) as exc:
+                why = (
+                    "not JSON"
+                    if isinstance(exc, json.JSONDecodeError | UnicodeDecodeError)
+                    else exc
+                )
+                raise ScanError(
+                    f"{p}: line {n} is corrupt ({why}); remove that line to measure its point again"
+                ) from None
+        return cls(p, header["params"], records, truncated, fd)
+
+    def check_grid(self, rows: int, cols: int) -> None:
+        """Every record's row and column inside a ``rows`` x ``cols`` grid, or an error."""
+        for r in self.records:
+            if not (r.i < rows and r.k < cols):
+                raise ScanError(
+                    f"{self.path}: a record for row {r.i} col {r.k} is outside the journal's"
+                    f" {rows} x {cols} grid (damaged or edited)"
+                )
 
     def append(self, rec: PointRecord) -> None:
-        with open(self.path, "a", encoding="utf-8") as f:
-            f.write(rec.to_json() + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        """Write ``rec`` as one line and fsync it (an OS error, e.g. a full disk, is raised as
+        is: the caller stops the arm first)."""
+        line = (rec.to_json() + "\n").encode()
+        if self.fd is not None:
+            _write_all(self.fd, line, self.path)
+        else:
+            fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
+            try:
+                _write_all(fd, line, self.path)
+            finally:
+                os.close(fd)
         self.records.append(rec)
+
+    def close(self) -> None:
+        """Release the lock and close the file (if this journal holds it open)."""
+        if self.fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(self.fd)
+            self.fd = None
 
     def latest(self) -> dict[tuple[int, int], PointRecord]:
         """The last record of every point (a point re-measured after a resume wins)."""
@@ -142,6 +300,14 @@ class Journal:
         for r in self.records:
             out[(r.i, r.k)] = r
         return out
+
+
+def _write_all(fd: int, data: bytes, p: Path) -> None:
+    view = memoryview(data)
+    while view:
+        n = os.write(fd, view)
+        view = view[n:]
+    os.fsync(fd)
 
 
 # -------------------------------------------------------------------------------- outputs
@@ -176,17 +342,67 @@ def build_surface(
     return ScanSurface(centres, normals, points, method, faces, status)
 
 
+#: The output files of a scan, in the order they are written (the journal comes first).
+OUTPUT_KINDS = ("stl", "ply", "centres_ply", "csv", "report")
+
+
+def output_stem(stl: str | os.PathLike[str]) -> str:
+    """The name the outputs share: ``stl`` without its ``.stl`` (any case); dots before it
+    stay (``part.v1.stl`` -> ``part.v1``, ``wing_0.5mm.stl`` -> ``wing_0.5mm``). Anything else
+    is an error: a name that does not end in ``.stl`` (``x.ply`` would have the STL and the
+    point cloud write the same file), an empty one, a directory."""
+    text = os.fspath(stl)
+    name = Path(text).name
+    if not text.strip() or not name:
+        raise ScanError(f"-o {text!r}: give the STL file to write, e.g. -o scan.stl")
+    if not name.lower().endswith(".stl") or len(name) <= 4:
+        raise ScanError(
+            f"-o {text}: the scan's output must be an STL file name ending in .stl"
+            " (its .ply, .csv, report and journal go beside it)"
+        )
+    return text[: len(text) - 4]
+
+
 def output_paths(stl: str | os.PathLike[str]) -> dict[str, Path]:
-    p = Path(stl)
-    stem = p.with_suffix("")
+    """Every file of a scan that writes ``stl``: the STL, the surface and centres PLY, the CSV,
+    the JSON report and the journal, named from :func:`output_stem`."""
+    stem = output_stem(stl)
     return {
-        "stl": p,
-        "ply": stem.with_suffix(".ply"),
+        "stl": Path(stl),
+        "ply": Path(f"{stem}.ply"),
         "centres_ply": Path(f"{stem}_centres.ply"),
-        "csv": stem.with_suffix(".csv"),
+        "csv": Path(f"{stem}.csv"),
         "report": Path(f"{stem}.report.json"),
         "journal": Path(f"{stem}.journal.jsonl"),
     }
+
+
+def check_outputs(stl: str | os.PathLike[str], *, overwrite: bool) -> dict[str, Path]:
+    """Before anything moves: the outputs' names (:func:`output_paths`), their folder a folder
+    that exists or can be made and can be written, and none of the outputs already there
+    unless ``overwrite`` (the error names those that are). Returns the paths."""
+    paths = output_paths(stl)
+    folder = paths["stl"].parent
+    try:
+        for kind, q in paths.items():
+            if q.is_dir():
+                raise ScanError(f"{q}: is a directory (the scan's {kind} would go there)")
+        if folder.exists() and not folder.is_dir():
+            raise ScanError(f"{folder}: is not a folder")
+        existing = [str(paths[k]) for k in OUTPUT_KINDS if paths[k].exists()]
+        here = folder
+        while not here.exists() and here != here.parent:
+            here = here.parent
+        if not os.access(here, os.W_OK | os.X_OK):
+            raise ScanError(f"{here}: cannot write there (permission denied)")
+    except OSError as exc:  # a name too long, a loop of links, ...
+        raise ScanError(f"{os.fspath(stl)}: {exc.strerror or exc}") from None
+    if existing and not overwrite:
+        raise ScanError(
+            f"{', '.join(existing)} already exist{'s' if len(existing) == 1 else ''}: pass"
+            " --force to overwrite, or choose another -o"
+        )
+    return paths
 
 
 def write_outputs(
@@ -197,7 +413,9 @@ def write_outputs(
     report: dict[str, Any] | None = None,
 ) -> dict[str, Path]:
     """STL (the paper's triangles, compensated points), PLY of the surface points and of the
-    raw centres, CSV of every point with status, and the JSON report; each written atomically."""
+    raw centres, CSV of every point with status, and the JSON report; each written atomically.
+    Fewer than 2 x 2 neighbouring points make no triangle: then there is no STL (the others
+    are written all the same; the returned paths lack ``stl``)."""
     from aracmm import io
 
     paths = output_paths(stl)
@@ -206,16 +424,21 @@ def write_outputs(
     remap = np.cumsum(valid) - 1
     verts = flat[valid]
     faces = remap[surf.faces] if len(surf.faces) else surf.faces
-    if len(faces) == 0:
-        raise ScanError("no triangle can be made: fewer than 2 x 2 neighbouring points measured")
-    io.write_stl(paths["stl"], verts, faces, ascii=ascii_stl, name="aracmm_scan")
+    written = dict(paths)
+    del written["journal"]
+    if len(faces):
+        io.write_stl(paths["stl"], verts, faces, ascii=ascii_stl, name="aracmm_scan")
+    else:
+        del written["stl"]
     io.write_ply(paths["ply"], verts)
     io.write_ply(paths["centres_ply"], surf.centres.reshape(-1, 3)[valid])
     io.atomic_write(paths["csv"], _writer(_csv_bytes(surf)))
     if report is not None:
         body = json.dumps(report, indent=2, default=_json_default).encode()
         io.atomic_write(paths["report"], _writer(body + b"\n"))
-    return paths
+    else:
+        del written["report"]
+    return {**written, "journal": paths["journal"]}
 
 
 def _writer(data: bytes) -> Callable[[Any], None]:

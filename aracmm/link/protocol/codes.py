@@ -123,7 +123,7 @@ CODE_INFO: dict[Code, tuple[CodeKind, str]] = {
     ),
     Code.HALTED: (
         CodeKind.COMMAND,
-        "motion is halted after a stop, probe contact or alarm; clear it first",
+        "motion is halted after a stop, probe contact or alarm; clear it first (aracmm clear)",
     ),
     Code.QUEUE_FULL: (
         CodeKind.COMMAND,
