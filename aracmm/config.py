@@ -358,8 +358,8 @@ def _parse_joint(data: Any, path: str, index: int) -> Joint:
     rest = t.number("rest_deg", -360.0, 360.0)
     if not lo <= rest <= hi:
         raise t.fail("rest_deg", f"must lie within [{lo:g}, {hi:g}], got {rest:g}")
-    speed = t.number("max_speed_deg_s", 0.0, 3600.0, lo_open=True)
-    accel = t.number("max_accel_deg_s2", 0.0, 36000.0, lo_open=True)
+    speed = t.number("max_speed_deg_s", 0.1, 3600.0)
+    accel = t.number("max_accel_deg_s2", 1.0, 36000.0)
     if speed * steps / (hi - lo) > 100_000:
         raise t.fail(
             "max_speed_deg_s",
@@ -372,10 +372,10 @@ def _parse_joint(data: Any, path: str, index: int) -> Joint:
 def _parse_probe(data: dict[str, Any], path: str) -> Probe:
     t = TomlTable(data, path, "probe")
     length = t.number("length_mm", 0.0, 1000.0)
-    tip = t.number("tip_diameter_mm", 0.0, 50.0, lo_open=True)
+    tip = t.number("tip_diameter_mm", 0.1, 50.0)
     offset = t.vector3("offset_mm", 100.0, (0.0, 0.0, 0.0))
     eff = (
-        t.number("effective_tip_diameter_mm", 0.0, 50.0, lo_open=True)
+        t.number("effective_tip_diameter_mm", 0.1, 50.0)
         if "effective_tip_diameter_mm" in t.data
         else None
     )
@@ -395,23 +395,21 @@ def _parse_motion(data: Any, path: str) -> MotionLimits:
     d = MotionLimits()
     out = MotionLimits(
         tool_max_speed_mm_s=t.number(
-            "tool_max_speed_mm_s", 0.0, 2000.0, lo_open=True, default=d.tool_max_speed_mm_s
+            "tool_max_speed_mm_s", 1.0, 2000.0, default=d.tool_max_speed_mm_s
         ),
         tool_max_accel_mm_s2=t.number(
-            "tool_max_accel_mm_s2", 0.0, 50_000.0, lo_open=True, default=d.tool_max_accel_mm_s2
+            "tool_max_accel_mm_s2", 1.0, 50_000.0, default=d.tool_max_accel_mm_s2
         ),
         tool_max_rot_speed_deg_s=t.number(
             "tool_max_rot_speed_deg_s",
-            0.0,
+            0.1,
             3600.0,
-            lo_open=True,
             default=d.tool_max_rot_speed_deg_s,
         ),
         tool_max_rot_accel_deg_s2=t.number(
             "tool_max_rot_accel_deg_s2",
-            0.0,
+            1.0,
             36_000.0,
-            lo_open=True,
             default=d.tool_max_rot_accel_deg_s2,
         ),
         line_tolerance_mm=t.number("line_tolerance_mm", 1e-4, 10.0, default=d.line_tolerance_mm),
@@ -474,9 +472,7 @@ def _parse_calibration(raw: dict[str, Any], path: str) -> Calibration:
     if "reference_center_mm" in t.data:
         ref = t.vector3("reference_center_mm", 5000.0, (0.0, 0.0, 0.0))
     ref_d = (
-        t.number("reference_diameter_mm", 0.0, 500.0, lo_open=True)
-        if "reference_diameter_mm" in t.data
-        else None
+        t.number("reference_diameter_mm", 0.1, 500.0) if "reference_diameter_mm" in t.data else None
     )
     info = {
         k: (t.number(k, 0.0, 1e12) if k in t.data else None)

@@ -37,7 +37,7 @@ class FiniteFloat(click.ParamType):
             try:
                 v = float(str(value).strip())
             except ValueError:
-                self.fail(f"{value!r} is not a number", param, ctx)
+                self.fail(f"{value!r} is not a valid float", param, ctx)
         if not math.isfinite(v):
             self.fail(f"{value!r} is not a finite number", param, ctx)
         if abs(v) > MAX_MAGNITUDE:

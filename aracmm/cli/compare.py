@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import math
 from io import BytesIO
 from pathlib import Path
 
@@ -74,6 +73,10 @@ def _read_scan(path: str) -> tuple[np.ndarray, np.ndarray | None, str]:
     if len(data.points) == 0:
         raise io.FileFormatError(f"{path}: no points")
     return data.points, faces, data.format
+
+
+#: The densest reference sampling (points per mm²): 0.03 mm apart; beyond, memory runs out.
+MAX_DENSITY = 1000.0
 
 
 @main_group.command("chamfer", context_settings=NUMBERS)
@@ -167,8 +170,11 @@ def chamfer_cmd(
       aracmm chamfer scan.csv wing.stl --mode points --density 10 ;
       aracmm chamfer scan.ply wing.stl --align icp --ply-out dev.ply --png-out dev.png
     """
-    if not density > 0 or not math.isfinite(density):
-        raise usage_error(f"--density must be a positive number of points per mm², got {density}")
+    if not 0 < density <= MAX_DENSITY:
+        raise usage_error(
+            f"--density must be a positive number of points per mm², at most {MAX_DENSITY:g},"
+            f" got {density:g}"
+        )
     if png_out is not None and importlib.util.find_spec("matplotlib") is None:
         raise usage_error(f"--png-out needs matplotlib, which is not installed: {PLOT_HINT}")
     for out in (ply_out, png_out):

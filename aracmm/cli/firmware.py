@@ -102,6 +102,17 @@ def avr_size(elf: Path) -> tuple[int, int]:
     return flash, ram
 
 
+def build_error(stderr: str, stdout: str = "") -> str:
+    """The line of a failed build to show: the compiler's first ``error:`` (with its file and
+    line), else the first line that says error, else make's last line."""
+    lines = [ln.strip() for ln in (stderr + "\n" + stdout).splitlines() if ln.strip()]
+    for pattern in (r"\berror:", r"(?i)\berror\b"):
+        for ln in lines:
+            if re.search(pattern, ln) and not ln.startswith("make"):
+                return ln
+    return lines[-1] if lines else "(no output)"
+
+
 def build(path: str | None = None, *, clean: bool = False) -> BuildResult:
     """Build the firmware with make; returns the outputs and their size."""
     d = firmware_dir(path)
@@ -110,8 +121,7 @@ def build(path: str | None = None, *, clean: bool = False) -> BuildResult:
         subprocess.run(["make", "-C", str(d), "clean"], capture_output=True, check=False)
     r = subprocess.run(["make", "-C", str(d)], capture_output=True, text=True, check=False)
     if r.returncode != 0:
-        tail = (r.stderr or r.stdout).strip().splitlines()[-1:] or ["(no output)"]
-        raise AracmmError(f"firmware build failed (make -C {d}): {tail[0]}")
+        raise AracmmError(f"firmware build failed (make -C {d}): {build_error(r.stderr, r.stdout)}")
     elf, hexfile = d / ELF_NAME, d / HEX_NAME
     if not elf.is_file() or not hexfile.is_file():
         raise AracmmError(f"firmware build produced no {elf.name} / {hexfile.name} in {d}")

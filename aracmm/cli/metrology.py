@@ -9,7 +9,7 @@ from typing import Any
 import click
 import numpy as np
 
-from aracmm.cli._common import FINITE, NUMBERS, echo_json, main_group
+from aracmm.cli._common import FINITE, NUMBERS, echo_json, main_group, usage_error
 from aracmm.cli.kin import config_option
 from aracmm.cli.link import port_option
 from aracmm.config import load_model
@@ -161,6 +161,11 @@ def qualify_cmd(**o: Any) -> None:
     path = o["config_path"] or str(default_config_path())
     model = load_model(path)
     spins = Q.parse_spins(o["spins"])
+    if spins and len({round(v % 360.0, 6) for v in spins}) < 2:
+        raise usage_error(
+            f"--spins {o['spins']}: needs 2 or more different angles (the same spin twice"
+            " cannot locate the ball off the J6 axis)"
+        )
     sphere = SP.SphereSettings(
         model, o["center"], o["diameter"], model.probe.tip_radius_mm, o["pattern"], 0.0,
         o["touch_speed"], o["find"],
@@ -229,7 +234,12 @@ def asme_point_cmd(**o: Any) -> None:
         model, o["center"], o["diameter"], model.probe.effective_tip_radius_mm, o["n_configs"],
         o["touch_speed"], o["find"],
     )  # fmt: skip
-    PT.check_point(settings)
+    plan = PT.check_point(settings)
+    if len(plan.configurations) < o["n_configs"]:
+        raise usage_error(
+            f"--configs {o['n_configs']}: only {len(plan.configurations)} arm configurations"
+            f" reach the sphere; ask for at most {len(plan.configurations)}"
+        )
 
     def progress(k: int, n: int, name: str, centre: np.ndarray) -> None:
         _progress(f"[{k}/{n}] {name}: centre {centre[0]:.4f} {centre[1]:.4f} {centre[2]:.4f}")

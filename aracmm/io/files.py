@@ -25,6 +25,14 @@ class FileFormatError(AracmmError):
     """A file is missing, empty, truncated, malformed or of the wrong kind (names the file)."""
 
 
+class FileWriteError(FileFormatError, OSError):
+    """A file could not be written (a full disk, a read-only folder, a name too long): one line
+    naming the file; still an :class:`OSError` for callers that catch those."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else "cannot write"
+
+
 def fail(source: Source, problem: str) -> FileFormatError:
     """The error for ``problem`` with the file: ``"<path>: <problem>"`` (to raise)."""
     return FileFormatError(f"{os.fspath(source)}: {problem}")
@@ -79,7 +87,7 @@ def atomic_write(path: Source, write: Callable[[IO[bytes]], None]) -> None:
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
     except OSError as exc:
-        raise fail(path, f"cannot write: {exc.strerror or exc}") from None
+        raise FileWriteError(f"{os.fspath(path)}: cannot write: {exc.strerror or exc}") from None
     try:
         os.fchmod(fd, mode)
         with os.fdopen(fd, "wb") as f:
@@ -91,7 +99,9 @@ def atomic_write(path: Source, write: Callable[[IO[bytes]], None]) -> None:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         if isinstance(exc, OSError) and not isinstance(exc, AracmmError):
-            raise fail(path, f"cannot write: {exc.strerror or exc}") from None
+            raise FileWriteError(
+                f"{os.fspath(path)}: cannot write: {exc.strerror or exc}"
+            ) from None
         raise
     with contextlib.suppress(OSError):  # make the rename itself durable (not on every OS)
         dfd = os.open(directory, os.O_RDONLY)

@@ -25,6 +25,8 @@ F64 = NDArray[np.float64]
 STANDOFF_MM = 5.0
 #: How far (mm) past the expected point the search goes by default.
 MAX_TRAVEL_MM = 10.0
+#: The slowest touch (mm/s), as for a scan (:data:`aracmm.procedures.scan.MIN_PROBE_SPEED_MM_S`).
+MIN_PROBE_SPEED_MM_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,17 @@ def check_probe_point(s: ProbePointSettings) -> None:
                     ("speed", s.speed_mm_s)):  # fmt: skip
         if not v > 0:
             raise AracmmError(f"--{name} must be positive, got {v:g}")
+    vmax = float(s.model.motion.tool_max_speed_mm_s)
+    if s.speed_mm_s > vmax:
+        raise AracmmError(
+            f"--speed {s.speed_mm_s:g} mm/s is faster than the arm's straight-line limit"
+            f" {vmax:g} mm/s (motion.tool_max_speed_mm_s)"
+        )
+    if s.speed_mm_s < MIN_PROBE_SPEED_MM_S:
+        raise AracmmError(
+            f"--speed {s.speed_mm_s:g} mm/s is slower than the arm can probe at a steady speed"
+            f" (at least {MIN_PROBE_SPEED_MM_S:g} mm/s)"
+        )
     for where, p in zip(("start", "end"), s.ends(), strict=True):
         check_reachable(s.model, p[None], f"the approach {where}", approach=d,
                         template="unreachable: {what} {why}")  # fmt: skip

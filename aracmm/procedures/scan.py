@@ -364,9 +364,10 @@ def describe_problems(problems: list[PointProblem], limit: int = 3) -> str:
 
 #: The most points a grid may have (a 300 x 300 grid: days of arm time already).
 MAX_POINTS = 90_000
-#: The slowest probing speed (mm/s): below it the arm's whole steps, not the speed asked for,
-#: set how fast the ball moves.
-MIN_PROBE_SPEED_MM_S = 0.5
+#: The slowest probing speed (mm/s). Far below it the arm does not move at the speed asked for
+#: (at 0.001 mm/s a 2 x 2 scan's dry run says 2005 s, the simulated arm takes 18 s); from 0.05
+#: to 5 mm/s the dry run and the arm agree within 3 %.
+MIN_PROBE_SPEED_MM_S = 0.05
 
 
 def check_settings(model: Any, settings: ScanSettings) -> None:
@@ -396,8 +397,8 @@ def check_settings(model: Any, settings: ScanSettings) -> None:
     for name, v in (("--touch-speed", c.touch_speed), ("--fast-speed", c.fast_speed)):
         if (name == "--touch-speed" or c.double_touch) and v < MIN_PROBE_SPEED_MM_S:
             raise ScanError(
-                f"{name} {v:g} mm/s is slower than the arm can probe ({MIN_PROBE_SPEED_MM_S:g}"
-                " mm/s: below that its whole steps, not the speed, set how it moves)"
+                f"{name} {v:g} mm/s is slower than the arm can probe at a steady speed (at"
+                f" least {MIN_PROBE_SPEED_MM_S:g} mm/s)"
             )
     if c.double_touch and not (math.isfinite(c.backoff) and 0 < c.backoff <= g.max_travel):
         raise ScanError(
