@@ -200,8 +200,11 @@ def scan_cmd(**o: Any) -> None:
     Example (the paper's wing on the simulator):
     aracmm scan --corner 263 -72 40 --rows 20 --cols 25 --pitch 6 --max-travel 40 -o wing.stl
     """
-    model = load_model(o["config_path"])
     ctx = click.get_current_context()
+    config = o["config_path"]
+    if o["resume"] and not _given(ctx, "config_path"):
+        config = S.journal_config(o["resume"]) or config  # the one the scan began with
+    model = load_model(config)
     if o["outputs_only"] and not o["resume"]:
         raise usage_error("--outputs-only needs --resume JOURNAL (the journal to write from)")
     if o["resume"]:

@@ -517,6 +517,16 @@ def _stl_beside(journal_path: Path, params: dict[str, Any]) -> str:
     return str(journal_path.with_name(base))
 
 
+def journal_config(journal_path: str | os.PathLike[str]) -> str | None:
+    """The config file a journal's scan began with, if it still exists (a resume from another
+    folder then finds the same one); None otherwise (opening the journal says what is wrong)."""
+    try:
+        cfg = Journal.open(journal_path, writable=False).params.get("config")
+    except AracmmError:
+        return None
+    return cfg if isinstance(cfg, str) and Path(cfg).is_file() else None
+
+
 def _header_settings(path: Path, params: dict[str, Any]) -> ScanSettings:
     try:
         return ScanSettings.from_params(params)
