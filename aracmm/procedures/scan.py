@@ -366,7 +366,7 @@ def describe_problems(problems: list[PointProblem], limit: int = 3) -> str:
 MAX_POINTS = 90_000
 #: The slowest probing speed (mm/s). Far below it the arm does not move at the speed asked for
 #: (at 0.001 mm/s a 2 x 2 scan's dry run says 2005 s, the simulated arm takes 18 s); from 0.05
-#: to 5 mm/s the dry run and the arm agree within 3 %.
+#: to 5 mm/s the dry run and the arm agree within 0.3 s (of 4 to 44 s).
 MIN_PROBE_SPEED_MM_S = 0.05
 
 
