@@ -276,6 +276,7 @@ class TomlTable:
         *,
         lo_open: bool = False,
         default: Any = None,
+        least: float | None = None,
     ) -> float:
         v = self._raw(name, _REQUIRED if default is None else default)
         if isinstance(v, bool) or not isinstance(v, int | float):
@@ -286,6 +287,8 @@ class TomlTable:
         if v < lo or v > hi or (lo_open and v == lo):
             low = f"> {lo:g}" if lo_open else f">= {lo:g}"
             raise self.fail(name, f"must be {low} and <= {hi:g}, got {v:g}")
+        if least is not None and v < least:  # e.g. 1e-300: positive, but no arm's value
+            raise self.fail(name, f"must be at least {least:g}, got {v:g}")
         return v
 
     def integer(self, name: str, lo: int, hi: int) -> int:
@@ -358,8 +361,8 @@ def _parse_joint(data: Any, path: str, index: int) -> Joint:
     rest = t.number("rest_deg", -360.0, 360.0)
     if not lo <= rest <= hi:
         raise t.fail("rest_deg", f"must lie within [{lo:g}, {hi:g}], got {rest:g}")
-    speed = t.number("max_speed_deg_s", 0.1, 3600.0)
-    accel = t.number("max_accel_deg_s2", 1.0, 36000.0)
+    speed = t.number("max_speed_deg_s", 0.0, 3600.0, lo_open=True, least=0.1)
+    accel = t.number("max_accel_deg_s2", 0.0, 36000.0, lo_open=True, least=1.0)
     if speed * steps / (hi - lo) > 100_000:
         raise t.fail(
             "max_speed_deg_s",
@@ -372,10 +375,10 @@ def _parse_joint(data: Any, path: str, index: int) -> Joint:
 def _parse_probe(data: dict[str, Any], path: str) -> Probe:
     t = TomlTable(data, path, "probe")
     length = t.number("length_mm", 0.0, 1000.0)
-    tip = t.number("tip_diameter_mm", 0.1, 50.0)
+    tip = t.number("tip_diameter_mm", 0.0, 50.0, lo_open=True, least=0.1)
     offset = t.vector3("offset_mm", 100.0, (0.0, 0.0, 0.0))
     eff = (
-        t.number("effective_tip_diameter_mm", 0.1, 50.0)
+        t.number("effective_tip_diameter_mm", 0.0, 50.0, lo_open=True)
         if "effective_tip_diameter_mm" in t.data
         else None
     )
@@ -395,22 +398,36 @@ def _parse_motion(data: Any, path: str) -> MotionLimits:
     d = MotionLimits()
     out = MotionLimits(
         tool_max_speed_mm_s=t.number(
-            "tool_max_speed_mm_s", 1.0, 2000.0, default=d.tool_max_speed_mm_s
+            "tool_max_speed_mm_s",
+            0.0,
+            2000.0,
+            lo_open=True,
+            default=d.tool_max_speed_mm_s,
+            least=1.0,
         ),
         tool_max_accel_mm_s2=t.number(
-            "tool_max_accel_mm_s2", 1.0, 50_000.0, default=d.tool_max_accel_mm_s2
+            "tool_max_accel_mm_s2",
+            0.0,
+            50_000.0,
+            lo_open=True,
+            default=d.tool_max_accel_mm_s2,
+            least=1.0,
         ),
         tool_max_rot_speed_deg_s=t.number(
             "tool_max_rot_speed_deg_s",
-            0.1,
+            0.0,
             3600.0,
+            lo_open=True,
             default=d.tool_max_rot_speed_deg_s,
+            least=0.1,
         ),
         tool_max_rot_accel_deg_s2=t.number(
             "tool_max_rot_accel_deg_s2",
-            1.0,
+            0.0,
             36_000.0,
+            lo_open=True,
             default=d.tool_max_rot_accel_deg_s2,
+            least=1.0,
         ),
         line_tolerance_mm=t.number("line_tolerance_mm", 1e-4, 10.0, default=d.line_tolerance_mm),
         min_conditioning=t.number("min_conditioning", 0.0, 0.5, default=d.min_conditioning),
@@ -472,7 +489,9 @@ def _parse_calibration(raw: dict[str, Any], path: str) -> Calibration:
     if "reference_center_mm" in t.data:
         ref = t.vector3("reference_center_mm", 5000.0, (0.0, 0.0, 0.0))
     ref_d = (
-        t.number("reference_diameter_mm", 0.1, 500.0) if "reference_diameter_mm" in t.data else None
+        t.number("reference_diameter_mm", 0.0, 500.0, lo_open=True)
+        if "reference_diameter_mm" in t.data
+        else None
     )
     info = {
         k: (t.number(k, 0.0, 1e12) if k in t.data else None)
