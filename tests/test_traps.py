@@ -21,6 +21,7 @@ from click.testing import CliRunner
 
 from aracmm.cli import main_group
 from aracmm.config import data_path, load_model, write_probe_qualification
+from aracmm.errors import ConfigError
 from aracmm.link.arm import Arm
 from aracmm.link.protocol import Code, State
 from aracmm.procedures import scan as S
@@ -629,3 +630,13 @@ def test_a_failed_build_shows_the_compilers_error():
 def test_negative_numbers_still_work_as_arguments():
     code, out, err = run("fk", "0", "-90", "1.05", "0", "0", "0")
     assert code == 0 and "tool" in out, err
+
+
+def test_a_world_files_unknown_key_names_the_simulators_doc(tmp_path):
+    from aracmm.sim.world import load_world
+
+    world = tmp_path / "w.toml"
+    world.write_text(data_path("sim", "table.toml").read_text() + "\ncolour = 3\n")
+    with pytest.raises(ConfigError, match=r"docs/simulator\.md") as info:
+        load_world(world)
+    assert "ar3.toml" not in str(info.value)

@@ -56,6 +56,9 @@ from aracmm.sim.physics import PRESETS, ErrorModel
 F64 = NDArray[np.float64]
 
 
+#: Where the keys of a world file are documented (named when a key is unknown).
+WORLD_DOC = "docs/simulator.md"
+
 #: ``WorldObject.mesh_path`` of a ``[[sphere]]`` (an icosphere made in memory, no file).
 SPHERE_MESH = "<sphere>"
 
@@ -152,7 +155,7 @@ def load_world(path: str | Path) -> World:
         raise ConfigError(f"{shown}: cannot read: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{shown}: TOML syntax error: {exc}") from None
-    top = TomlTable(data, shown, "")
+    top = TomlTable(data, shown, "", WORLD_DOC)
     name = top.string("name")
     table_z = top.number("table_z_mm", -2000.0, 2000.0, default=0.0)
     preset = top.string("errors", tuple(PRESETS))
@@ -169,7 +172,7 @@ def load_world(path: str | Path) -> World:
     for i, raw in enumerate(raw_objects):
         if not isinstance(raw, dict):
             raise ConfigError(f"{shown}: object[{i + 1}]: must be a table")
-        t = TomlTable(raw, shown, f"object[{i + 1}]")
+        t = TomlTable(raw, shown, f"object[{i + 1}]", WORLD_DOC)
         oname = t.string("name")
         mesh_rel = t.string("mesh")
         pos = t.vector3("position_mm", 5000.0, (0.0, 0.0, 0.0))
@@ -202,7 +205,7 @@ def _parse_sphere(raw: Any, path: str, index: int) -> WorldObject:
     where = f"sphere[{index}]"
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: {where}: must be a table")
-    t = TomlTable(raw, path, where)
+    t = TomlTable(raw, path, where, WORLD_DOC)
     name = t.string("name")
     if "center_mm" not in t.data:
         raise t.fail("center_mm", "missing (required)")
