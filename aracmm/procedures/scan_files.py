@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import hashlib
 import json
 import math
 import os
@@ -308,6 +309,76 @@ def _write_all(fd: int, data: bytes, p: Path) -> None:
         n = os.write(fd, view)
         view = view[n:]
     os.fsync(fd)
+
+
+# -------------------------------------------------------------------------------- checks
+
+
+#: The most points a grid may have (a 300 x 300 grid: days of arm time already).
+MAX_POINTS = 90_000
+#: The slowest probing speed (mm/s). Far below it the arm does not move at the speed asked for
+#: (at 0.001 mm/s a 2 x 2 scan's dry run says 2005 s, the simulated arm takes 18 s); from 0.05
+#: to 5 mm/s the dry run and the arm agree within 0.3 s (of 4 to 44 s).
+MIN_PROBE_SPEED_MM_S = 0.05
+
+
+def check_settings(model: Any, settings: Any) -> None:
+    """Every value of a scan (:class:`~aracmm.procedures.scan.ScanSettings`) checked before
+    the port is opened: the grid's size, speeds
+    within the arm's straight-line limit (``motion.tool_max_speed_mm_s``) and above
+    :data:`MIN_PROBE_SPEED_MM_S`, a back-off inside the search, a finite clearance, sane
+    repeats. Raises :class:`ScanError` (one line); a resumed journal's values are checked the
+    same way."""
+    g, c, r = settings.grid, settings.cycle, settings.retract
+    if g.n_points > MAX_POINTS:
+        raise ScanError(
+            f"--rows {g.rows} x --cols {g.cols} = {g.n_points} points: at most {MAX_POINTS}"
+            " points per scan (split the part into several scans)"
+        )
+    vmax = float(model.motion.tool_max_speed_mm_s)
+    speeds = [("--travel-speed", settings.travel_speed), ("--touch-speed", c.touch_speed)]
+    if c.double_touch:
+        speeds.append(("--fast-speed", c.fast_speed))
+    for name, v in speeds:
+        if not (math.isfinite(v) and v > 0):
+            raise ScanError(f"{name} must be a positive number of mm/s, got {v:g}")
+        if v > vmax:
+            raise ScanError(
+                f"{name} {v:g} mm/s is faster than the arm's straight-line limit {vmax:g} mm/s"
+                f" (motion.tool_max_speed_mm_s in {model.source})"
+            )
+    for name, v in (("--touch-speed", c.touch_speed), ("--fast-speed", c.fast_speed)):
+        if (name == "--touch-speed" or c.double_touch) and v < MIN_PROBE_SPEED_MM_S:
+            raise ScanError(
+                f"{name} {v:g} mm/s is slower than the arm can probe at a steady speed (at"
+                f" least {MIN_PROBE_SPEED_MM_S:g} mm/s)"
+            )
+    if c.double_touch and not (math.isfinite(c.backoff) and 0 < c.backoff <= g.max_travel):
+        raise ScanError(
+            f"--backoff must be positive and at most --max-travel ({g.max_travel:g} mm),"
+            f" got {c.backoff:g}"
+        )
+    if not (math.isfinite(r.clearance) and 0 < r.clearance <= 1000.0):
+        raise ScanError(f"--clearance must be between 0 and 1000 mm, got {r.clearance:g}")
+    for name, v in (("slope_factor", r.slope_factor), ("lift", r.lift)):
+        if not (math.isfinite(v) and 0 <= v <= 1000.0):
+            raise ScanError(f"the retract's {name} must be between 0 and 1000, got {v:g}")
+    if not 1 <= c.repeats <= 1000:
+        raise ScanError(f"--repeat must be between 1 and 1000, got {c.repeats}")
+    if not 0 <= c.retries <= 100:
+        raise ScanError(f"--retries must be between 0 and 100, got {c.retries}")
+    if not (c.spread_tol > 0):
+        raise ScanError(f"--spread-tol must be positive, got {c.spread_tol:g}")
+
+
+def file_digest(path: str | os.PathLike[str] | None) -> str | None:
+    """The SHA-256 of a file's bytes (hex), or None when there is no such file."""
+    if path is None:
+        return None
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return None
 
 
 # -------------------------------------------------------------------------------- outputs
