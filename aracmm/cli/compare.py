@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import math
 from io import BytesIO
 from pathlib import Path
 
@@ -19,7 +18,7 @@ import numpy as np
 from aracmm import compare as cmp
 from aracmm import io
 from aracmm import transforms as tf
-from aracmm.cli._common import NUMBERS, echo_json, main_group, usage_error
+from aracmm.cli._common import FINITE, NUMBERS, echo_json, main_group, usage_error
 from aracmm.compare.options import Align, Crop, Mode
 from aracmm.shapes import Mesh
 
@@ -76,6 +75,10 @@ def _read_scan(path: str) -> tuple[np.ndarray, np.ndarray | None, str]:
     return data.points, faces, data.format
 
 
+#: The densest reference sampling (points per mm²): 0.03 mm apart; beyond, memory runs out.
+MAX_DENSITY = 1000.0
+
+
 @main_group.command("chamfer", context_settings=NUMBERS)
 @click.argument("scan", type=click.Path(dir_okay=False))
 @click.argument("ref", type=click.Path(dir_okay=False))
@@ -111,7 +114,7 @@ def _read_scan(path: str) -> tuple[np.ndarray, np.ndarray | None, str]:
 @click.option(
     "--approach",
     nargs=3,
-    type=float,
+    type=FINITE,
     default=cmp.DEFAULT_APPROACH,
     show_default=True,
     metavar="DX DY DZ",
@@ -119,7 +122,7 @@ def _read_scan(path: str) -> tuple[np.ndarray, np.ndarray | None, str]:
 )
 @click.option(
     "--density",
-    type=float,
+    type=FINITE,
     default=cmp.DEFAULT_DENSITY,
     show_default=True,
     metavar="PTS_PER_MM2",
@@ -172,8 +175,11 @@ def chamfer_cmd(
       aracmm chamfer wing.ply examples/wing/naca6409.stl --init-transform=-250,75,0,0,0,0 \\
           --align icp --ply-out dev.ply --png-out dev.png
     """
-    if not density > 0 or not math.isfinite(density):
-        raise usage_error(f"--density must be a positive number of points per mm², got {density}")
+    if not 0 < density <= MAX_DENSITY:
+        raise usage_error(
+            f"--density must be a positive number of points per mm², at most {MAX_DENSITY:g},"
+            f" got {density:g}"
+        )
     if png_out is not None and importlib.util.find_spec("matplotlib") is None:
         raise usage_error(f"--png-out needs matplotlib, which is not installed: {PLOT_HINT}")
     for out in (ply_out, png_out):
