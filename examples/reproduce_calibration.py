@@ -33,8 +33,20 @@ PLAN = ROOT / "examples" / "calibration" / "plan.toml"
 WING = ROOT / "examples" / "wing" / "naca6409.stl"
 BAR_POSITIONS = ROOT / "examples" / "ballbar" / "positions.csv"
 TO_MODEL = "--init-transform=-250,75,0,0,0,0"  # the wing sits at X 250, Y -75 in the world
-GRID = ["--corner", "263", "-72", "40", "--rows", "20", "--cols", "25", "--pitch", "6",
-        "--max-travel", "40"]  # fmt: skip  (the paper's grid, as in reproduce_paper.py)
+GRID = [
+    "--corner",
+    "263",
+    "-72",
+    "40",
+    "--rows",
+    "20",
+    "--cols",
+    "25",
+    "--pitch",
+    "6",
+    "--max-travel",
+    "40",
+]  # fmt: skip  (the paper's grid, as in reproduce_paper.py)
 QUICK_GRID = ["--corner", "263", "-72", "40", "--rows", "8", "--cols", "10", "--pitch", "6",
               "--max-travel", "40"]  # fmt: skip
 POINT_300 = ["--center", "300", "0", "160", "--diameter", "10"]  # configs/sim/points.toml
@@ -96,8 +108,9 @@ def one_seed(seed: int, preset: str, out: Path, grid: list[str], n_configs: int)
     t0 = time.perf_counter()
     extra = ["--find"] if preset == "as-built" else []
     try:
-        cal = aracmm("calibrate", "--plan", PLAN, "--config", calibrated, "--write", "--journal",
-                     journal, *extra, "--port", port("calibration", preset, seed, seed))  # fmt: skip
+        cal = aracmm("calibrate", "--plan", PLAN, "--config", calibrated, "--write",
+                     "--journal", journal, *extra,
+                     "--port", port("calibration", preset, seed, seed))  # fmt: skip
         row["calibration"] = {
             "heldout_rms_mm": cal["heldout_calibrated"]["rms_mm"],
             "arm_time_s": cal["arm_time_s"],
@@ -150,16 +163,18 @@ def report(rows: list[dict[str, Any]], preset: str, quick: bool) -> str:
             summary.append(f"{max(v):.3f} / {statistics.mean(v):.3f}" if v else "-")
     lines.append("| max / mean | " + " | ".join(summary) + " |")
     cal = [r["calibration"] for r in rows if "calibration" in r]
+    rz = [r["rezero_arm_time_s"] for r in rows if "rezero_arm_time_s" in r]
     if cal:
         lines += [
             "",
             f"Calibration: {len(cal)} of {len(rows)} arms; arm time"
             f" {statistics.median(c['arm_time_s'] for c in cal):.0f} s (median), wall time"
-            f" {statistics.median(c['wall_s'] for c in cal):.0f} s (median, this machine);"
-            " re-reference arm time"
-            f" {statistics.median(r['rezero_arm_time_s'] for r in rows if 'rezero_arm_time_s' in r):.0f} s.",  # noqa: E501
+            f" {statistics.median(c['wall_s'] for c in cal):.0f} s (median, this machine)"
+            + (f"; re-reference arm time {statistics.median(rz):.0f} s." if rz else "."),
         ]
-    failed = [f"seed {r['seed']}: {r['calibration_error']}" for r in rows if "calibration_error" in r]
+    failed = [
+        f"seed {r['seed']}: {r['calibration_error']}" for r in rows if "calibration_error" in r
+    ]
     if failed:
         lines += ["", "Calibrations that refused: " + "; ".join(failed)]
     return "\n".join(lines) + "\n"
