@@ -381,3 +381,23 @@ def test_find_measures_a_sphere_that_is_not_where_the_plan_says(tmp_path: Path) 
     # the real one, not the plan's 4 mm off (without the datum the frame is the nominal base
     # held fixed, so the centre carries the fit's gauge uncertainty: tenths of a millimetre)
     assert np.linalg.norm(np.array(centre) - [330.0, -20.0, 110.0]) < 0.5
+
+
+def test_an_as_built_arm_calibrates_with_find(tmp_path: Path) -> None:
+    """A hand-assembled arm (as-built preset) is millimetres off its nominal model: with --find
+    every sphere is found first, the poses are aimed by a coarse model refitted as the
+    measurement goes (a touch that still misses is searched again from farther out), and the
+    calibrated model explains the held-out touches to a few hundredths of a millimetre."""
+    cfg = tmp_path / "arm.toml"
+    shutil.copy(data_path("ar3.toml"), cfg)
+    port = "sim://?world=calibration&errors=as-built&seed=2&homing_seed=2"
+    args = ["calibrate", "--plan", str(PLAN), "--config", str(cfg), "--json", "--port", port,
+            "--journal", str(tmp_path / "j.jsonl")]  # fmt: skip
+    r = CliRunner().invoke(main_group, args)
+    assert r.exit_code == 2 and "add --find" in r.output  # the nominal model misses
+    r = CliRunner().invoke(main_group, [*args[:-1], str(tmp_path / "k.jsonl"), "--find"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    assert d["heldout_nominal"]["rms_mm"] > 0.5
+    assert d["heldout_calibrated"]["rms_mm"] < 0.08
+    assert d["arm_time_s"] < 30 * 60

@@ -352,7 +352,18 @@ def _measure_pose(
     qs, balls = [], []
     for n, start, end in zip(p.normals, starts, ends, strict=True):
         machine.move(start, TRAVEL_SPEED_MM_S)
-        balls.append(touch(machine, end, -n, s.cycle))
+        try:
+            balls.append(touch(machine, end, -n, s.cycle))
+        except ProbeMissed:
+            if shift is None:  # the plan's sphere: say so (measure_pose)
+                raise
+            # aimed by a coarse model that is not good enough here yet: back out along the
+            # search, and search again from farther out and to farther in (the sphere exists)
+            machine.recover()
+            machine.move(start, TRAVEL_SPEED_MM_S)
+            machine.move(start + FIND_MARGIN_MM * n, TRAVEL_SPEED_MM_S)
+            balls.append(touch(machine, end - FIND_MARGIN_MM * n, -n, s.cycle))
+            start = start + FIND_MARGIN_MM * n
         qs.append(machine.contact_joints())
         leave(machine, start, TRAVEL_SPEED_MM_S)
         machine.move(pole, TRAVEL_SPEED_MM_S)
