@@ -37,6 +37,7 @@ from aracmm.machine import (
     previous_step_state,
 )
 from aracmm.procedures import calibrate as C
+from aracmm.procedures import rezero as RZ
 from aracmm.sim.physics import PRESETS, TrueArm
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -339,7 +340,7 @@ def test_calibrate_command(tmp_path: Path) -> None:
     assert cal is not None and cal.reference_poses is not None
     assert cal.reference_residuals_mm is not None
     assert len(cal.reference_residuals_mm) == C.TOUCHES_PER_POSE * len(cal.reference_poses)
-    rz = C.plan_rezero(C.rezero_settings(load_model(cfg), 2.0))
+    rz = RZ.plan_rezero(RZ.rezero_settings(load_model(cfg), 2.0))
     assert [p.branch for p in rz.poses] == [int(row[9]) for row in cal.reference_poses]
     # aracmm home --rezero: homes, re-references on the same connection, writes the config
     r = runner.invoke(

@@ -18,6 +18,7 @@ from aracmm.config import default_config_path, load_model, write_calibration
 from aracmm.errors import AracmmError
 from aracmm.machine import machine_session
 from aracmm.procedures import calibrate as C
+from aracmm.procedures import rezero as RZ
 
 
 def _progress(enabled: bool) -> Any:
@@ -150,14 +151,14 @@ def calibrate_cmd(**o: Any) -> None:
 
 
 def _rezero(o: dict[str, Any], model: Any, config: Path, r: float) -> None:
-    settings = C.rezero_settings(model, r)
-    planned = C.plan_rezero(settings)
+    settings = RZ.rezero_settings(model, r)
+    planned = RZ.plan_rezero(settings)
     if o["dry_run"]:
         est = C.estimate_arm_time_s(settings, planned)
         click.echo(f"{len(planned.poses)} poses on the reference sphere, about {est:.0f} s")
         return
     with machine_session(o["port"], model) as machine:
-        run = C.run_rezero(machine, settings, planned)
+        run = RZ.run_rezero(machine, settings, planned)
     backup = write_calibration(config, run.calibration) if o["write"] else None
     if o["as_json"]:
         echo_json({**run.to_dict(), "written": str(config) if backup else None})
@@ -166,7 +167,7 @@ def _rezero(o: dict[str, Any], model: Any, config: Path, r: float) -> None:
     click.echo(f"written into {config}" if backup else "not written (add --write to use it)")
 
 
-def _rezero_summary(run: C.RezeroRun) -> str:
+def _rezero_summary(run: RZ.RezeroRun) -> str:
     d = run.to_dict()
     changes = ", ".join(
         f"J{j} {dd:+.4f}°" for j, dd in zip(d["joints"], d["delta_deg"], strict=True)
@@ -182,8 +183,8 @@ def rezero_plan(model: Any, config: Path) -> tuple[C.CalibrateSettings, C.Calibr
     config must be a file with a calibration that names its reference sphere)."""
     if not config.is_file():
         raise AracmmError(f"{config}: --rezero needs a config file to write into")
-    settings = C.rezero_settings(model, model.probe.effective_tip_radius_mm)
-    return settings, C.plan_rezero(settings)
+    settings = RZ.rezero_settings(model, model.probe.effective_tip_radius_mm)
+    return settings, RZ.plan_rezero(settings)
 
 
 def home_rezero(
@@ -193,7 +194,7 @@ def home_rezero(
     from aracmm.machine import ArmMachine
 
     settings, poses = planned
-    run = C.run_rezero(ArmMachine(arm), settings, poses)
+    run = RZ.run_rezero(ArmMachine(arm), settings, poses)
     backup = write_calibration(config, run.calibration)
     return {
         **run.to_dict(),

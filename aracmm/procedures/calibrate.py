@@ -8,13 +8,12 @@ anything moves. :func:`run_calibration` measures them (five touches a pose, each
 along the sphere's normal), journaled pose by pose (fsynced; a resumed run measures only what
 is missing), identifies the error model on the identification poses
 (:func:`aracmm.calibration.identify.identify`) and validates it on the held-out ones.
-:func:`run_rezero` re-identifies only the joint zeros from a few poses on the reference sphere.
+:mod:`aracmm.procedures.rezero` re-identifies only the joint zeros on the reference sphere.
 Lengths in mm, speeds in mm/s, angles in rad inside (degrees in the reports).
 """
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,7 +30,6 @@ from aracmm.calibration.plan import (
     Poses,
     calibrated_volume,
     candidate_poses,
-    pose_normals,
     select_poses,
 )
 from aracmm.calibration.planfile import CalibrationPlan
@@ -135,13 +133,13 @@ class CalibrationPlanned:
         return sum(1 for p in self.poses if p.kind == kind)
 
 
-def _kin(model: ArmModel) -> K.Kinematics:
+def kinematics_of(model: ArmModel) -> K.Kinematics:
     return model.kinematics
 
 
 def plan_calibration(s: CalibrateSettings) -> CalibrationPlanned:
     """Choose and check every pose (nothing moves). Raises :class:`CalibrationPlanError`."""
-    plan, kin, r = s.plan, _kin(s.model), s.tip_radius_mm
+    plan, kin, r = s.plan, kinematics_of(s.model), s.tip_radius_mm
     parts = [
         candidate_poses(kin, a.center_mm, a.diameter_mm / 2.0, r, artefact=k)
         for k, a in enumerate(plan.artefacts)
@@ -160,7 +158,7 @@ def plan_calibration(s: CalibrateSettings) -> CalibrationPlanned:
             f" {3 * len(plan.artefacts)} or more"
         )
     cands = Poses.concat(parts)
-    cands = cands.take(np.nonzero(_routes_reachable(s, cands))[0])
+    cands = cands.take(np.nonzero(routes_reachable(s, cands))[0])
     need = plan.poses + plan.heldout
     if len(cands) < need:
         raise CalibrationPlanError(
@@ -176,8 +174,8 @@ def plan_calibration(s: CalibrateSettings) -> CalibrationPlanned:
         for pool in pools:
             if pool and len(held) < plan.heldout:
                 held.append(int(pool.pop()))
-    poses = [_planned(cands, int(i), "id") for i in sel.index]
-    poses += [_planned(cands, i, "heldout") for i in held]
+    poses = [planned_pose(cands, int(i), "id") for i in sel.index]
+    poses += [planned_pose(cands, i, "heldout") for i in held]
     # measured sphere by sphere (in the order of the plan), each sphere's poses by branch
     poses.sort(key=lambda p: (p.artefact, p.branch, p.kind != "id"))
     # last, the poses a re-reference repeats (aracmm calibrate --rezero): what they measure
@@ -187,17 +185,17 @@ def plan_calibration(s: CalibrateSettings) -> CalibrationPlanned:
     pick = select_poses(
         kin, cands.take(on_ref), REZERO_POSES, names=REZERO_NAMES, min_per_artefact=0
     )
-    poses += [_planned(cands, int(on_ref[i]), "reference") for i in pick.index]
+    poses += [planned_pose(cands, int(on_ref[i]), "reference") for i in pick.index]
     for pp in poses:
-        _check_route(s, pp)
-    poses = _clear_hops(s, poses)
+        check_route(s, pp)
+    poses = clear_hops(s, poses)
     return CalibrationPlanned(tuple(poses), sel.names, sel.condition, sel.o1, len(cands))
 
 
 def _safe_joints(s: CalibrateSettings, p: PlannedPose, lift: float = 0.0) -> F64 | None:
     """The nominal joints at a pose's safe point (raised by ``lift`` mm), on its branch."""
     safe = _route(s, p)[0] + [0.0, 0.0, lift]
-    kin = _kin(s.model)
+    kin = kinematics_of(s.model)
     res = K.ik(kin, tf_pose(safe, p.rotation), branch=p.branch)
     if not res.ok[0]:
         return None
@@ -212,7 +210,7 @@ def tf_pose(point: F64, rotation: F64) -> F64:
     return tf.oriented_poses(np.asarray(point, dtype=float)[None], rotation)
 
 
-def _clear_hops(s: CalibrateSettings, poses: list[PlannedPose]) -> list[PlannedPose]:
+def clear_hops(s: CalibrateSettings, poses: list[PlannedPose]) -> list[PlannedPose]:
     """Check the joint move into every pose (from the rest pose, then from the previous
     pose) against every artefact: where the ball would pass within ``HOP_CLEARANCE_MM`` of
     one, go over them instead (up ``LIFT_MM`` at both ends); a pose that cannot be reached
@@ -221,7 +219,7 @@ def _clear_hops(s: CalibrateSettings, poses: list[PlannedPose]) -> list[PlannedP
 
     from aracmm.metrology import joint_path_clearance
 
-    kin = _kin(s.model)
+    kin = kinematics_of(s.model)
     spheres = np.array(
         [[*a.center_mm, a.diameter_mm / 2.0 + s.tip_radius_mm] for a in s.plan.artefacts]
     )
@@ -248,16 +246,16 @@ def _clear_hops(s: CalibrateSettings, poses: list[PlannedPose]) -> list[PlannedP
     return out
 
 
-def _routes_reachable(s: CalibrateSettings, c: Poses) -> NDArray[np.bool_]:
+def routes_reachable(s: CalibrateSettings, c: Poses) -> NDArray[np.bool_]:
     """Per candidate: every point of its route (:func:`_route`) reachable on its branch with
     its orientation, inside the joint limits."""
-    routes = [_route(s, _planned(c, i, "id")) for i in range(len(c))]
+    routes = [_route(s, planned_pose(c, i, "id")) for i in range(len(c))]
     pts = np.array([np.vstack([sf, po, st, en]) for sf, po, st, en in routes])  # (P, 12, 3)
     n = pts.shape[1]
     poses = np.broadcast_to(np.eye(4), (len(c), n, 4, 4)).copy()
     poses[:, :, :3, :3] = c.ball_poses[:, :1, :3, :3]
     poses[:, :, :3, 3] = pts
-    kin = _kin(s.model)
+    kin = kinematics_of(s.model)
     res = K.ik(kin, poses.reshape(-1, 4, 4))
     sol = res.solutions.reshape(len(c), n, K.N_BRANCHES, 6)[np.arange(len(c)), :, c.branch]
     valid = res.valid.reshape(len(c), n, K.N_BRANCHES)[np.arange(len(c)), :, c.branch]
@@ -266,7 +264,7 @@ def _routes_reachable(s: CalibrateSettings, c: Poses) -> NDArray[np.bool_]:
     return np.asarray((valid & inside).all(axis=1))
 
 
-def _planned(c: Poses, i: int, kind: str) -> PlannedPose:
+def planned_pose(c: Poses, i: int, kind: str) -> PlannedPose:
     return PlannedPose(
         kind, int(c.artefact[i]), c.ball_poses[i, 0, :3, :3].copy(), int(c.branch[i]),
         c.normals[i].copy(),
@@ -289,7 +287,7 @@ def _route(
     return safe, pole, starts, c + (rr - OVERTRAVEL_MM - margin) * p.normals
 
 
-def _check_route(s: CalibrateSettings, p: PlannedPose) -> None:
+def check_route(s: CalibrateSettings, p: PlannedPose) -> None:
     safe, pole, starts, ends = _route(s, p)
     where = np.vstack([safe, pole, starts, ends])
     name = s.plan.artefacts[p.artefact].name
@@ -395,7 +393,7 @@ class _Aim:
 
     def __init__(self, s: CalibrateSettings) -> None:
         self.s = s
-        self.kin = _kin(s.model)
+        self.kin = kinematics_of(s.model)
         self.found: dict[int, tuple[F64, F64]] = {}  # artefact: (offset, find joints)
         self.q: list[F64] = []
         self.art: list[int] = []
@@ -613,7 +611,7 @@ def identify_calibration(
     s: CalibrateSettings, planned: CalibrationPlanned, q: F64, arm_time_s: float
 ) -> CalibrationRun:
     """Identify on the identification poses, validate on the held-out ones (pure)."""
-    kin, plan, r = _kin(s.model), s.plan, s.tip_radius_mm
+    kin, plan, r = kinematics_of(s.model), s.plan, s.tip_radius_mm
     art = ident.Artefacts(
         plan.radii,
         plan.centers if plan.datum else None,
@@ -691,7 +689,7 @@ def check_calibration(
     """How well the model as it is (its calibration, if any) explains touches it did not see."""
     from aracmm.machine import calibration_params
 
-    kin, plan, r = _kin(s.model), s.plan, s.tip_radius_mm
+    kin, plan, r = kinematics_of(s.model), s.plan, s.tip_radius_mm
     t = _touches(planned, q, "heldout")
     params = calibration_params(s.model) or CM.CalibrationParams.nominal()
     balls = CM.ball(kin, params, t.q)
@@ -713,103 +711,13 @@ def run_calibration(
     return identify_calibration(s, planned, q, arm_time)
 
 
-# ------------------------------------------------------------------------------ re-zeroing
-
-
-@dataclass(frozen=True)
-class RezeroRun:
-    """:func:`run_rezero`'s answer and the updated ``[calibration]`` table."""
-
-    result: ident.RezeroResult
-    calibration: Calibration
-    poses: int
-    arm_time_s: float
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "poses": self.poses,
-            "arm_time_s": round(self.arm_time_s, 1),
-            **self.result.to_dict(),
-        }
-
-
-def rezero_settings(model: ArmModel, tip_radius_mm: float) -> CalibrateSettings:
-    """Settings whose plan is the one reference sphere the model's calibration measured."""
-    from aracmm.calibration.planfile import Artefact
-
-    cal = model.calibration
-    if cal is None or cal.reference_center_mm is None or cal.reference_diameter_mm is None:
-        raise CalibrationPlanError(
-            f"{model.source}: no calibration with a reference sphere to re-zero on; run"
-            " aracmm calibrate --write first"
-        )
-    ref = Artefact("reference", cal.reference_center_mm, cal.reference_diameter_mm, True)
-    plan = CalibrationPlan(model.source, (ref,), (), 0, 0, True, 5.0, 1)
-    return CalibrateSettings(model, plan, tip_radius_mm)
-
-
-def plan_rezero(s: CalibrateSettings, count: int = REZERO_POSES) -> CalibrationPlanned:
-    """The poses on the reference sphere (:func:`rezero_settings`): those the calibration
-    measured for it (``reference_poses``), else ``count`` chosen for the observability of the
-    joint zeros."""
-    kin, r = _kin(s.model), s.tip_radius_mm
-    a = s.plan.artefacts[0]
-    cal = s.model.calibration
-    if cal is not None and cal.reference_poses is not None:
-        rot = np.array([row[:9] for row in cal.reference_poses]).reshape(-1, 3, 3)
-        normals = pose_normals(rot)
-        repeat = [
-            PlannedPose("id", 0, rot[i], int(row[9]), normals[i])
-            for i, row in enumerate(cal.reference_poses)
-        ]
-        for pp in repeat:
-            _check_route(s, pp)
-        hops = tuple(_clear_hops(s, repeat))
-        return CalibrationPlanned(hops, REZERO_NAMES, math.nan, math.nan, 0)
-    cands = candidate_poses(kin, a.center_mm, a.diameter_mm / 2.0, r)
-    cands = cands.take(np.nonzero(_routes_reachable(s, cands))[0])
-    names = REZERO_NAMES
-    if len(cands) < count:
-        raise CalibrationPlanError(
-            f"the reference sphere at {list(a.center_mm)} is reachable from {len(cands)} poses only"
-        )
-    sel = select_poses(kin, cands, count, names=names, min_per_artefact=0)
-    poses = _clear_hops(s, [_planned(cands, int(i), "id") for i in sel.index])
-    return CalibrationPlanned(tuple(poses), names, sel.condition, sel.o1, len(cands))
-
-
-def run_rezero(
-    machine: Machine,
-    s: CalibrateSettings,
-    planned: CalibrationPlanned,
-    progress: ProgressFn | None = None,
-) -> RezeroRun:
-    """Touch the reference sphere and re-identify J1..J5's zeros (J6's cannot be seen with
-    the ball on its axis); the rest of the calibration stays."""
-    cal = s.model.calibration
-    assert cal is not None and cal.reference_center_mm is not None
-    assert cal.reference_diameter_mm is not None
-    q, arm_time = measure_poses(machine, s, planned, None, progress)
-    t = ident.Touches(
-        np.zeros(len(planned.poses) * TOUCHES_PER_POSE, dtype=np.int64), q.reshape(-1, 6)
-    )
-    params = CM.CalibrationParams.from_dict(cal.params_dict())
-    res = ident.rezero(
-        _kin(s.model), params, t, np.array([cal.reference_center_mm]),
-        np.array([cal.reference_diameter_mm / 2.0]), probe_radius_mm=s.tip_radius_mm,
-        joints=(0, 1, 2, 3, 4), target_mm=cal.reference_residuals_mm,
-    )  # fmt: skip
-    new = cal.with_params(res.params.to_dict())
-    return RezeroRun(res, new, len(planned.poses), arm_time)
-
-
 def estimate_arm_time_s(s: CalibrateSettings, planned: CalibrationPlanned) -> float:
     """Arm time of the measurement (s), from the motion planner's time law (nothing moves):
     the travel and the touches as planned, each search taken to the nominal surface."""
     from aracmm.machine import EstimatingMachine
     from aracmm.motion import MoveRefusedError
 
-    kin = _kin(s.model)
+    kin = kinematics_of(s.model)
     m = EstimatingMachine(s.model, np.array([0.0, 0.0, -1.0]), kin.q_rest, 0.0, s.tip_radius_mm)
 
     def go(target: F64) -> None:  # the arm falls back to joint moves where a line cannot be
@@ -843,15 +751,11 @@ __all__ = [
     "CalibrationPlanError",
     "CalibrationPlanned",
     "CalibrationRun",
-    "RezeroRun",
     "check_calibration",
     "estimate_arm_time_s",
     "identify_calibration",
     "measure_poses",
     "plan_calibration",
     "plan_digest",
-    "plan_rezero",
-    "rezero_settings",
     "run_calibration",
-    "run_rezero",
 ]
