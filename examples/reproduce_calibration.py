@@ -28,28 +28,11 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from reproduce_paper import BAR_POSITIONS, GRID, POINTS, QUICK_GRID, TO_MODEL, WING  # examples/
+
 ROOT = Path(__file__).resolve().parent.parent
 PLAN = ROOT / "examples" / "calibration" / "plan.toml"
-WING = ROOT / "examples" / "wing" / "naca6409.stl"
-BAR_POSITIONS = ROOT / "examples" / "ballbar" / "positions.csv"
-TO_MODEL = "--init-transform=-250,75,0,0,0,0"  # the wing sits at X 250, Y -75 in the world
-GRID = [
-    "--corner",
-    "263",
-    "-72",
-    "40",
-    "--rows",
-    "20",
-    "--cols",
-    "25",
-    "--pitch",
-    "6",
-    "--max-travel",
-    "40",
-]  # fmt: skip  (the paper's grid, as in reproduce_paper.py)
-QUICK_GRID = ["--corner", "263", "-72", "40", "--rows", "8", "--cols", "10", "--pitch", "6",
-              "--max-travel", "40"]  # fmt: skip
-POINT_300 = ["--center", "300", "0", "160", "--diameter", "10"]  # configs/sim/points.toml
+POINT_300 = POINTS[300]  # configs/sim/points.toml
 MODELS = ("nominal", "calibrated", "rezeroed")
 
 

@@ -50,6 +50,11 @@ ROOT = Path(__file__).resolve().parent.parent
 WING = ROOT / "examples" / "wing" / "naca6409.stl"
 BAR_POSITIONS = ROOT / "examples" / "ballbar" / "positions.csv"
 TO_MODEL = "--init-transform=-250,75,0,0,0,0"  # the wing sits at X 250, Y -75 in the world
+#: The paper's grid on the wing (20 x 25 at 6 mm), and the reduced one of --quick
+GRID = ["--corner", "263", "-72", "40", "--rows", "20", "--cols", "25", "--pitch", "6",
+        "--max-travel", "40"]  # fmt: skip
+QUICK_GRID = ["--corner", "263", "-72", "40", "--rows", "8", "--cols", "10", "--pitch", "6",
+              "--max-travel", "40"]  # fmt: skip
 PAPER_TABLE1 = (0.822, 0.887, 0.810, 0.781, 0.792, 0.803, 0.861, 0.823, 0.862, 0.824)
 PAPER_TABLE2 = (  # latitude, longitude, diameter difference (mm), as printed
     (0, 0, 0.0245),
@@ -568,37 +573,11 @@ def main(argv: list[str] | None = None) -> int:
     run = Runner(out)
     n_seeds = a.seeds or (2 if a.quick else 10)
     if a.quick:
-        grid = [
-            "--corner",
-            "263",
-            "-72",
-            "40",
-            "--rows",
-            "8",
-            "--cols",
-            "10",
-            "--pitch",
-            "6",
-            "--max-travel",
-            "40",
-        ]
+        grid = QUICK_GRID
         n_configs, positions = 3, out / "positions_quick.csv"
         positions.write_text("".join(BAR_POSITIONS.read_text().splitlines(True)[:4]))
     else:
-        grid = [
-            "--corner",
-            "263",
-            "-72",
-            "40",
-            "--rows",
-            "20",
-            "--cols",
-            "25",
-            "--pitch",
-            "6",
-            "--max-travel",
-            "40",
-        ]
+        grid = GRID
         n_configs, positions = 8, BAR_POSITIONS
     seeds = list(range(1, n_seeds + 1))
 
