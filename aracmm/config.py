@@ -159,7 +159,8 @@ class MotionLimits:
 class Calibration:
     """The ``[calibration]`` table ``aracmm calibrate --write`` writes: small corrections to
     the nominal arm (docs/calibration.md has the chain), with lengths in mm and angles in
-    degrees; ``joints`` is ``(6, 5)``: per joint dtheta (its zero), dd, da, dalpha, dbeta.
+    degrees; ``joints`` is ``(6, 6)``: per joint dtheta (its zero), dd, da, dalpha, dbeta and
+    play (half its backlash; absent in older files: zero).
     ``reference_*``: the reference sphere as the calibration measured it (its centre in the
     calibrated frame), for ``aracmm calibrate --rezero``; ``reference_poses``: the poses a
     re-reference repeats (each the tool rotation, row-major, and the IK branch) and
@@ -172,7 +173,7 @@ class Calibration:
 
     base_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     base_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    joints: tuple[tuple[float, ...], ...] = ((0.0,) * 5,) * 6
+    joints: tuple[tuple[float, ...], ...] = ((0.0,) * 6,) * 6  # CALIBRATION_JOINT_KEYS
     tool_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     date: str = ""
     reference_center_mm: tuple[float, float, float] | None = None
@@ -211,6 +212,7 @@ CALIBRATION_JOINT_KEYS: tuple[tuple[str, float], ...] = (
     ("da_mm", 20.0),
     ("dalpha_deg", 5.0),
     ("dbeta_deg", 5.0),
+    ("play_deg", 1.0),
 )
 #: The per-joint corrections, in the order of a ``Calibration.joints`` row.
 JOINT_TERMS: tuple[str, ...] = tuple(key for key, _ in CALIBRATION_JOINT_KEYS)

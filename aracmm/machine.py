@@ -105,6 +105,9 @@ class Machine(Protocol):
     def contact_joints(self) -> F64:
         """The joints (rad) the last :meth:`probe`'s ball centre was computed from."""
 
+    def contact_directions(self) -> F64:
+        """The direction (+1 / -1; 0 unknown) each joint was last driven in at that contact."""
+
     def recover(self) -> None:
         """Clear an alarm (after a probe error) so that motion can go on."""
 
@@ -135,10 +138,11 @@ def calibration_params(model: Any) -> Any:
     return CalibrationParams.from_dict(cal.params_dict())
 
 
-def measured_balls(model: Any, q: ArrayLike) -> F64:
+def measured_balls(model: Any, q: ArrayLike, dirs: ArrayLike | None = None) -> F64:
     """``(N, 3)`` ball centres (mm) at joints ``(N, 6)`` (rad) with the measurement model:
     ``model`` with the qualified tool, as loaded (not :func:`planning_model`'s), and its
-    calibration when it has one."""
+    calibration when it has one; ``dirs`` (``(N, 6)`` or ``(6,)``: the direction each joint
+    was last driven in, +1 / -1 / 0 unknown) takes the joints' identified play out."""
     kin = model.kinematics
     qa = np.atleast_2d(np.asarray(q, dtype=float))
     params = calibration_params(model)
@@ -146,7 +150,7 @@ def measured_balls(model: Any, q: ArrayLike) -> F64:
         return K.fk(kin, qa)[:, :3, 3].copy()
     from aracmm.calibration.model import ball
 
-    return ball(kin, params, qa)
+    return ball(kin, params, qa, dirs)
 
 
 def contact_joints(
@@ -167,16 +171,9 @@ def contact_center(
     return measured_balls(model, contact_joints(model, steps, before)[None])[0]
 
 
-def previous_step_state(plan: Any, steps: ArrayLike) -> NDArray[np.int64] | None:
-    """The step state just before the latched ``steps`` along ``plan`` (its segments stepped
-    the way the firmware's Bresenham steps them), or None when the latch is not on the plan
-    (or is its first state).
-
-    The trigger happened between that state and the latched one: the board latches the first
-    state at which the probe reads active. Taking the contact half way between the two
-    (:meth:`ArmMachine.probe`) halves the step quantization of a touch and removes its bias
-    (the latched ball is always past the contact, by up to one joint step at the tip:
-    0.1-0.2 mm for a J1 or J2 step)."""
+def _locate(plan: Any, steps: ArrayLike) -> tuple[int, int] | None:
+    """``(k, i)``: the step state ``steps`` is the ``i``-th (1-based) of ``plan``'s segment
+    ``k`` as the firmware's Bresenham steps it, or None when it is not on the plan."""
     from aracmm.link.protocol import bresenham_offsets
 
     target = np.asarray(steps, dtype=np.int64).reshape(6)
@@ -191,9 +188,58 @@ def previous_step_state(plan: Any, steps: ArrayLike) -> NDArray[np.int64] | None
             j = int(np.argmax(np.abs(d)))  # the leading joint steps at every tick
             i = abs(int(target[j] - start[j]))
             if 0 < i <= n and np.array_equal(start + bresenham_offsets(d, [i])[0], target):
-                return start + bresenham_offsets(d, [i - 1])[0]
+                return k, i
         start = end
     return None
+
+
+def drive_directions(
+    plan: Any, before: ArrayLike, steps: ArrayLike | None = None
+) -> NDArray[np.float64]:
+    """``(6,)`` the direction each joint was last driven in (+1 / -1; 0 unknown) after
+    ``plan`` ran up to the step state ``steps`` (None: to its end), the joints having been
+    driven in ``before`` until it started. A joint's steps within one segment all go one way,
+    so its direction is the sign of the last segment that stepped it (in the segment of
+    ``steps``: only if it has stepped there yet). A state not on the plan (a halt the plan
+    does not explain) leaves every joint the plan moves unknown."""
+    out = np.array(before, dtype=float).reshape(6)
+    deltas = np.asarray(plan.steps, dtype=np.int64).reshape(-1, 6)
+    if steps is None:
+        upto, part = deltas.shape[0], None
+    else:
+        at = _locate(plan, steps)
+        if at is None:
+            out[np.any(deltas != 0, axis=0)] = 0.0
+            return out
+        upto = at[0]
+        start = np.asarray(plan.start_steps, dtype=np.int64).reshape(6) + deltas[:upto].sum(0)
+        part = np.asarray(steps, dtype=np.int64).reshape(6) - start
+    for d in deltas[:upto]:
+        out = np.where(d != 0, np.sign(d), out)
+    if part is not None:
+        out = np.where(part != 0, np.sign(part), out)
+    return out
+
+
+def previous_step_state(plan: Any, steps: ArrayLike) -> NDArray[np.int64] | None:
+    """The step state just before the latched ``steps`` along ``plan`` (its segments stepped
+    the way the firmware's Bresenham steps them), or None when the latch is not on the plan
+    (or is its first state).
+
+    The trigger happened between that state and the latched one: the board latches the first
+    state at which the probe reads active. Taking the contact half way between the two
+    (:meth:`ArmMachine.probe`) halves the step quantization of a touch and removes its bias
+    (the latched ball is always past the contact, by up to one joint step at the tip:
+    0.1-0.2 mm for a J1 or J2 step)."""
+    from aracmm.link.protocol import bresenham_offsets
+
+    at = _locate(plan, steps)
+    if at is None:
+        return None
+    k, i = at
+    deltas = np.asarray(plan.steps, dtype=np.int64)
+    start = np.asarray(plan.start_steps, dtype=np.int64).reshape(6) + deltas[:k].sum(axis=0)
+    return start + bresenham_offsets(deltas[k], [i - 1])[0]
 
 
 def check_reachable(
@@ -267,8 +313,15 @@ def open_arm(port: str, model: Any, **options: Any) -> Any:
     return Arm(port, model, **options)
 
 
-def ensure_ready(arm: Any) -> None:
-    """Motors on and homed (homing only when the board is not referenced yet)."""
+def homing_directions(model: Any) -> F64:
+    """``(6,)`` the direction each joint was last driven in after homing: away from its
+    switch (homing ends with the back-off, docs/protocol.md section 10)."""
+    return np.array([-1.0 if j.home == "max" else 1.0 for j in model.joints])
+
+
+def ensure_ready(arm: Any) -> bool:
+    """Motors on and homed (homing only when the board is not referenced yet); True when it
+    homed."""
     from aracmm.link.protocol import StatusFlags
 
     st = arm.status()
@@ -277,6 +330,8 @@ def ensure_ready(arm: Any) -> None:
         st = arm.status()
     if not st.homed:
         arm.home()
+        return True
+    return False
 
 
 def leave_clear(arm: Any, *, stop: bool = False) -> None:
@@ -300,8 +355,11 @@ def machine_session(port: str, model: Any, approach: ArrayLike = DOWN) -> Iterat
 
     with open_arm(port, model) as arm:
         try:
-            ensure_ready(arm)
-            yield ArmMachine(arm, approach)
+            homed = ensure_ready(arm)
+            machine = ArmMachine(arm, approach)
+            if homed:
+                machine.dirs = homing_directions(arm.model)
+            yield machine
         except KeyboardInterrupt:
             with deferred_interrupts():
                 leave_clear(arm, stop=True)
@@ -379,6 +437,10 @@ class ArmMachine:
         self.split_searches = 0
         self.split_moves = 0
         self._contact_q: F64 | None = None
+        #: the direction each joint was last driven in (+1 / -1; 0 unknown), for the play of
+        #: a calibrated arm (:func:`drive_directions`); at the last contact, ``_contact_dirs``
+        self.dirs = np.zeros(6)
+        self._contact_dirs = np.zeros(6)
 
     def joints(self) -> F64:
         """The joints (rad) the arm's step counters say (after a probe: the latched stop)."""
@@ -403,13 +465,14 @@ class ArmMachine:
         pose[0, :3, 3] = self._nominal_target(np.asarray(target, dtype=float), pose[0, :3, :3])
         return pose
 
-    def _correction(self, q: F64) -> F64:
+    def _correction(self, q: F64, dirs: F64 | None = None) -> F64:
         """``(N, 3)`` where the calibrated arm puts the ball minus where the planning model
-        does, at joints ``(N, 6)`` (zero for an uncalibrated arm)."""
+        does, at joints ``(N, 6)`` (zero for an uncalibrated arm), the joints driven in
+        ``dirs`` (None: the middle of their play, which is what a plan can know)."""
         qa = np.atleast_2d(q)
         if not self.calibrated:
             return np.zeros((qa.shape[0], 3))
-        return measured_balls(self.arm.model, qa) - K.fk(self.kin, qa)[:, :3, 3]
+        return measured_balls(self.arm.model, qa, dirs) - K.fk(self.kin, qa)[:, :3, 3]
 
     def _nominal_target(self, target: F64, rotation: F64) -> F64:
         """The planning model's target that puts the calibrated ball at ``target`` with the
@@ -440,7 +503,7 @@ class ArmMachine:
     def position(self) -> F64:
         """The ball centre (mm) in the as-built frame (:func:`planning_model`), calibrated."""
         q = self.joints()[None]
-        return K.fk(self.kin, q)[0, :3, 3] + self._correction(q)[0]
+        return K.fk(self.kin, q)[0, :3, 3] + self._correction(q, self.dirs)[0]
 
     def _plan_short(self, target: F64, speed: float, probe: bool) -> motion.SegmentPlan:
         """The straight line, or, for a short move the planner cannot make straight (one that
@@ -502,9 +565,28 @@ class ArmMachine:
             self.move(0.5 * (here + np.asarray(target, dtype=float)), speed)
             self.move(target, speed)
             return
-        if plan.n_segments:
+        self._run(plan)
+
+    def _run(self, plan: motion.SegmentPlan) -> None:
+        if not plan.n_segments:
+            return
+        try:
             with _translated():
                 self.arm.run(plan)
+        except BaseException:
+            self._stopped_in(plan)
+            raise
+        self.dirs = drive_directions(plan, self.dirs)
+
+    def _stopped_in(self, plan: motion.SegmentPlan) -> None:
+        """After a plan stopped early: the directions up to where the board is (unknown for
+        the plan's joints when that cannot be told)."""
+        try:
+            here = self.arm.position()
+        except Exception:
+            self.dirs = drive_directions(plan, self.dirs, np.full(6, -(2**40)))
+        else:
+            self.dirs = drive_directions(plan, self.dirs, here)
 
     def probe(self, target: F64, speed: float) -> F64:
         """Search towards ``target``; the ball centre at the trigger. A search line the
@@ -527,11 +609,22 @@ class ArmMachine:
             except ProbeMissed:
                 self.arm.clear()
                 return self.probe(target, speed)
-        with _translated():
-            contact = self.arm.probe(plan)
+        try:
+            with _translated():
+                contact = self.arm.probe(plan)
+        except ProbeMissed:  # the whole search ran
+            self.dirs = drive_directions(plan, self.dirs)
+            raise
+        except BaseException:
+            self._stopped_in(plan)
+            raise
         before = previous_step_state(plan, contact.steps)
         self._contact_q = contact_joints(self.arm.model, contact.steps, before)
-        return measured_balls(self.arm.model, self._contact_q[None])[0]
+        self._contact_dirs = drive_directions(plan, self.dirs, contact.steps)
+        # the board stops within the contact's segment: later steps go the same way
+        moved = np.asarray(self.arm.position()) - np.asarray(contact.steps)
+        self.dirs = np.where(moved != 0, np.sign(moved), self._contact_dirs)
+        return measured_balls(self.arm.model, self._contact_q[None], self._contact_dirs)[0]
 
     def contact_joints(self) -> F64:
         """The joints (rad) the last contact's ball centre is computed from: half way between
@@ -539,6 +632,13 @@ class ArmMachine:
         if self._contact_q is None:
             raise MachineProbeError("no contact yet")
         return self._contact_q.copy()
+
+    def contact_directions(self) -> F64:
+        """``(6,)`` the direction each joint was last driven in at the last contact (+1 / -1;
+        0 unknown): what the play of its joints did there (:func:`drive_directions`)."""
+        if self._contact_q is None:
+            raise MachineProbeError("no contact yet")
+        return self._contact_dirs.copy()
 
     def recover(self) -> None:
         self.arm.clear()
@@ -556,10 +656,7 @@ class ArmMachine:
         angles, so J5 just passes through 0). For short hops above the part and for getting
         from anywhere (e.g. the rest pose) to the first point. ``speed`` caps the tip's mean
         speed over the hop (mm/s)."""
-        plan = self._joint_plan(target, speed, probe=False)
-        if plan.n_segments:
-            with _translated():
-                self.arm.run(plan)
+        self._run(self._joint_plan(target, speed, probe=False))
 
     def stats(self) -> dict[str, Any]:
         """The moves planned (lines, segments, joint fall-backs, split searches), the link's
@@ -652,6 +749,9 @@ class EstimatingMachine:
 
     def contact_joints(self) -> F64:
         return self.q.copy()
+
+    def contact_directions(self) -> F64:
+        return np.zeros(6)
 
     def recover(self) -> None:
         pass

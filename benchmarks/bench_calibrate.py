@@ -98,9 +98,9 @@ def calibrate(port: str, model_path: Path, plan_path: Path) -> tuple[C.Calibrati
     s = C.CalibrateSettings(model, load_plan(plan_path), model.probe.effective_tip_radius_mm)
     planned = C.plan_calibration(s)
     with machine_session(port, model) as m:
-        q, arm_time = C.measure_poses(m, s, planned)
+        q, dirs, arm_time = C.measure_poses(m, s, planned)
         true_arm = m.arm.transport.serial_port.board.true_arm  # the truth: benchmark only
-    return C.identify_calibration(s, planned, q, arm_time), true_arm
+    return C.identify_calibration(s, planned, q, arm_time, dirs), true_arm
 
 
 def ballbar_max_e(port: str, config: Path) -> float:

@@ -33,6 +33,7 @@ from aracmm.link.protocol import bresenham_offsets
 from aracmm.machine import (
     calibration_params,
     contact_center,
+    drive_directions,
     machine_session,
     previous_step_state,
 )
@@ -50,7 +51,7 @@ def _cal(**kw: object) -> Calibration:
     base = {
         "base_mm": (0.1, -0.2, 0.05),
         "base_deg": (0.01, -0.02, 0.03),
-        "joints": tuple((0.01 * i, 0.1, -0.2, 0.02, 0.03 * (i == 1)) for i in range(6)),
+        "joints": tuple((0.01 * i, 0.1, -0.2, 0.02, 0.03 * (i == 1), 0.01) for i in range(6)),
         "tool_mm": (0.05, -0.03, 0.2),
         "date": "2026-12-18T07:00:00",
         "reference_center_mm": (330.0, -20.0, 110.0),
@@ -192,6 +193,49 @@ def test_previous_step_state_follows_the_firmware_stepping() -> None:
         start = start + d
     assert checked > 100
     assert previous_step_state(plan, start + 1000) is None  # not on the plan
+
+
+def test_drive_directions_follow_the_segments() -> None:
+    """Which way each joint was driven last, up to a step state of a plan: the sign of the
+    last segment that stepped it, in the latched segment only once it has stepped there."""
+    plan = motion.SegmentPlan(
+        start_steps=np.zeros(6, dtype=np.int64),
+        steps=np.array([[5, -3, 0, 0, 2, 0], [4, 0, 0, 1, -2, 0]], dtype=np.int64),
+        duration_us=np.array([10_000, 10_000], dtype=np.int64),
+        flags=np.zeros(2, dtype=np.int64),
+    )
+    before = np.array([-1.0, 1.0, -1.0, 0.0, 1.0, 1.0])
+    assert drive_directions(plan, before).tolist() == [1, -1, -1, 1, -1, 1]
+    # one tick into the second segment: J1 and J5 have stepped there, J4 not yet (its one
+    # step comes at the second tick of four)
+    mid = np.array([5, -3, 0, 0, 2, 0]) + bresenham_offsets(plan.steps[1], [1])[0]
+    assert mid.tolist() == [6, -3, 0, 0, 1, 0]
+    assert drive_directions(plan, before, mid).tolist() == [1, -1, -1, 0, -1, 1]
+    # a state the plan does not explain: every joint it moves is unknown
+    assert drive_directions(plan, before, [99, 0, 0, 0, 0, 0]).tolist() == [0, 0, -1, 0, 0, 1]
+
+
+def test_the_machine_knows_which_way_each_joint_was_driven() -> None:
+    """On the simulator with backlash, the host's directions after every move and at every
+    contact agree with the simulated arm's own (which decide where its joints really are)."""
+    with machine_session("sim://?world=table&errors=realistic&seed=1&homing_seed=1", MODEL) as m:
+        true_arm = m.arm.transport.serial_port.board.true_arm  # the truth: tests only
+        assert np.array_equal(m.dirs, true_arm.direction)  # after homing: the back-offs
+        checked = 0
+        for k, (x, y) in enumerate([(300, 20), (260, -60), (330, 90), (280, 0)]):
+            m.travel(np.array([x, y, 60.0]), 60.0)
+            assert np.array_equal(m.dirs, true_arm.direction)
+            m.move(np.array([x + 15.0 * (-1) ** k, y - 10.0, 40.0]), 30.0)
+            assert np.array_equal(m.dirs, true_arm.direction)
+            here = m.position()
+            m.probe(here - [0.0, 0.0, 60.0], 10.0)
+            d = m.contact_directions()
+            assert np.all(np.isin(d, (-1.0, 1.0)))
+            assert np.array_equal(m.dirs, true_arm.direction)
+            checked += int(np.sum(d != d[0]) > 0)
+            m.move(m.position() + [0.0, 0.0, 5.0], 30.0)
+            assert np.array_equal(m.dirs, true_arm.direction)
+        assert checked >= 1  # the touches did drive joints both ways
 
 
 def test_a_calibrated_model_is_used_for_contacts_and_moves(tmp_path: Path) -> None:

@@ -40,7 +40,17 @@ def true_params(seed: int, *, as_built: bool = False) -> M.CalibrationParams:
     v[M.param_index("J2.dbeta")] = beta
     if as_built:
         v[M.param_index("J3.dd")] = 7.0
+    for j in range(1, 7):  # backlash: only where a test asks for it (play_deg)
+        v[M.param_index(f"J{j}.play")] = 0.0
     return M.CalibrationParams.from_vector(v)
+
+
+#: half the backlash of each joint (deg): the realistic simulated arm's (docs/simulator.md)
+PLAY_DEG = (0.01, 0.01, 0.01, 0.02, 0.02, 0.02)
+
+
+def with_play(p: M.CalibrationParams, play_deg=PLAY_DEG) -> M.CalibrationParams:
+    return p.replace(**{f"J{j + 1}.play": math.radians(v) for j, v in enumerate(play_deg)})
 
 
 def ballbar_layout() -> tuple[np.ndarray, tuple[tuple[int, int, float], ...]]:
@@ -87,9 +97,13 @@ def make_touches(
     r = M.refine_ik(KIN, true, targets, poses.joints.reshape(-1, 6))
     assert r.ok.all()
     q = r.joints
+    dirs = None
+    if true.joints[:, 5].any():  # the joints' play: the steps say q + play * dirs
+        dirs = rng.choice([-1.0, 1.0], size=q.shape)
+        q = q + true.joints[:, 5] * dirs
     if quantize:
         q = K.steps_to_angles(KIN, K.angles_to_steps(KIN, q))
-    return I.Touches(poses.touch_artefacts(), q)
+    return I.Touches(poses.touch_artefacts(), q, dirs)
 
 
 def heldout(true, params, *, volume=None, n=200, seed=5):
@@ -144,6 +158,26 @@ def test_ball_jacobian_matches_finite_differences():
             - M.ball(KIN, M.CalibrationParams.from_vector(v - e), q)
         ) / (2 * h)
     assert np.abs(jac - num).max() < 1e-5
+    # the joints' play: a turn like the zero's, by -dirs (a direction 0: no effect)
+    pp = with_play(p)
+    dirs = np.random.default_rng(2).choice([-1.0, 0.0, 1.0], size=q.shape)
+    jac = M.ball_jacobian(KIN, pp, q, dirs)
+    v = pp.vector()
+    for k in range(M.N_PARAMS):
+        e = np.zeros(M.N_PARAMS)
+        e[k] = h
+        num[:, :, k] = (
+            M.ball(KIN, M.CalibrationParams.from_vector(v + e), q, dirs)
+            - M.ball(KIN, M.CalibrationParams.from_vector(v - e), q, dirs)
+        ) / (2 * h)
+    assert np.abs(jac - num).max() < 1e-5
+    play = [M.param_index(f"J{j}.play") for j in range(1, 7)]
+    assert np.all(np.abs(jac[:, :, play]).max(axis=1)[dirs == 0] == 0.0)
+    assert np.abs(jac[:, :, play]).max() > 100.0  # mm/rad: the columns are not all zero
+    # the play puts the joint where a step count of q - play * dirs would without it
+    assert np.allclose(
+        M.ball(KIN, pp, q, dirs), M.ball(KIN, p, q - pp.joints[:, 5] * dirs), atol=1e-12
+    )
     jq = M.jacobian(KIN, p, q)
     for j in range(6):
         e = np.zeros(6)
@@ -296,6 +330,28 @@ def test_identification_meets_the_heldout_target(layout, selection, as_built):
     assert res.condition > 1 and np.all(res.std > 0)
     d = res.to_dict()
     assert d["touches"] == len(touches) and len(d["identified"]) == len(res.identified)
+
+
+def test_the_joints_play_is_identified_from_the_drive_directions(layout, selection):
+    """Touches of an arm with backlash, each joint arriving from either side: given the
+    directions, identification finds every joint's play (to a few thousandths of a degree) and
+    the model meets the geometric target; without them the play is a bias no term absorbs."""
+    centres, bars, _ = layout
+    true = with_play(true_params(14))
+    touches = make_touches(true, selection.poses, 24, noise_mm=0.004)
+    arts = I.Artefacts(np.full(len(centres), R_SPHERE), centres, bars)
+    res = I.identify(KIN, touches, arts, probe_radius_mm=R_PROBE, noise_mm=0.004)
+    play = np.degrees(res.params.joints[:, 5])
+    # J6's play turns the ball about J6's axis, which it is off by a millimetre only: weak
+    assert np.allclose(play[:5], PLAY_DEG[:5], atol=0.004), play
+    rms, mx = heldout(true, res.params)
+    assert rms <= 0.03 and mx <= 0.08, (rms, mx)
+    blind = I.Touches(touches.artefact, touches.q)  # the same touches, directions unknown
+    res0 = I.identify(
+        KIN, blind, arts, probe_radius_mm=R_PROBE, noise_mm=0.004, max_noise_factor=100.0
+    )
+    assert not res0.params.joints[:, 5].any()  # nothing to tell the play by
+    assert res0.rms_mm > 3 * res.rms_mm, (res0.rms_mm, res.rms_mm)
 
 
 def test_identification_with_step_quantization(layout):

@@ -105,6 +105,9 @@ class FakeMachine:
     def contact_joints(self):
         return np.zeros(6)
 
+    def contact_directions(self):
+        return np.zeros(6)
+
     def set_orientation(self, rotation, branch=None):
         pass
 

@@ -64,22 +64,36 @@ class CalibrationError(AracmmError):
 
 @dataclass(frozen=True)
 class Touches:
-    """Probe triggers: ``artefact`` ``(M,)`` int (index into the artefacts) and ``q`` ``(M, 6)``
-    the joint angles at each trigger (rad, from the latched step counts)."""
+    """Probe triggers: ``artefact`` ``(M,)`` int (index into the artefacts), ``q`` ``(M, 6)``
+    the joint angles at each trigger (rad, from the latched step counts) and ``dirs``
+    ``(M, 6)`` the direction each joint was last driven in then (+1, -1, 0 unknown; None: all
+    unknown), which tells the joints' play from their zeros (:mod:`aracmm.calibration.model`)."""
 
     artefact: NDArray[np.int64]
     q: F64
+    dirs: F64 | None = None
 
     def __post_init__(self) -> None:
         a = np.asarray(self.artefact, dtype=np.int64).reshape(-1)
         q = np.asarray(self.q, dtype=float).reshape(-1, 6)
         if a.shape[0] != q.shape[0]:
             raise ValueError(f"{a.shape[0]} artefact indices for {q.shape[0]} joint vectors")
+        d = np.zeros_like(q) if self.dirs is None else np.asarray(self.dirs, dtype=float)
+        d = d.reshape(-1, 6)
+        if d.shape != q.shape or not np.all(np.isin(d, (-1.0, 0.0, 1.0))):
+            raise ValueError(f"dirs must be {q.shape[0]} rows of 6 values in -1, 0, +1")
         object.__setattr__(self, "artefact", a)
         object.__setattr__(self, "q", q)
+        object.__setattr__(self, "dirs", d)
 
     def __len__(self) -> int:
         return int(self.artefact.shape[0])
+
+    def take(self, keep: ArrayLike) -> Touches:
+        """The touches selected by ``keep`` (a mask or indices)."""
+        k = np.asarray(keep)
+        assert self.dirs is not None
+        return Touches(self.artefact[k], self.q[k], self.dirs[k])
 
 
 @dataclass(frozen=True)
@@ -312,7 +326,7 @@ class _Problem:
 
     def residuals(self, x: F64) -> F64:
         params, centres, r = self.unpack(x)
-        p = M.ball(self.kin, params, self.touches.q)
+        p = M.ball(self.kin, params, self.touches.q, self.touches.dirs)
         a = self.touches.artefact
         d = np.linalg.norm(p - centres[a], axis=1) - (self.artefacts.radius_mm[a] + r)
         bars = [
@@ -324,10 +338,10 @@ class _Problem:
 
     def jacobian(self, x: F64) -> F64:
         params, centres, _ = self.unpack(x)
-        q, a = self.touches.q, self.touches.artefact
+        q, a, dirs = self.touches.q, self.touches.artefact, self.touches.dirs
         m, k, n_k = q.shape[0], self.n_params, self.artefacts.count
-        jb = M.ball_jacobian(self.kin, params, q)[:, :, self.idx]  # (m, 3, k)
-        p = M.ball(self.kin, params, q)
+        jb = M.ball_jacobian(self.kin, params, q, dirs)[:, :, self.idx]  # (m, 3, k)
+        p = M.ball(self.kin, params, q, dirs)
         u = p - centres[a]
         u /= np.linalg.norm(u, axis=1, keepdims=True)
         n_b = len(self.artefacts.bars)
@@ -356,7 +370,7 @@ class _Problem:
 
 
 def _start_centres(kin: K.Kinematics, params: M.CalibrationParams, t: Touches, n: int) -> F64:
-    p = M.ball(kin, params, t.q)
+    p = M.ball(kin, params, t.q, t.dirs)
     out = np.empty((n, 3))
     for k in range(n):
         pts = p[t.artefact == k]
@@ -516,7 +530,7 @@ def identify(
     if outliers.size:
         keep = np.ones(len(touches), dtype=bool)
         keep[outliers] = False
-        prob_in = replace(prob, touches=Touches(touches.artefact[keep], touches.q[keep]))
+        prob_in = replace(prob, touches=touches.take(keep))
     else:
         prob_in = prob
     kw = {**kw, "jac": prob_in.jacobian}  # the refit's own problem (without the outliers)
@@ -653,14 +667,16 @@ def rezero(
         v[idx] += x
         return M.CalibrationParams.from_vector(v)
 
+    q, dirs = touches.q, touches.dirs
+
     def fun(x: F64) -> F64:
-        return np.linalg.norm(M.ball(kin, unpack(x), touches.q) - c, axis=1) - rr
+        return np.linalg.norm(M.ball(kin, unpack(x), q, dirs) - c, axis=1) - rr
 
     def jac(x: F64) -> F64:
         p_ = unpack(x)
-        p = M.ball(kin, p_, touches.q)
+        p = M.ball(kin, p_, q, dirs)
         u = (p - c) / np.linalg.norm(p - c, axis=1, keepdims=True)
-        return np.einsum("mi,mik->mk", u, M.ball_jacobian(kin, p_, touches.q)[:, :, idx])
+        return np.einsum("mi,mik->mk", u, M.ball_jacobian(kin, p_, q, dirs)[:, :, idx])
 
     x0 = np.zeros(len(js))
     length = kin.characteristic_length_mm

@@ -6,8 +6,10 @@ Pure math, no I/O. Angles in radians, lengths in mm; batched (joint angles ``(N,
 
     base_T_tool(q) = B · A_1(q_1) · ... · A_6(q_6) · flange_T_tool'
     B   = Trans(tx, ty, tz) · Rz(rz) · Ry(ry) · Rx(rx)        (base correction, before J1)
-    A_i = Rz(theta_off_i + dtheta_i + q_i) · Tz(d_i + dd_i) · Tx(a_i + da_i)
+    A_i = Rz(theta_off_i + dtheta_i + q_i') · Tz(d_i + dd_i) · Tx(a_i + da_i)
           · Rx(alpha_i + dalpha_i) · Ry(dbeta_i)
+    q_i' = q_i - play_i · s_i    (backlash: s_i = +1 / -1 the direction joint i last moved in,
+                                  0 when unknown: the middle of the play)
     flange_T_tool' = the nominal tool frame with its origin (the probe's ball centre) moved by
                      ``tool`` (mm, flange frame)
 
@@ -16,9 +18,15 @@ alpha2 = 0) the common normal of standard DH is not unique, so a small tilt of J
 upper arm's y axis would need a huge change of d2; ``dbeta2`` describes that tilt with a small
 number. Elsewhere ``dbeta`` is redundant and the identification leaves it at zero.
 
-The flattened parameter vector (:data:`PARAM_NAMES`, ``P = 39``) is the base (6), the joints
-row by row (6 x 5: dtheta, dd, da, dalpha, dbeta) and the tool (3). With every parameter zero,
-:func:`fk` equals :func:`aracmm.kinematics.fk` exactly (same operations, same order).
+``play_i`` is half of joint i's backlash: its output lags the motor by that much behind the
+direction it was driven in last, so the same step count puts the joint ``2 play_i`` apart
+when reached from either side. Touches made while moving (:class:`aracmm.machine.ArmMachine`
+knows each joint's direction at a contact) tell it from the joint's zero ``dtheta_i`` when
+each joint arrives from both sides in some of them.
+
+The flattened parameter vector (:data:`PARAM_NAMES`, ``P = 45``) is the base (6), the joints
+row by row (6 x 6: dtheta, dd, da, dalpha, dbeta, play) and the tool (3). With every parameter
+zero, :func:`fk` equals :func:`aracmm.kinematics.fk` exactly (same operations, same order).
 
 IK on a calibrated model (:func:`ik`, :func:`refine_ik`): the nominal closed form gives a start
 on every branch, damped Newton on the calibrated chain takes it to ``tol_mm`` (1e-9 mm, rotation
@@ -40,7 +48,8 @@ from aracmm.kinematics.inverse import run_in_chunks
 
 F64 = NDArray[np.float64]
 
-JOINT_TERMS: tuple[str, ...] = ("dtheta", "dd", "da", "dalpha", "dbeta")
+JOINT_TERMS: tuple[str, ...] = ("dtheta", "dd", "da", "dalpha", "dbeta", "play")
+N_TERMS = len(JOINT_TERMS)
 BASE_TERMS: tuple[str, ...] = ("tx", "ty", "tz", "rx", "ry", "rz")
 TOOL_TERMS: tuple[str, ...] = ("x", "y", "z")
 #: Names of the flattened parameters, in order: ``base.tx`` .. ``J1.dtheta`` .. ``tool.z``.
@@ -52,7 +61,10 @@ PARAM_NAMES: tuple[str, ...] = (
 N_PARAMS = len(PARAM_NAMES)
 #: True where a flattened parameter is an angle (rad), False where it is a length (mm).
 IS_ANGLE: NDArray[np.bool_] = np.array(
-    [n.split(".")[1] in ("rx", "ry", "rz", "dtheta", "dalpha", "dbeta") for n in PARAM_NAMES]
+    [
+        n.split(".")[1] in ("rx", "ry", "rz", "dtheta", "dalpha", "dbeta", "play")
+        for n in PARAM_NAMES
+    ]
 )
 
 
@@ -61,17 +73,18 @@ class CalibrationParams:
     """Small corrections to the nominal arm (see the module docstring for the chain).
 
     ``base`` ``(6,)``: tx, ty, tz (mm) and rx, ry, rz (rad, fixed-axis X-Y-Z as in
-    :mod:`aracmm.transforms`), the base frame's pose in the world. ``joints`` ``(6, 5)``: per
-    joint dtheta (the joint zero, rad), dd, da (mm), dalpha, dbeta (rad). ``tool`` ``(3,)``: the
+    :mod:`aracmm.transforms`), the base frame's pose in the world. ``joints`` ``(6, 6)``: per
+    joint dtheta (the joint zero, rad), dd, da (mm), dalpha, dbeta, play (half the backlash,
+    rad). ``tool`` ``(3,)``: the
     ball centre's correction in the flange frame (mm).
     """
 
     base: F64 = field(default_factory=lambda: np.zeros(6))
-    joints: F64 = field(default_factory=lambda: np.zeros((6, 5)))
+    joints: F64 = field(default_factory=lambda: np.zeros((6, N_TERMS)))
     tool: F64 = field(default_factory=lambda: np.zeros(3))
 
     def __post_init__(self) -> None:
-        for name, shape in (("base", (6,)), ("joints", (6, 5)), ("tool", (3,))):
+        for name, shape in (("base", (6,)), ("joints", (6, N_TERMS)), ("tool", (3,))):
             v = np.array(getattr(self, name), dtype=float)
             if v.shape != shape:
                 raise ValueError(f"CalibrationParams.{name} must have shape {shape}, got {v.shape}")
@@ -87,14 +100,15 @@ class CalibrationParams:
 
     @classmethod
     def from_vector(cls, x: ArrayLike) -> CalibrationParams:
-        """From the flattened ``(39,)`` vector (order :data:`PARAM_NAMES`; mm and rad)."""
+        """From the flattened ``(45,)`` vector (order :data:`PARAM_NAMES`; mm and rad)."""
         v = np.asarray(x, dtype=float)
         if v.shape != (N_PARAMS,):
             raise ValueError(f"parameter vector must have shape ({N_PARAMS},), got {v.shape}")
-        return cls(v[:6].copy(), v[6:36].reshape(6, 5).copy(), v[36:].copy())
+        n = 6 + 6 * N_TERMS
+        return cls(v[:6].copy(), v[6:n].reshape(6, N_TERMS).copy(), v[n:].copy())
 
     def vector(self) -> F64:
-        """The flattened ``(39,)`` vector (order :data:`PARAM_NAMES`; mm and rad)."""
+        """The flattened ``(45,)`` vector (order :data:`PARAM_NAMES`; mm and rad)."""
         return np.concatenate([self.base, self.joints.ravel(), self.tool])
 
     @property
@@ -121,6 +135,7 @@ class CalibrationParams:
                     "da_mm": float(j[2]),
                     "dalpha_deg": math.degrees(j[3]),
                     "dbeta_deg": math.degrees(j[4]),
+                    "play_deg": math.degrees(j[5]),
                 }
                 for j in self.joints
             ],
@@ -133,7 +148,7 @@ class CalibrationParams:
         base = np.zeros(6)
         base[:3] = np.asarray(data.get("base_mm", [0.0, 0.0, 0.0]), dtype=float)
         base[3:] = np.radians(np.asarray(data.get("base_deg", [0.0, 0.0, 0.0]), dtype=float))
-        joints = np.zeros((6, 5))
+        joints = np.zeros((6, N_TERMS))
         rows = data.get("joints", [])
         if len(rows) not in (0, 6):
             raise ValueError(f"calibration 'joints' must list 6 joints, got {len(rows)}")
@@ -144,6 +159,7 @@ class CalibrationParams:
                 float(row.get("da_mm", 0.0)),
                 math.radians(float(row.get("dalpha_deg", 0.0))),
                 math.radians(float(row.get("dbeta_deg", 0.0))),
+                math.radians(float(row.get("play_deg", 0.0))),
             ]
         tool = np.asarray(data.get("tool_mm", [0.0, 0.0, 0.0]), dtype=float)
         return cls(base, joints, tool)
@@ -242,10 +258,25 @@ def link_transforms(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike) 
     return out
 
 
-def fk_frames(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike) -> F64:
+def driven_joints(params: CalibrationParams, q: ArrayLike, dirs: ArrayLike | None = None) -> F64:
+    """``(N, 6)`` the joints' real angles (rad) at step-count angles ``q`` ``(N, 6)`` when each
+    joint was last driven in direction ``dirs`` (``(N, 6)`` or ``(6,)``: +1, -1, or 0 when
+    unknown): ``q - play * dirs`` (the module docstring). ``dirs`` None: ``q``."""
+    qa = np.atleast_2d(np.asarray(q, dtype=float))
+    play = params.joints[:, 5]
+    if dirs is None or not play.any():
+        return qa
+    s = np.broadcast_to(np.asarray(dirs, dtype=float), qa.shape)
+    return qa - play * s
+
+
+def fk_frames(
+    kin: K.Kinematics, params: CalibrationParams, q: ArrayLike, dirs: ArrayLike | None = None
+) -> F64:
     """``(N, 8, 4, 4)`` world frames: base (after the base correction), frames 1..6 (6 is the
-    flange) and the calibrated tool frame (its origin is the ball centre)."""
-    a = link_transforms(kin, params, q)
+    flange) and the calibrated tool frame (its origin is the ball centre); ``dirs`` as in
+    :func:`driven_joints`."""
+    a = link_transforms(kin, params, driven_joints(params, q, dirs))
     n = a.shape[0]
     out = np.empty((n, 8, 4, 4))
     out[:, 0] = base_transform(params)
@@ -255,11 +286,19 @@ def fk_frames(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike) -> F64
     return out
 
 
-def fk(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike, *, tool: bool = True) -> F64:
+def fk(
+    kin: K.Kinematics,
+    params: CalibrationParams,
+    q: ArrayLike,
+    *,
+    tool: bool = True,
+    dirs: ArrayLike | None = None,
+) -> F64:
     """``(N, 4, 4)`` world_T_tool (``tool=False``: world_T_flange) of the calibrated arm at
-    ``(N, 6)`` joint angles (rad). Equal to :func:`aracmm.kinematics.fk` bit for bit when every
-    parameter is zero."""
-    a = link_transforms(kin, params, q)
+    ``(N, 6)`` joint angles (rad), each joint last driven in ``dirs`` (:func:`driven_joints`;
+    None: the step counts' angles). Equal to :func:`aracmm.kinematics.fk` bit for bit when
+    every parameter is zero."""
+    a = link_transforms(kin, params, driven_joints(params, q, dirs))
     if params.base.any():
         t = base_transform(params) @ a[:, 0]
     else:
@@ -271,19 +310,26 @@ def fk(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike, *, tool: bool
     return t
 
 
-def ball(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike) -> F64:
-    """``(N, 3)`` ball centre (mm, world frame) at ``(N, 6)`` joint angles (rad)."""
-    return fk(kin, params, q)[:, :3, 3]
+def ball(
+    kin: K.Kinematics, params: CalibrationParams, q: ArrayLike, dirs: ArrayLike | None = None
+) -> F64:
+    """``(N, 3)`` ball centre (mm, world frame) at ``(N, 6)`` joint angles (rad), each joint
+    last driven in ``dirs`` (:func:`driven_joints`)."""
+    return fk(kin, params, q, dirs=dirs)[:, :3, 3]
 
 
-def ball_jacobian(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike) -> F64:
-    """``(N, 3, 39)``: derivative of the ball centre (mm, world) w.r.t. the flattened parameters
-    (per mm or per rad, order :data:`PARAM_NAMES`), analytic.
+def ball_jacobian(
+    kin: K.Kinematics, params: CalibrationParams, q: ArrayLike, dirs: ArrayLike | None = None
+) -> F64:
+    """``(N, 3, 45)``: derivative of the ball centre (mm, world) w.r.t. the flattened parameters
+    (per mm or per rad, order :data:`PARAM_NAMES`), analytic; ``dirs`` as in :func:`ball`.
 
     Every parameter is one elementary motion of the chain: a translation along a unit axis u
-    (column u) or a rotation about an axis u through a point o (column ``u x (p - o)``).
+    (column u) or a rotation about an axis u through a point o (column ``u x (p - o)``); a
+    joint's play turns it like its zero does, by ``-dirs`` (zero where no direction is given).
     """
-    fr = fk_frames(kin, params, q)
+    qd = driven_joints(params, q, dirs)
+    fr = fk_frames(kin, params, qd)
     n = fr.shape[0]
     p = fr[:, 7, :3, 3]
     out = np.zeros((n, 3, N_PARAMS))
@@ -300,20 +346,22 @@ def ball_jacobian(kin: K.Kinematics, params: CalibrationParams, q: ArrayLike) ->
     out[:, :, 4] = np.cross(ey, rel)
     out[:, :, 5] = np.cross(ez, rel)
     del ty, tz, ry
-    th = np.atleast_2d(np.asarray(q, dtype=float)) + kin.theta_offset + params.joints[:, 0]
+    th = qd + kin.theta_offset + params.joints[:, 0]
     ct, st = np.cos(th), np.sin(th)
+    s = np.zeros_like(qd) if dirs is None else np.broadcast_to(np.asarray(dirs, float), qd.shape)
     for i in range(6):
         f, g = fr[:, i], fr[:, i + 1]
         zf, of = f[:, :3, 2], f[:, :3, 3]
         xg = ct[:, i, None] * f[:, :3, 0] + st[:, i, None] * f[:, :3, 1]
         og, yg = g[:, :3, 3], g[:, :3, 1]
-        c = 6 + 5 * i
+        c = 6 + N_TERMS * i
         out[:, :, c] = np.cross(zf, p - of)
         out[:, :, c + 1] = zf
         out[:, :, c + 2] = xg
         out[:, :, c + 3] = np.cross(xg, p - og)
         out[:, :, c + 4] = np.cross(yg, p - og)
-    out[:, :, 36:39] = fr[:, 6, :3, :3]
+        out[:, :, c + 5] = -s[:, i, None] * out[:, :, c]
+    out[:, :, N_PARAMS - 3 :] = fr[:, 6, :3, :3]
     return out
 
 

@@ -306,11 +306,13 @@ def measure_pose(
     p: PlannedPose,
     shift: F64 | None = None,
     margin: float = 0.0,
-) -> tuple[F64, F64]:
-    """The five touches of a pose: ``(5, 6)`` joints (rad) at each measuring trigger and the
-    ``(5, 3)`` ball centres there. A joint move takes the ball, turned to the pose, to its
-    point well outside the sphere on the pole; it goes in to the pole's waiting point, and
-    touches each point along its normal from there (straight chords, outside the sphere).
+) -> tuple[F64, F64, F64]:
+    """The five touches of a pose: ``(5, 6)`` joints (rad) at each measuring trigger, the
+    ``(5, 6)`` directions the joints were last driven in there (+1 / -1; 0 unknown: for their
+    play) and the ``(5, 3)`` ball centres there. A joint move takes the ball, turned to the
+    pose, to its point well outside the sphere on the pole; it goes in to the pole's waiting
+    point, and touches each point along its normal from there (straight chords, outside the
+    sphere).
     A search that finds nothing, or a contact on the way, is most likely a sphere that is not
     where the plan says: said in one line, with what to do."""
     try:
@@ -335,7 +337,7 @@ def measure_pose(
 
 def _measure_pose(
     machine: Machine, s: CalibrateSettings, p: PlannedPose, shift: F64 | None, margin: float
-) -> tuple[F64, F64]:
+) -> tuple[F64, F64, F64]:
     safe, pole, starts, ends = _route(s, p, shift, margin)
     if p.lift_mm:
         up = np.array([0.0, 0.0, p.lift_mm])
@@ -347,7 +349,7 @@ def _measure_pose(
         machine.set_orientation(p.rotation, p.branch)
         machine.travel(safe, TRAVEL_SPEED_MM_S)
     machine.move(pole, TRAVEL_SPEED_MM_S)
-    qs, balls = [], []
+    qs, dirs, balls = [], [], []
     for n, start, end in zip(p.normals, starts, ends, strict=True):
         machine.move(start, TRAVEL_SPEED_MM_S)
         try:
@@ -363,24 +365,25 @@ def _measure_pose(
             balls.append(touch(machine, end - FIND_MARGIN_MM * n, -n, s.cycle))
             start = start + FIND_MARGIN_MM * n
         qs.append(machine.contact_joints())
+        dirs.append(machine.contact_directions())
         leave(machine, start, TRAVEL_SPEED_MM_S)
         machine.move(pole, TRAVEL_SPEED_MM_S)
     machine.move(safe, TRAVEL_SPEED_MM_S)
-    return np.array(qs), np.array(balls)
+    return np.array(qs), np.array(dirs), np.array(balls)
 
 
-def _find(machine: Machine, s: CalibrateSettings, p: PlannedPose) -> tuple[F64, F64]:
+def _find(machine: Machine, s: CalibrateSettings, p: PlannedPose) -> tuple[F64, F64, F64]:
     """Where pose ``p``'s sphere is to the uncalibrated arm, minus where the plan says (mm),
-    and the joints of its touches: the pose with waiting points and searches
+    and the joints of its touches and their directions: the pose with waiting points and searches
     :data:`FIND_MARGIN_MM` longer, its five ball centres fitted (the sphere's radius known).
     For an arm whose model is millimetres off (a new hand-assembled arm), before its poses are
     measured around what was found."""
     a = s.plan.artefacts[p.artefact]
     c = np.asarray(a.center_mm, dtype=float)
-    qs, balls = measure_pose(machine, s, p, margin=FIND_MARGIN_MM)
+    qs, dirs, balls = measure_pose(machine, s, p, margin=FIND_MARGIN_MM)
     r = np.full(1, a.diameter_mm / 2.0)
     found = _fit_centres(balls, np.zeros(len(balls), dtype=np.int64), r, s.tip_radius_mm, 1)[0]
-    return np.asarray(found - c, dtype=float), qs
+    return np.asarray(found - c, dtype=float), qs, dirs
 
 
 class _Aim:
@@ -396,12 +399,14 @@ class _Aim:
         self.kin = kinematics_of(s.model)
         self.found: dict[int, tuple[F64, F64]] = {}  # artefact: (offset, find joints)
         self.q: list[F64] = []
+        self.dirs: list[F64] = []
         self.art: list[int] = []
         self.params: CM.CalibrationParams | None = None
         self.since = 0
 
-    def add(self, artefact: int, q: F64) -> None:
+    def add(self, artefact: int, q: F64, dirs: F64) -> None:
         self.q.append(q)
+        self.dirs.append(dirs)
         self.art.append(artefact)
         self.since += 1
         if self.since >= self.REFIT_EVERY:
@@ -413,7 +418,9 @@ class _Aim:
         used = sorted(set(self.art))
         index = {a: i for i, a in enumerate(used)}
         t = ident.Touches(
-            np.repeat([index[a] for a in self.art], TOUCHES_PER_POSE), np.concatenate(self.q)
+            np.repeat([index[a] for a in self.art], TOUCHES_PER_POSE),
+            np.concatenate(self.q),
+            np.concatenate(self.dirs),
         )
         bars = tuple(
             (index[b.a], index[b.b], b.length_mm)
@@ -453,35 +460,38 @@ def measure_poses(
     planned: CalibrationPlanned,
     journal: CalibrationJournal | None = None,
     progress: ProgressFn | None = None,
-) -> tuple[F64, float]:
-    """Every planned pose not in the journal: ``(joints (P, 5, 6) rad, arm time s)``."""
+) -> tuple[F64, F64, float]:
+    """Every planned pose not in the journal: ``(joints (P, 5, 6) rad, their directions
+    (P, 5, 6), arm time s)``."""
     t0 = machine.elapsed_s()
     out = np.zeros((len(planned.poses), TOUCHES_PER_POSE, 6))
+    dirs = np.zeros_like(out)
     spent = 0.0
     aim = _Aim(s) if s.find else None
     for i, p in enumerate(planned.poses):
         if journal is not None and i in journal.records:
             out[i] = journal.records[i]["q"]
+            dirs[i] = journal.records[i]["dirs"]
             spent = max(spent, journal.records[i]["elapsed_s"])
             if aim is not None:
-                aim.add(p.artefact, out[i])
+                aim.add(p.artefact, out[i], dirs[i])
             continue
         shift = None
         if aim is not None:
             if p.artefact not in aim.found:
-                offset, q_found = _find(machine, s, p)
+                offset, q_found, d_found = _find(machine, s, p)
                 aim.found[p.artefact] = (offset, q_found)
-                aim.add(p.artefact, q_found)
+                aim.add(p.artefact, q_found, d_found)
                 aim.refit()
             shift = aim.shift(p)
-        out[i] = measure_pose(machine, s, p, shift)[0]
+        out[i], dirs[i], _ = measure_pose(machine, s, p, shift)
         if aim is not None:
-            aim.add(p.artefact, out[i])
+            aim.add(p.artefact, out[i], dirs[i])
         if journal is not None:
-            journal.add(i, out[i], spent + machine.elapsed_s() - t0)
+            journal.add(i, out[i], spent + machine.elapsed_s() - t0, dirs[i])
         if progress is not None:
             progress(i + 1, len(planned.poses), s.plan.artefacts[p.artefact].name)
-    return out, spent + machine.elapsed_s() - t0
+    return out, dirs, spent + machine.elapsed_s() - t0
 
 
 # ------------------------------------------------------------------------------ identifying
@@ -566,11 +576,12 @@ class CalibrationRun:
         }
 
 
-def _touches(planned: CalibrationPlanned, q: F64, *kinds: str) -> ident.Touches:
-    """The touches of the poses of ``kinds``."""
+def _touches(planned: CalibrationPlanned, q: F64, dirs: F64 | None, *kinds: str) -> ident.Touches:
+    """The touches of the poses of ``kinds`` (``dirs``: their joints' directions, or None)."""
     sel = [i for i, p in enumerate(planned.poses) if p.kind in kinds]
     art = np.repeat([planned.poses[i].artefact for i in sel], TOUCHES_PER_POSE)
-    return ident.Touches(art, q[sel].reshape(-1, 6))
+    d = None if dirs is None else dirs[sel].reshape(-1, 6)
+    return ident.Touches(art, q[sel].reshape(-1, 6), d)
 
 
 def _residuals(
@@ -581,7 +592,7 @@ def _residuals(
     radii: F64,
     r: float,
 ) -> HeldOut:
-    d = np.linalg.norm(CM.ball(kin, params, t.q) - centres[t.artefact], axis=1)
+    d = np.linalg.norm(CM.ball(kin, params, t.q, t.dirs) - centres[t.artefact], axis=1)
     res = d - (radii[t.artefact] + r)
     return HeldOut(float(np.sqrt(np.mean(res**2))), float(np.max(np.abs(res))), len(t))
 
@@ -608,17 +619,23 @@ def _fit_centres(p: F64, artefact: NDArray[np.int64], radii: F64, r: float, n: i
 
 
 def identify_calibration(
-    s: CalibrateSettings, planned: CalibrationPlanned, q: F64, arm_time_s: float
+    s: CalibrateSettings,
+    planned: CalibrationPlanned,
+    q: F64,
+    arm_time_s: float,
+    dirs: F64 | None = None,
 ) -> CalibrationRun:
-    """Identify on the identification poses, validate on the held-out ones (pure)."""
+    """Identify on the identification poses, validate on the held-out ones (pure). ``dirs``
+    (like ``q``): the joints' directions at each touch, which make their play identifiable
+    (None: unknown, the play is not identified)."""
     kin, plan, r = kinematics_of(s.model), s.plan, s.tip_radius_mm
     art = ident.Artefacts(
         plan.radii,
         plan.centers if plan.datum else None,
         tuple((b.a, b.b, b.length_mm) for b in plan.bars),
     )
-    t_id = _touches(planned, q, "id", "reference")
-    t_ho = _touches(planned, q, "heldout")
+    t_id = _touches(planned, q, dirs, "id", "reference")
+    t_ho = _touches(planned, q, dirs, "heldout")
     res = ident.identify(
         kin, t_id, art, probe_radius_mm=r, noise_mm=TOUCH_NOISE_MM,
         fit_probe_radius=bool(plan.bars), prior_mm=PRIOR_MM,
@@ -633,8 +650,9 @@ def identify_calibration(
     # the re-reference poses' residuals with the identified model: a later --rezero repeats
     # these touches and aims at the same residuals (:func:`aracmm.calibration.identify.rezero`)
     refs = [i for i, p in enumerate(planned.poses) if p.kind == "reference"]
-    q_ref = q[refs].reshape(-1, 6)
-    res_ref = np.linalg.norm(CM.ball(kin, res.params, q_ref) - res.centres_mm[ref], axis=1)
+    t_ref = _touches(planned, q, dirs, "reference")
+    p_ref = CM.ball(kin, res.params, t_ref.q, t_ref.dirs)
+    res_ref = np.linalg.norm(p_ref - res.centres_mm[ref], axis=1)
     # with the radius the re-reference will use: the config's after --write (probe_diameter_mm)
     res_ref -= plan.radii[ref] + (res.probe_radius_mm if plan.bars else r)
     cal = Calibration(
@@ -684,15 +702,19 @@ class CalibrationCheck:
 
 
 def check_calibration(
-    s: CalibrateSettings, planned: CalibrationPlanned, q: F64, arm_time_s: float
+    s: CalibrateSettings,
+    planned: CalibrationPlanned,
+    q: F64,
+    arm_time_s: float,
+    dirs: F64 | None = None,
 ) -> CalibrationCheck:
     """How well the model as it is (its calibration, if any) explains touches it did not see."""
     from aracmm.machine import calibration_params
 
     kin, plan, r = kinematics_of(s.model), s.plan, s.tip_radius_mm
-    t = _touches(planned, q, "heldout")
+    t = _touches(planned, q, dirs, "heldout")
     params = calibration_params(s.model) or CM.CalibrationParams.nominal()
-    balls = CM.ball(kin, params, t.q)
+    balls = CM.ball(kin, params, t.q, t.dirs)
     centres = _fit_centres(balls, t.artefact, plan.radii, r, len(plan.artefacts))
     res = _residuals(kin, params, t, centres, plan.radii, r)
     return CalibrationCheck(res, centres, arm_time_s, planned.count("heldout"))
@@ -707,8 +729,8 @@ def run_calibration(
 ) -> CalibrationRun:
     """Plan (unless given), measure (journaled), identify and validate."""
     planned = planned if planned is not None else plan_calibration(s)
-    q, arm_time = measure_poses(machine, s, planned, journal, progress)
-    return identify_calibration(s, planned, q, arm_time)
+    q, dirs, arm_time = measure_poses(machine, s, planned, journal, progress)
+    return identify_calibration(s, planned, q, arm_time, dirs)
 
 
 def estimate_arm_time_s(s: CalibrateSettings, planned: CalibrationPlanned) -> float:

@@ -74,7 +74,17 @@ class CalibrationJournal:
                 raise AracmmError(f"{self.path}:{n}: damaged record") from None
             if q.shape != (TOUCHES_PER_POSE, 6) or not np.all(np.isfinite(q)):
                 raise AracmmError(f"{self.path}:{n}: damaged record (joints)")
-            self.records[i] = {"q": q, "elapsed_s": float(rec.get("elapsed_s", 0.0))}
+            try:  # journals before the joints' play was identified have none: unknown
+                dirs = np.asarray(rec.get("dirs", np.zeros((TOUCHES_PER_POSE, 6))), dtype=float)
+            except (TypeError, ValueError):
+                dirs = np.full(1, np.nan)
+            if dirs.shape != q.shape or not np.all(np.isin(dirs, (-1.0, 0.0, 1.0))):
+                raise AracmmError(f"{self.path}:{n}: damaged record (directions)")
+            self.records[i] = {
+                "q": q,
+                "dirs": dirs,
+                "elapsed_s": float(rec.get("elapsed_s", 0.0)),
+            }
 
     def _append(self, obj: dict[str, Any]) -> None:
         with open(self.path, "a", encoding="utf-8") as f:
@@ -82,8 +92,14 @@ class CalibrationJournal:
             f.flush()
             os.fsync(f.fileno())
 
-    def add(self, pose: int, q: F64, elapsed_s: float) -> None:
+    def add(self, pose: int, q: F64, elapsed_s: float, dirs: F64 | None = None) -> None:
+        d = np.zeros_like(q) if dirs is None else np.asarray(dirs, dtype=float)
         self._append(
-            {"pose": pose, "q_deg": np.degrees(q).tolist(), "elapsed_s": round(elapsed_s, 3)}
+            {
+                "pose": pose,
+                "q_deg": np.degrees(q).tolist(),
+                "dirs": d.astype(int).tolist(),
+                "elapsed_s": round(elapsed_s, 3),
+            }
         )
-        self.records[pose] = {"q": q, "elapsed_s": elapsed_s}
+        self.records[pose] = {"q": q, "dirs": d, "elapsed_s": elapsed_s}

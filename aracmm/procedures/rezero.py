@@ -106,9 +106,11 @@ def run_rezero(
     cal = s.model.calibration
     assert cal is not None and cal.reference_center_mm is not None
     assert cal.reference_diameter_mm is not None
-    q, arm_time = measure_poses(machine, s, planned, None, progress)
+    q, dirs, arm_time = measure_poses(machine, s, planned, None, progress)
     t = ident.Touches(
-        np.zeros(len(planned.poses) * TOUCHES_PER_POSE, dtype=np.int64), q.reshape(-1, 6)
+        np.zeros(len(planned.poses) * TOUCHES_PER_POSE, dtype=np.int64),
+        q.reshape(-1, 6),
+        dirs.reshape(-1, 6),
     )
     params = CM.CalibrationParams.from_dict(cal.params_dict())
     res = ident.rezero(
