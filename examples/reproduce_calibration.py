@@ -9,7 +9,7 @@ same homing for the re-reference and the measurements that follow it, as on one 
 real board). Everything runs through the command line, as a user would.
 
 Run:  python examples/reproduce_calibration.py [--preset realistic|as-built] [--seeds N]
-      [--jobs J] [--out DIR] [--docs]
+      [--first-seed S] [--jobs J] [--quick] [--out DIR] [--docs]
 The table is written to OUT/calibration_results.md (and OUT/calibration_results.json); only with
 ``--docs`` also to docs/calibration_results.md (the published figures).
 """
@@ -166,7 +166,8 @@ def report(rows: list[dict[str, Any]], preset: str, quick: bool) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="realistic", choices=("realistic", "as-built"))
-    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--seeds", type=int, default=10, help="how many arms (seeds)")
+    ap.add_argument("--first-seed", type=int, default=1, help="the first seed (default 1)")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="a smaller wing grid, 3 configurations")
     ap.add_argument("--out", type=Path, default=None, help="folder for the files (default: temp)")
@@ -175,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     out = a.out or Path(tempfile.mkdtemp(prefix="aracmm_calibration_"))
     out.mkdir(parents=True, exist_ok=True)
     grid, n_configs = (QUICK_GRID, 3) if a.quick else (GRID, 8)
-    seeds = list(range(1, a.seeds + 1))
+    seeds = list(range(a.first_seed, a.first_seed + a.seeds))
     with ThreadPoolExecutor(max_workers=max(1, a.jobs)) as pool:
         rows = list(pool.map(lambda s: one_seed(s, a.preset, out, grid, n_configs), seeds))
     text = report(rows, a.preset, a.quick)

@@ -446,3 +446,20 @@ def test_an_as_built_arm_calibrates_with_find(tmp_path: Path) -> None:
     assert d["heldout_nominal"]["rms_mm"] > 0.5
     assert d["heldout_calibrated"]["rms_mm"] < 0.08
     assert d["arm_time_s"] < 30 * 60
+
+
+def test_qualify_refuses_to_write_a_calibrated_config(tmp_path: Path) -> None:
+    """The calibration identified the ball with the arm: a qualification written into [probe]
+    would be overridden by it, so it is refused before anything moves (and the file kept)."""
+    cfg = tmp_path / "arm.toml"
+    shutil.copy(data_path("ar3.toml"), cfg)
+    write_calibration(cfg, _cal(probe_diameter_mm=3.7))
+    before, files = cfg.read_bytes(), sorted(tmp_path.iterdir())
+    args = ["qualify", "--center", "300", "0", "60", "--diameter", "25", "--config", str(cfg),
+            "--port", "sim://?world=sphere"]  # fmt: skip
+    r = CliRunner().invoke(main_group, args)
+    assert r.exit_code == 2, r.output
+    assert "calibrated" in r.output and "--no-write" in r.output
+    assert len(r.output.strip().splitlines()) == 1
+    assert cfg.read_bytes() == before
+    assert sorted(tmp_path.iterdir()) == files  # no backup either

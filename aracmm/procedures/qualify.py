@@ -72,8 +72,17 @@ class QualifySettings:
 
 def check_qualify(s: QualifySettings) -> None:
     """Every spin's 5-point route, then the sphere's pattern (:func:`check_sphere`),
-    reachable; or an error, before any motion."""
+    reachable; or an error, before any motion. A calibrated config is not written: its
+    ``[calibration]`` identified the ball's position and diameter together with the arm and
+    supersedes ``[probe]`` (docs/calibration.md), so a qualification written there would
+    change nothing, or worse, move the ball the calibration already placed."""
     sp = s.sphere
+    if s.write and getattr(sp.model, "calibration", None) is not None:
+        raise AracmmError(
+            f"{s.path}: this config is calibrated, and its [calibration] holds the probe"
+            " ball's position and diameter identified with the arm; after changing the stylus"
+            " calibrate again (aracmm calibrate), or add --no-write to only measure"
+        )
     c = np.asarray(sp.center_mm, dtype=float)
     d, r = sp.diameter_mm, sp.tip_radius_mm
     if s.spins_deg:
