@@ -120,7 +120,11 @@ def main() -> None:
     ap.add_argument(
         "--homing-seed", type=int, default=1, help="the geometric case's noise stream (sim://)"
     )
+    ap.add_argument(
+        "--plan", type=Path, default=PLAN, help="the calibration plan (default: the example's)"
+    )
     args = ap.parse_args()
+    plan = args.plan.resolve()
     tmp = Path(tempfile.mkdtemp(prefix="bench_calibrate_"))
     base = tmp / "ar3.toml"
     shutil.copy(data_path("ar3.toml"), base)
@@ -130,9 +134,9 @@ def main() -> None:
     t0 = time.perf_counter()
     world = geometric_world(tmp)
     port = f"sim://?world={world}&seed=1&homing_seed={args.homing_seed}"
-    run, true_arm = calibrate(port, base, PLAN)
+    run, true_arm = calibrate(port, base, plan)
     wall = time.perf_counter() - t0
-    volume = PL.calibrated_volume(load_plan(PLAN).centers)
+    volume = PL.calibrated_volume(load_plan(plan).centers)
     for where, vol in (("", volume), ("anywhere_", None)):
         q = measuring_configurations(kin, 200, 7, vol)
         steps = K.angles_to_steps(kin, q)
@@ -168,7 +172,7 @@ def main() -> None:
                 before = None
             figures[f"{key}ballbar_max_e_before_mm"] = None if before is None else round(before, 4)
             try:
-                run, _ = calibrate(port, base, PLAN)
+                run, _ = calibrate(port, base, plan)
             except AracmmError as exc:  # e.g. the nominal arm misses the artefacts
                 print(f"{preset}, seed 1: calibration failed: {exc}")
                 figures[f"{key}ballbar_max_e_after_mm"] = None

@@ -23,6 +23,11 @@ exact commands are listed in the results file):
 - Test C, which the paper names but does not report: the ball bar in 20 positions.
 - Fig. 7 and 8: the scanned wing next to the model, and the first and last columns' sections
   against the reference profile (PNG; needs matplotlib, the ``plot`` extra).
+- With ``--calibrated`` (about half an hour more per seed): each realistic arm calibrated
+  (``aracmm calibrate``, examples/calibration/plan.toml) and re-referenced after a homing of
+  its own (``aracmm home --rezero``), then Table 1 placed, Table 3 and the ball bar measured
+  with it; and as-built arms (the first three seeds, ``--find``): the ball bar and the placed
+  wing with the nominal and the calibrated model (docs/calibration.md).
 
 Deterministic for given seeds: the simulator runs on a virtual clock and every random term is
 seeded. ``--quick`` is the reduced run the tests use (2 seeds, an 8 x 10 grid, fewer
@@ -69,6 +74,7 @@ PAPER_TABLE2 = (  # latitude, longitude, diameter difference (mm), as printed
 )
 PAPER_TABLE3 = {120: 0.0387, 300: 0.0544, 500: 0.0712}
 SPHERE = ["--center", "300", "0", "60", "--diameter", "25"]  # configs/sim/sphere.toml
+CAL_PLAN = ROOT / "examples" / "calibration" / "plan.toml"
 POINTS = {  # configs/sim/points.toml: 10 mm spheres
     120: ["--center", "91.925", "-77.135", "250", "--diameter", "10"],
     300: ["--center", "300", "0", "160", "--diameter", "10"],
@@ -93,10 +99,11 @@ class Runner:
         return json.loads(r.stdout)
 
 
-def port(world: str, errors: str, seed: int) -> str:
+def port(world: str, errors: str, seed: int, homing: int | None = None) -> str:
     # homing_seed: the homing jitter and trigger noise repeat too (sim.port), so the run is
-    # reproducible
-    return f"sim://?world={world}&errors={errors}&seed={seed}&homing_seed={seed}"
+    # reproducible; a calibrated arm is measured after a homing of its own (1000 + seed)
+    h = seed if homing is None else homing
+    return f"sim://?world={world}&errors={errors}&seed={seed}&homing_seed={h}"
 
 
 # ------------------------------------------------------------------------------ experiments
@@ -139,13 +146,20 @@ def vertical_compensation(csv: Path, stl: Path, tip_radius: float) -> None:
 
 
 def wing_scan(
-    run: Runner, grid: list[str], world: str, seed: int, method: str, cfg: Path | None
+    run: Runner,
+    grid: list[str],
+    world: str,
+    seed: int,
+    method: str,
+    cfg: Path | None,
+    homing: int | None = None,
 ) -> dict[str, Any]:
-    """One scan and its two comparisons. method: 'aracmm' or 'paper'."""
+    """One scan and its comparisons. method: 'aracmm', 'paper' or 'calibrated' (aracmm's
+    with a calibrated config)."""
     stem = run.out / f"wing_{world}_{method}_seed{seed}"
     for old in run.out.glob(f"{stem.name}.*"):  # a previous run's outputs, journal included
         old.unlink()
-    args = ["scan", *grid, "-o", f"{stem}.stl", "--port", port("wing", world, seed)]
+    args = ["scan", *grid, "-o", f"{stem}.stl", "--port", port("wing", world, seed, homing)]
     if method == "paper":
         args += ["--single-touch", "--touch-speed", "30"]
     if cfg is not None:
@@ -187,7 +201,9 @@ def sphere_tests(run: Runner, cfg: Path | None, errors: str, tag: str) -> dict[s
     )
 
 
-def point_tests(run: Runner, cfg: Path | None, errors: str, tag: str, n: int) -> dict[int, Any]:
+def point_tests(
+    run: Runner, cfg: Path | None, errors: str, tag: str, n: int, homing: int | None = None
+) -> dict[int, Any]:
     extra = ["--config", cfg] if cfg else []
     return {
         dist: run.aracmm(
@@ -199,13 +215,20 @@ def point_tests(run: Runner, cfg: Path | None, errors: str, tag: str, n: int) ->
             str(n),
             *extra,
             "--port",
-            port("points", errors, 1),
+            port("points", errors, 1, homing),
         )
         for dist, args in POINTS.items()
     }
 
 
-def bar_test(run: Runner, cfg: Path | None, errors: str, tag: str, positions: Path) -> Any:
+def bar_test(
+    run: Runner,
+    cfg: Path | None,
+    errors: str,
+    tag: str,
+    positions: Path,
+    homing: int | None = None,
+) -> Any:
     extra = ["--config", cfg] if cfg else []
     return run.aracmm(
         f"bar_{tag}",
@@ -221,8 +244,62 @@ def bar_test(run: Runner, cfg: Path | None, errors: str, tag: str, positions: Pa
         "0.5",
         *extra,
         "--port",
-        port("ballbar", errors, 1),
+        port("ballbar", errors, 1, homing),
     )
+
+
+# ------------------------------------------------------------------------------ calibration
+
+
+def calibrate(run: Runner, seed: int, errors: str) -> Path:
+    """A config calibrated on the arm of ``seed`` (its own homing), then re-referenced after a
+    homing of its own (``homing_seed`` 1000 + seed: the one the measurements with it see, as
+    on one connection to a real board)."""
+    cfg = run.out / f"ar3_calibrated_{errors}_seed{seed}.toml"
+    shutil.copy(ROOT / "configs" / "ar3.toml", cfg)
+    journal = cfg.with_suffix(".journal.jsonl")
+    journal.unlink(missing_ok=True)
+    find = ["--find"] if errors == "as-built" else []
+    run.aracmm(f"calibrate_{errors}_{seed}", "calibrate", "--plan", CAL_PLAN, "--config", cfg,
+               "--write", "--journal", journal, *find,
+               "--port", port("calibration", errors, seed))  # fmt: skip
+    run.aracmm(f"rezero_{errors}_{seed}", "home", "--rezero", "--config", cfg,
+               "--port", port("calibration", errors, seed, 1000 + seed))  # fmt: skip
+    return cfg
+
+
+def calibrated_seed(
+    run: Runner, grid: list[str], seed: int, n_configs: int, positions: Path
+) -> dict[str, Any]:
+    """A realistic arm calibrated and re-referenced: the wing placed (every seed), the
+    single-point test and the ball bar (seed 1)."""
+    cfg = calibrate(run, seed, "realistic")
+    out: dict[str, Any] = {"wing": wing_scan(run, grid, "realistic", seed, "calibrated", cfg,
+                                             1000 + seed)}  # fmt: skip
+    if seed == 1:
+        out["table3"] = point_tests(run, cfg, "realistic", "calibrated", n_configs, 1001)
+        out["test_c"] = bar_test(run, cfg, "realistic", "calibrated", positions, 1001)
+    return out
+
+
+def as_built_seed(run: Runner, grid: list[str], seed: int, positions: Path) -> dict[str, Any]:
+    """An as-built arm: the ball bar and the placed wing with the nominal model (whose ball
+    bar misses its spheres, millimetres away: None) and calibrated (``--find``)."""
+    try:
+        bar0 = bar_test(run, None, "as-built", f"as-built_nominal_{seed}", positions, seed)
+    except SystemExit:
+        bar0 = None
+    wing0 = wing_scan(run, grid, "as-built", seed, "aracmm", None)
+    cfg = calibrate(run, seed, "as-built")
+    return {
+        "seed": seed,
+        "bar_nominal": bar0,
+        "wing_nominal": wing0,
+        "bar_calibrated": bar_test(
+            run, cfg, "as-built", f"as-built_calibrated_{seed}", positions, 1000 + seed
+        ),
+        "wing_calibrated": wing_scan(run, grid, "as-built", seed, "calibrated", cfg, 1000 + seed),
+    }
 
 
 # ---------------------------------------------------------------------------------- figures
@@ -503,6 +580,8 @@ def report(r: dict[str, Any], run: Runner, figs: list[str], img_rel: str, quick:
             f"| {label} | {b['max_abs_error']:.4f} | {b['range']:.4f} | {b['two_rms']:.4f} |"
             f" {'pass' if b['passed'] else 'fail'} |"
         )
+    if "calibrated" in r:
+        lines += calibrated_section(r)
     lines += [
         "",
         "## The commands",
@@ -523,10 +602,65 @@ def report(r: dict[str, Any], run: Runner, figs: list[str], img_rel: str, quick:
     return "\n".join(lines)
 
 
-#: The order the listed commands can run in: the qualifications make the configs the scans and
-#: tests read, the scans make what the comparisons read.
-PHASES = ("aracmm qualify ", "aracmm scan ", "aracmm chamfer ", "aracmm asme-test sphere ",
-          "aracmm asme-test point ", "aracmm asme-test volumetric ")  # fmt: skip
+def calibrated_section(r: dict[str, Any]) -> list[str]:
+    """``--calibrated``: Table 1 placed, Table 3 and the ball bar with the calibrated arms
+    beside aracmm's qualified ones, and the as-built arms before and after."""
+    c, t1 = r["calibrated"], r["table1"]
+    qual = [s["exact"]["chamfer"] for s in t1["aracmm"]]
+    cal = [s["exact"]["chamfer"] for s in c["table1"]]
+    fit = [s["icp"]["chamfer"] for s in c["table1"]]
+    lines = [
+        "",
+        "## Calibrated (`--calibrated`)",
+        "",
+        "Each realistic arm calibrated once (`aracmm calibrate --plan"
+        " examples/calibration/plan.toml --write`, its own homing), then, after a homing of its"
+        " own, re-referenced on the reference sphere (`aracmm home --rezero`) and measured:"
+        " aracmm's methods with the calibrated model instead of a qualified one"
+        " (docs/calibration.md).",
+        "",
+        "| No. | aracmm, qualified: placed | calibrated: placed | calibrated: best fit |",
+        "|---|---|---|---|",
+    ]
+    for i, row in enumerate(c["table1"]):
+        lines.append(f"| {i + 1} (seed {row['seed']}) | {_f(qual[i])} | {_f(cal[i])} |"
+                     f" {_f(fit[i])} |")  # fmt: skip
+    lines += [
+        f"| Average (min–max) | {_stats(qual)} | {_stats(cal)} | {_stats(fit)} |",
+        "",
+        "Table 3 and the ball bar (seed 1), qualified against calibrated:",
+        "",
+        "| test | realistic, qualified | realistic, calibrated |",
+        "|---|---|---|",
+    ]
+    for dist in PAPER_TABLE3:
+        q, k = r["table3"]["qualified"][str(dist)], c["table3"][str(dist)]
+        lines.append(f"| single point at {dist} mm: L_Dia | {q['l_dia']:.4f} | {k['l_dia']:.4f} |")
+    q, k = r["test_c"]["qualified"], c["test_c"]
+    lines += [
+        f"| ball bar: max \\|e\\| | {q['max_abs_error']:.4f} | {k['max_abs_error']:.4f} |",
+        "",
+        "As-built arms (a hand-assembled AR3: docs/simulator.md), calibrated with `--find`:",
+        "",
+        "| seed | ball bar max \\|e\\|: nominal | calibrated | placed wing: nominal | calibrated |",
+        "|---|---|---|---|---|",
+    ]
+    for a in c["as_built"]:
+        b0 = a["bar_nominal"]
+        b0s = "misses its spheres" if b0 is None else f"{b0['max_abs_error']:.4f}"
+        lines.append(
+            f"| {a['seed']} | {b0s} | {a['bar_calibrated']['max_abs_error']:.4f} |"
+            f" {_f(a['wing_nominal']['exact']['chamfer'])} |"
+            f" {_f(a['wing_calibrated']['exact']['chamfer'])} |"
+        )
+    return lines
+
+
+#: The order the listed commands can run in: the qualifications and calibrations make the
+#: configs the scans and tests read, the scans make what the comparisons read.
+PHASES = ("aracmm qualify ", "aracmm calibrate ", "aracmm home ", "aracmm scan ",
+          "aracmm chamfer ", "aracmm asme-test sphere ", "aracmm asme-test point ",
+          "aracmm asme-test volumetric ")  # fmt: skip
 
 
 def command_order(command: str) -> tuple[int, list[Any]]:
@@ -562,6 +696,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="the reduced run of the tests")
     ap.add_argument("--seeds", type=int, default=None, help="realistic wing scans (default 10)")
     ap.add_argument("--jobs", type=int, default=min(4, os.cpu_count() or 2))
+    ap.add_argument(
+        "--calibrated",
+        action="store_true",
+        help="also calibrate every realistic arm and three as-built ones, and measure with"
+        " them (about half an hour more per seed)",
+    )
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
     out: Path = a.out.resolve()
@@ -603,6 +743,11 @@ def main(argv: list[str] | None = None) -> int:
             submit(f"t2_{w}", sphere_tests, run, cfg, errors, w)
             submit(f"t3_{w}", point_tests, run, cfg, errors, w, n_configs)
             submit(f"tc_{w}", bar_test, run, cfg, errors, w, positions)
+        if a.calibrated:
+            for s in seeds:
+                submit(f"cal_{s}", calibrated_seed, run, grid, s, n_configs, positions)
+            for s in seeds[:3]:
+                submit(f"asb_{s}", as_built_seed, run, grid, s, positions)
         done = {k: f.result() for k, f in jobs.items()}
 
     results = {
@@ -621,6 +766,13 @@ def main(argv: list[str] | None = None) -> int:
         },
         "test_c": {w: done[f"tc_{w}"] for w in ("ideal", "nominal", "qualified")},
     }
+    if a.calibrated:
+        results["calibrated"] = {
+            "table1": [done[f"cal_{s}"]["wing"] for s in seeds],
+            "table3": {str(k): v for k, v in done["cal_1"]["table3"].items()},
+            "test_c": done["cal_1"]["test_c"],
+            "as_built": [done[f"asb_{s}"] for s in seeds[:3]],
+        }
     img = docs.parent / "img" / "results"
     first = results["table1"]["aracmm"][0]
     figs = figures(img, Path(first["mesh"]), Path(first["mesh"]).with_suffix(".csv"))
