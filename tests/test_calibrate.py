@@ -28,7 +28,7 @@ from aracmm.config import (
     parse_model,
     write_calibration,
 )
-from aracmm.errors import ConfigError
+from aracmm.errors import AracmmError, ConfigError
 from aracmm.link.protocol import bresenham_offsets
 from aracmm.machine import (
     calibration_params,
@@ -463,3 +463,25 @@ def test_qualify_refuses_to_write_a_calibrated_config(tmp_path: Path) -> None:
     assert len(r.output.strip().splitlines()) == 1
     assert cfg.read_bytes() == before
     assert sorted(tmp_path.iterdir()) == files  # no backup either
+
+
+def test_the_journal_keeps_the_drive_directions(tmp_path: Path) -> None:
+    """A resumed calibration gets back the directions each touch was made with; a journal
+    written before they were kept reads as unknown (0); damaged ones are refused."""
+    path = tmp_path / "cal.journal.jsonl"
+    rng = np.random.default_rng(5)
+    q = rng.uniform(-1.0, 1.0, (5, 6))
+    d = rng.choice([-1.0, 0.0, 1.0], (5, 6))
+    j = C.CalibrationJournal(path, "digest")
+    j.add(0, q, 12.5, d)
+    back = C.CalibrationJournal(path, "digest").records[0]
+    assert np.array_equal(back["dirs"], d) and np.allclose(back["q"], q, atol=1e-12)
+    lines = path.read_text().splitlines()
+    old = json.loads(lines[1])
+    del old["dirs"]
+    path.write_text("\n".join([lines[0], json.dumps({**old, "pose": 1})]) + "\n")
+    assert not C.CalibrationJournal(path, "digest").records[1]["dirs"].any()
+    bad = {**old, "pose": 2, "dirs": [[2, 0, 0, 0, 0, 0]] * 5}
+    path.write_text("\n".join([lines[0], json.dumps(bad), lines[1]]) + "\n")
+    with pytest.raises(AracmmError, match="directions"):
+        C.CalibrationJournal(path, "digest")
