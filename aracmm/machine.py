@@ -561,6 +561,20 @@ class ArmMachine:
             with _translated():
                 self.arm.run(plan)
 
+    def move_joints(self, q: ArrayLike, speed_fraction: float = 1.0) -> None:
+        """A joint move to the angles ``q`` (``(6,)`` rad) at ``speed_fraction`` of the joints'
+        speed limits, the probe not armed (a contact raises :class:`ProbeUnexpected`); both
+        ends are checked against the joint limits before anything is sent (jog, doctor)."""
+        target = np.asarray(q, dtype=float).reshape(6)
+        plan = motion.plan_joint_move(
+            self.model, self.joints(), target, speed_fraction=speed_fraction
+        )
+        self.lines += 1
+        self.segments += plan.n_segments
+        if plan.n_segments:
+            with _translated():
+                self.arm.run(plan)
+
     def stats(self) -> dict[str, Any]:
         """The moves planned (lines, segments, joint fall-backs, split searches), the link's
         statistics and the firmware's name."""

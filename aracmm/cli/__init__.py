@@ -18,6 +18,7 @@ from aracmm.cli import metrology as _metrology  # noqa: F401  (registers its com
 from aracmm.cli import motion as _motion  # noqa: F401  (registers its commands)
 from aracmm.cli import probe_point as _probe_point  # noqa: F401  (registers its commands)
 from aracmm.cli import scan as _scan  # noqa: F401  (registers its commands)
+from aracmm.cli import teach as _teach  # noqa: F401  (registers its commands)
 from aracmm.cli._common import AracmmGroup, main_group
 
 __all__ = ["AracmmGroup", "main", "main_group"]

@@ -61,6 +61,43 @@ def os_error_message(exc: OSError) -> str:
     return what
 
 
+#: Options that take a position ``X Y Z`` and accept a taught point ``@NAME`` instead.
+POINT_OPTIONS = ("--corner", "--center", "--at", "--to")
+
+
+def expand_taught_points(args: list[str]) -> list[str]:
+    """``args`` with every ``@NAME`` right after one of :data:`POINT_OPTIONS` (also
+    ``--corner=@NAME``) replaced by the three numbers of the taught point (from ``--points
+    FILE`` if the command line has one, else ``$ARACMM_POINTS``, else ``./aracmm-points.toml``:
+    :mod:`aracmm.procedures.points`); nothing after ``--`` is touched."""
+    if not any(a.startswith("@") or "=@" in a for a in args):
+        return args
+    from aracmm.procedures.points import resolve_point
+
+    path: str | None = None
+    for i, a in enumerate(args):
+        if a == "--":
+            break
+        if a == "--points" and i + 1 < len(args):
+            path = args[i + 1]
+        elif a.startswith("--points="):
+            path = a.split("=", 1)[1]
+    out: list[str] = []
+    for i, a in enumerate(args):
+        if a == "--":
+            out += args[i:]
+            break
+        prev = args[i - 1] if i else ""
+        opt, eq, value = a.partition("=")
+        if a.startswith("@") and prev in POINT_OPTIONS:
+            out += [repr(v) for v in resolve_point(a[1:], path)]
+        elif eq and opt in POINT_OPTIONS and value.startswith("@"):
+            out += [opt, *(repr(v) for v in resolve_point(value[1:], path))]
+        else:
+            out.append(a)
+    return out
+
+
 class AracmmGroup(click.Group):
     """Every failure a user can cause as ``aracmm: <message>`` on stderr and exit code 2:
     :class:`AracmmError`, click's usage errors, OS errors (a full disk, a read-only folder),
@@ -77,6 +114,11 @@ class AracmmGroup(click.Group):
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, False, **kwargs)
         code = 0
+        try:
+            args = expand_taught_points(list(sys.argv[1:] if args is None else args))
+        except AracmmError as exc:
+            click.echo(f"aracmm: {exc}", err=True)
+            sys.exit(2)
         try:
             with interrupts_as_keyboard():
                 rv = super().main(args, prog_name, complete_var, False, **kwargs)

@@ -1,4 +1,5 @@
-"""``aracmm move``: plan a straight line (or a joint move) and print the plan."""
+"""``aracmm move``: move the probe tip on a straight line (or a joint move), or, with
+``--dry-run``, plan it and print the plan (:mod:`aracmm.procedures.move` makes the move)."""
 
 from __future__ import annotations
 
@@ -13,13 +14,11 @@ from aracmm import motion as M
 from aracmm import transforms as tf
 from aracmm.cli._common import FINITE, NUMBERS, echo_json, main_group, usage_error
 from aracmm.cli.kin import DOWN, config_option
+from aracmm.cli.link import port_option
 from aracmm.config import load_model
 from aracmm.errors import UnreachableError
-
-NO_LINK = (
-    "only --dry-run is available: aracmm move plans, it does not drive the arm yet; add "
-    "--dry-run to print the plan without moving anything"
-)
+from aracmm.machine import machine_session
+from aracmm.procedures import move as MV
 
 
 @main_group.command(
@@ -40,7 +39,8 @@ NO_LINK = (
     type=FINITE,
     default=None,
     metavar="J1..J6",
-    help="Start joint angles (deg). Default: the rest pose.",
+    help="Start joint angles of a --dry-run (deg). Default: the rest pose. (On the arm the move"
+    " starts where the arm is.)",
 )
 @click.option("--joint", is_flag=True, help="Joint-interpolated move (travel) instead of a line.")
 @click.option(
@@ -48,23 +48,30 @@ NO_LINK = (
     type=FINITE,
     default=None,
     metavar="MM_S",
-    help="Tip speed along the line (mm/s). Default: motion.tool_max_speed_mm_s.",
+    help="Tip speed along the line (mm/s). Default: 60 on the arm, motion.tool_max_speed_mm_s"
+    " for a --dry-run's plan.",
 )
 @click.option(
     "--tolerance",
     type=FINITE,
     default=None,
     metavar="MM",
-    help="Largest deviation from the line (mm). Default: motion.line_tolerance_mm.",
+    help="Largest deviation from the line (mm; --dry-run only). Default: motion.line_tolerance_mm.",
 )
-@click.option("--probe", is_flag=True, help="Arm the probe on every segment.")
+@click.option(
+    "--probe",
+    is_flag=True,
+    help="A probe search: PROBE segments, the move ends at the first contact (or at the target"
+    " without one). Without it the probe still watches: a contact stops the arm.",
+)
 @click.option("--segments", "show_segments", is_flag=True, help="List every segment too.")
 @click.option(
     "--dry-run",
     is_flag=True,
-    help="Plan and print, move nothing (required: move only plans for now).",
+    help="Plan and print, move nothing (no port is opened).",
 )
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@port_option
 @config_option
 def move_cmd(
     pose: tuple[float, ...],
@@ -77,26 +84,36 @@ def move_cmd(
     show_segments: bool,
     dry_run: bool,
     as_json: bool,
+    port: str,
     config_path: str | None,
 ) -> None:
-    """Plan a straight line of the probe tip to X Y Z [RX RY RZ] as timed joint-step segments.
+    """Move the probe tip to X Y Z [RX RY RZ] (or @NAME, a taught point): a straight line, or a
+    joint move with --joint; --dry-run plans it and prints the plan instead.
+
+    On the arm: the target's reach is checked before the port is opened, the whole path (reach,
+    joint limits, singularities, IK branch jumps) before anything is sent; the board is homed
+    first if it is not. A line starts where the arm is and keeps the tool's orientation (give
+    RX RY RZ only with --joint, or equal to the arm's); a joint move ends with the probe
+    pointing down (or at RX RY RZ). The probe watches every move: a contact stops the arm at
+    once, and the command says where the tip stopped, clears the board and exits with code 2.
+
+    The dry run plans a straight line of the probe tip to X Y Z [RX RY RZ] as timed joint-step
+    segments.
 
     Prints the number of segments, the duration, the largest planned deviation from the line,
     the step-quantization error (the arm's resolution, reported apart) and the peak joint
     speeds. The line keeps the start's IK branch and is refused, with where and why, if any
     pose on it is out of reach, outside the joint limits or too close to a singularity. The
     rest pose is nearly an elbow singularity (the arm straight up, J3 = 1.05 deg), so no line
-    starts there: travel with --joint first, or give --from. It only plans for now: --dry-run
-    is required.
+    starts there: travel with --joint first, or give --from.
 
     \b
     Examples:
+      aracmm move --to 300 0 120 --joint
       aracmm move --to 300 0 150 --joint --dry-run
       aracmm move --from 0 -57.5 128.7 0 18.8 0 --to 350 50 150 --dry-run
       aracmm move --from 0 -57.5 128.7 0 18.8 0 --to 300 0 60 --probe --speed 10 --dry-run --json
     """
-    if not dry_run:
-        raise usage_error(NO_LINK)
     if not to_flag:
         raise usage_error("give the target as --to X Y Z [RX RY RZ] (mm, deg)")
     if len(pose) not in (3, 6):
@@ -106,6 +123,9 @@ def move_cmd(
     if joint and (speed is not None or tolerance is not None):
         raise usage_error("--speed and --tolerance apply to lines, not to --joint moves")
     model = load_model(config_path)
+    if not dry_run:
+        _move_on_arm(model, pose, joint, speed, tolerance, probe, from_deg, as_json, port)
+        return
     kin = model.kinematics
     if from_deg is None:
         q0 = kin.q_rest.copy()
@@ -138,6 +158,55 @@ def move_cmd(
             )
         raise
     _print_plan(model, plan, q0, target, estimate, joint, show_segments, as_json)
+
+
+def _move_on_arm(
+    model: Any,
+    pose: tuple[float, ...],
+    joint: bool,
+    speed: float | None,
+    tolerance: float | None,
+    probe: bool,
+    from_deg: tuple[float, ...] | None,
+    as_json: bool,
+    port: str,
+) -> None:
+    if from_deg is not None:
+        raise usage_error("--from is for --dry-run: on the arm the move starts where the arm is")
+    if tolerance is not None:
+        raise usage_error("--tolerance is for --dry-run (on the arm: motion.line_tolerance_mm)")
+    if probe and joint:
+        raise usage_error("--probe searches along a line: not with --joint")
+    if speed is not None and speed <= 0:
+        raise usage_error("--speed must be positive")
+    rotation = None
+    if len(pose) == 6:
+        rot = tf.pose(np.zeros(3), np.radians(np.array(pose[3:])))[0, :3, :3]
+        rotation = tuple(tuple(float(v) for v in row) for row in rot)
+    settings = MV.MoveSettings(
+        (pose[0], pose[1], pose[2]),
+        rotation,
+        joint=joint,
+        speed=MV.TRAVEL_SPEED_MM_S if speed is None else speed,
+        search=probe,
+    )
+    MV.check_move(model, settings)
+    with machine_session(port, model) as machine:
+        result = MV.run_move(machine, model, settings)
+    if as_json:
+        echo_json(result.to_dict())
+        return
+    x, y, z = result.xyz_mm
+    what = {
+        "arrived": "arrived",
+        "contact": "probe contact",
+        "no_contact": "no contact: reached the target",
+    }[result.outcome]
+    click.echo(
+        f"{what}: tip at X {x:.3f} Y {y:.3f} Z {z:.3f} mm; joints "
+        + " ".join(f"{v:.3f}" for v in result.joints_deg)
+        + " deg"
+    )
 
 
 def _print_plan(

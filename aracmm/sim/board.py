@@ -40,7 +40,11 @@ true joints, as on a real open-loop arm.
 Homing (section 10) is computed in closed form per joint (distances and rates of the five
 phases, :func:`aracmm.sim.homing.plan_homing`), not step by step. ``broken_switches`` /
 ``stuck_switches`` (joint masks) make a switch never / always read active, to provoke
-HOMING_FAILED.
+HOMING_FAILED. ``stuck_probe`` makes the probe input read active all the time (a stuck stylus, an
+unwired probe on an active-low input): no edge ever comes, so every search starts
+PROBE_ALREADY_TRIGGERED and no collision is ever seen. ``board_config`` starts the board
+configured with that configuration (as if an earlier session with another arm model had loaded
+it; a reset forgets it, as the firmware does).
 """
 
 from __future__ import annotations
@@ -112,6 +116,9 @@ class SimBoard(SegmentExecution):
         broken_switches: int = 0,
         stuck_switches: int = 0,
         homing_seed: int | None = None,
+        stuck_probe: bool = False,
+        board_config: P.BoardConfig | None = None,
+        estop: bool = False,
     ) -> None:
         if not 1 <= queue_size <= 255:
             raise ValueError("queue_size must be 1..255")
@@ -133,17 +140,25 @@ class SimBoard(SegmentExecution):
         self.dedup_window = dedup_window
         self.broken_switches = broken_switches
         self.stuck_switches = stuck_switches
+        self.stuck_probe = bool(stuck_probe)
         self.max_steps = np.array([j.steps_over_range for j in model.joints], dtype=np.int64)
         self.home_max = np.array([j.home == "max" for j in model.joints])
         self.stats = BoardStats()
         self.out: list[bytes] = []
         self.now_us = 0.0
-        self.estop = False  # the E-stop input (tests set it)
+        self.estop = False  # the E-stop input (tests set it; ``estop``: active from the start)
         # the physical arm starts at rest; the counters start at 0 (unreferenced)
         rest = K.angles_to_steps(self.kin, self.kin.q_rest[None])[0]
         self.pos = np.zeros(6, dtype=np.int64)
         self.offset = -rest  # counters - true motor position
         self._boot(boot_id, reset_cause)
+        if board_config is not None:
+            self.parts[:] = board_config.parts()
+            self.cfg = board_config
+            self.config_hash = board_config.hash()
+            self.configured = True
+        if estop:
+            self.set_estop(True)
 
     # ---------------------------------------------------------------- boot and reset
 
@@ -277,7 +292,10 @@ class SimBoard(SegmentExecution):
         return int(sum(1 << j for j in range(6) if a[j]))
 
     def probe_active(self) -> bool:
-        """The probe input: the ball of the current trigger radius touches something."""
+        """The probe input: the ball of the current trigger radius touches something (always,
+        with ``stuck_probe``)."""
+        if self.stuck_probe:
+            return True
         key = (
             self.pos.tobytes(),
             self.true_arm.lost.tobytes(),

@@ -330,6 +330,9 @@ class SegmentExecution:
         (counters ``start``), ``centers[k]`` its k-th step state. Returns ``(k, code)``: the
         event happens on reaching state k (0: before the run moves)."""
         contact = self.world.contact
+        if getattr(self, "stuck_probe", False):  # the input never changes: no edge, ever
+            self.la_run = (probe, self.r_tip, None, segs[-1].chain)
+            return None if (not probe or cont) else (0, Code.PROBE_ALREADY_TRIGGERED)
         if probe:
             if cont and self.la_run is not None:
                 radius, run_dir = self.la_run[1], self.la_run[2]

@@ -20,6 +20,10 @@ URL parameters (all optional)::
     queue=N rx_window=N per_frame=N     board limits advertised in HELLO_REPLY
     broken_switch=J3  a limit switch that never triggers (HOMING_FAILED); stuck_switch=J3 one
                       that is always active; several joints: J2,J5
+    stuck_probe=1     the probe input reads active all the time (stuck stylus, unwired probe)
+    estop=1           the E-stop input is active from the start
+    board_config=PATH the board starts configured for this arm model (as if an earlier session
+                      with another model had configured it): a config mismatch
     faults (see :class:`Faults`): drop=P corrupt=P delay_ms=MS reset_after_s=S lose_after_s=S
                       fault_seed=N
 
@@ -41,6 +45,7 @@ from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
 from aracmm.config import data_path, load_model
 from aracmm.errors import AracmmError
+from aracmm.link.protocol import BoardConfig
 from aracmm.sim.board import SimBoard
 from aracmm.sim.world import load_world
 
@@ -232,6 +237,9 @@ class SimOptions:
     per_frame: int = 4
     broken_switches: int = 0
     stuck_switches: int = 0
+    stuck_probe: bool = False
+    estop: bool = False
+    board_config: str | None = None
     faults: Faults = field(default_factory=Faults)
 
 
@@ -292,6 +300,10 @@ def parse_sim_url(url: str) -> SimOptions:
             opts.broken_switches = _joint_mask(v, key)
         elif key == "stuck_switch":
             opts.stuck_switches = _joint_mask(v, key)
+        elif key in ("stuck_probe", "estop"):
+            setattr(opts, key, bool(integer(0, 1)))
+        elif key == "board_config":
+            opts.board_config = v
         elif key in ("drop", "corrupt"):
             fault_kw[key] = num(0.0, 1.0)
         elif key == "delay_ms":
@@ -305,7 +317,8 @@ def parse_sim_url(url: str) -> SimOptions:
         else:
             raise SimPortError(
                 f"sim:// has no parameter {key!r}; known: world, errors, seed, homing_seed, config,"
-                " queue, rx_window, per_frame, broken_switch, stuck_switch, drop, corrupt,"
+                " queue, rx_window, per_frame, broken_switch, stuck_switch, stuck_probe, estop,"
+                " board_config, drop, corrupt,"
                 " delay_ms, reset_after_s, lose_after_s, fault_seed"
             )
     opts.faults = Faults(**fault_kw)  # type: ignore[arg-type]
@@ -336,6 +349,11 @@ def make_link(opts: SimOptions) -> SimLink:
         broken_switches=opts.broken_switches,
         stuck_switches=opts.stuck_switches,
         homing_seed=opts.homing_seed,
+        stuck_probe=opts.stuck_probe,
+        estop=opts.estop,
+        board_config=None
+        if opts.board_config is None
+        else BoardConfig.from_model(load_model(opts.board_config)),
     )
     return SimLink(board, opts.faults)
 
