@@ -12,6 +12,7 @@ from aracmm.cli import calibrate as _calibrate  # noqa: F401  (registers its com
 from aracmm.cli import compare as _compare  # noqa: F401  (registers its commands)
 from aracmm.cli import firmware as _firmware  # noqa: F401  (registers its commands)
 from aracmm.cli import fit as _fit  # noqa: F401  (registers its commands)
+from aracmm.cli import jog as _jog  # noqa: F401  (registers its commands)
 from aracmm.cli import kin as _kin  # noqa: F401  (registers its commands)
 from aracmm.cli import link as _link  # noqa: F401  (registers its commands)
 from aracmm.cli import metrology as _metrology  # noqa: F401  (registers its commands)
