@@ -67,21 +67,13 @@ POINT_OPTIONS = ("--corner", "--center", "--at", "--to")
 
 def expand_taught_points(args: list[str]) -> list[str]:
     """``args`` with every ``@NAME`` right after one of :data:`POINT_OPTIONS` (also
-    ``--corner=@NAME``) replaced by the three numbers of the taught point (from ``--points
-    FILE`` if the command line has one, else ``$ARACMM_POINTS``, else ``./aracmm-points.toml``:
-    :mod:`aracmm.procedures.points`); nothing after ``--`` is touched."""
+    ``--corner=@NAME``) replaced by the three numbers of the point taught as NAME in the points
+    file (``$ARACMM_POINTS``, else ``./aracmm-points.toml``: :mod:`aracmm.procedures.points`);
+    nothing after ``--`` is touched."""
     if not any(a.startswith("@") or "=@" in a for a in args):
         return args
     from aracmm.procedures.points import resolve_point
 
-    path: str | None = None
-    for i, a in enumerate(args):
-        if a == "--":
-            break
-        if a == "--points" and i + 1 < len(args):
-            path = args[i + 1]
-        elif a.startswith("--points="):
-            path = a.split("=", 1)[1]
     out: list[str] = []
     for i, a in enumerate(args):
         if a == "--":
@@ -90,9 +82,9 @@ def expand_taught_points(args: list[str]) -> list[str]:
         prev = args[i - 1] if i else ""
         opt, eq, value = a.partition("=")
         if a.startswith("@") and prev in POINT_OPTIONS:
-            out += [repr(v) for v in resolve_point(a[1:], path)]
+            out += [repr(v) for v in resolve_point(a[1:])]
         elif eq and opt in POINT_OPTIONS and value.startswith("@"):
-            out += [opt, *(repr(v) for v in resolve_point(value[1:], path))]
+            out += [opt, *(repr(v) for v in resolve_point(value[1:]))]
         else:
             out.append(a)
     return out

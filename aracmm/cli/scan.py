@@ -56,7 +56,8 @@ class _Progress:
     nargs=3,
     type=FINITE,
     metavar="X Y Z",
-    help="The first grid point (mm); its Z is where approaches start.",
+    help="The first grid point (mm), or @NAME: a point taught with aracmm teach; its Z is"
+    " where approaches start.",
 )
 @click.option("--rows", type=int, help="Points along each column (along +X).")
 @click.option("--cols", type=int, help="Number of columns (along +Y).")

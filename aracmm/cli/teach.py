@@ -97,7 +97,8 @@ def teach_cmd(
     stands for its X Y Z after --corner, --center, --at and move --to.
 
     The points file (TOML) is ./aracmm-points.toml unless --points or $ARACMM_POINTS say
-    otherwise; other points in it are kept; a NAME already taught is refused unless --force.
+    otherwise (@NAME is looked up in $ARACMM_POINTS, else ./aracmm-points.toml); other points
+    in it are kept; a NAME already taught is refused unless --force.
     Moves nothing; the board must be homed. Jog to the place first (aracmm jog, aracmm move).
 
     Example: aracmm teach corner --points corner-points.toml --force
@@ -113,4 +114,5 @@ def teach_cmd(
     x, y, z = result.point.xyz_mm
     again = " (replaced the point taught before)" if result.replaced is not None else ""
     click.echo(f"taught {name}: X {x:.3f} Y {y:.3f} Z {z:.3f} mm in {path}{again}")
-    click.echo(f"use it as @{name}, e.g. aracmm scan --corner @{name} ...")
+    env = "" if path == PT.points_path() else f" with {PT.POINTS_ENV}={path}"
+    click.echo(f"use it as @{name}{env}, e.g. aracmm scan --corner @{name} ...")
