@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from aracmm.cli import calibrate as _calibrate  # noqa: F401  (registers its commands)
 from aracmm.cli import compare as _compare  # noqa: F401  (registers its commands)
+from aracmm.cli import doctor as _doctor  # noqa: F401  (registers its commands)
 from aracmm.cli import firmware as _firmware  # noqa: F401  (registers its commands)
 from aracmm.cli import fit as _fit  # noqa: F401  (registers its commands)
 from aracmm.cli import jog as _jog  # noqa: F401  (registers its commands)
