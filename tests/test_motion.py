@@ -714,8 +714,8 @@ def test_cli_move_dry_run_json_matches_the_library():
 
 def test_cli_move_errors_are_one_line_exit_2():
     runner = CliRunner()
-    res = runner.invoke(main_group, ["move", "--to", "300", "0", "150", "--joint"])
-    assert res.exit_code == 2 and "only --dry-run is available" in res.output
+    res = runner.invoke(main_group, ["move", "--to", "300", "0", "150", "--from", *"000000"])
+    assert res.exit_code == 2 and "--from is for --dry-run" in res.output
     res = runner.invoke(main_group, ["move", "--to", "300", "0", "150", "--dry-run"])
     assert res.exit_code == 2 and "move refused" in res.output and "--joint" in res.output
     assert len(res.output.strip().splitlines()) == 1

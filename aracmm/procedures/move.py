@@ -118,7 +118,7 @@ def run_move(machine: Machine, model: Any, settings: MoveSettings) -> MoveResult
         else:
             if rot is not None:
                 now = K.fk(model.kinematics, machine.joints()[None])[0, :3, :3]
-                turn = float(np.degrees(tf.rotation_angle_between(now, rot)))
+                turn = float(np.degrees(tf.rotation_angle_between(now[None], rot[None]))[0])
                 if turn > ORIENTATION_TOLERANCE_DEG:
                     raise AracmmError(
                         f"a line keeps the tool's orientation, and the target turns it by"
