@@ -72,6 +72,7 @@ HELP_CHECK_ONLY = {
     "home": "hardware (a Mega on /dev/ttyACM0)",
     "status": "hardware (a Mega on /dev/ttyACM0)",
     "sim": "manual (serves until interrupted)",
+    "teach": "hardware (a homed board that stays homed between commands: a pty or a Mega)",
 }
 #: The order the help examples run in (files made by one are read by another); then the rest.
 HELP_FIRST = ("config show", "config check", "scan")

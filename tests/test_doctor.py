@@ -46,7 +46,7 @@ def test_a_sound_installation_passes_every_check() -> None:
     ("fault", "check", "words", "fix"),
     [
         ("broken_switch=J3", "homing J3", "never triggered", "check the switch, its cable"),
-        ("stuck_switch=J2", "switch J2", "reads active now", "check that switch and its wiring"),
+        ("stuck_switch=J2", "switch J2", "reads active now", "check its cable, connector and pin"),
         ("stuck_probe=1", "probe", "reads triggered with the stylus free", "free the stylus"),
         ("estop=1", "e-stop", "E-stop input is active", "release the E-stop"),
     ],

@@ -186,10 +186,10 @@ def diagnose(snap: BoardSnapshot, model: Any) -> list[Finding]:
                     f"switch {name}",
                     "fail" if not snap.homed else "warn",
                     f"{name}'s limit switch reads active now: either {name} sits on its"
-                    f" {end} switch, or the switch is stuck (or wired normally-closed"
-                    " against the configuration)",
-                    f"if {name} is off its switch: check that switch and its wiring (it"
-                    " must open when released); homing cannot start on a stuck one",
+                    f" {end} switch, or its circuit is open: a broken wire or connector (AR3"
+                    " switches are normally closed to GND, open when hit), a stuck switch",
+                    f"if {name} is off its switch: check its cable, connector and pin"
+                    f" ({name} limit input, docs/firmware.md); homing cannot start on it",
                 )
             )
         elif ever >> j & 1:
@@ -217,9 +217,10 @@ def diagnose(snap: BoardSnapshot, model: Any) -> list[Finding]:
                 "probe",
                 "fail",
                 "the probe input reads triggered with the stylus free: a stuck stylus, an"
-                " unwired probe, or the probe's polarity reversed",
-                "free the stylus and check the probe cable; a normally-closed probe needs"
-                " PROBE_ACTIVE_LOW set the other way (docs/firmware.md)",
+                " unplugged or broken probe cable (the probe is normally closed: open reads"
+                " triggered), or the wrong polarity",
+                "free the stylus, check the probe cable and its connector on D2; a normally"
+                " open probe needs the PROBE_ACTIVE_LOW flag (docs/firmware.md)",
             )
         )
     elif any(snap.probe):
@@ -386,13 +387,14 @@ def run_direction_check(
 #: What a failed homing phase (protocol section 10) means for the switch, and its fix.
 HOMING_PHASES = {
     1: (
-        "the switch stayed active while the joint moved away from it: the switch is stuck,"
-        " or wired normally-closed against the configuration",
+        "the switch stayed active while the joint moved away from it: a stuck switch or an"
+        " open circuit (a broken wire reads hit on the AR3's normally closed switches)",
         "check that switch: it must read inactive when released (`aracmm status` shows it)",
     ),
     2: (
-        "the switch never triggered within the homing travel: the switch is broken or"
-        " unwired, on the wrong pin, or the joint turns away from it",
+        "the switch never triggered within the homing travel: a broken switch (contacts"
+        " welded or shorted), the wrong pin, a normally open switch where the configuration"
+        " expects a normally closed one, or the joint turns away from it",
         "check the switch, its cable and its pin (docs/first-run.md, wiring), and the"
         " direction check",
     ),
