@@ -6,11 +6,13 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from aracmm.cli import main_group
 from aracmm.config import data_path
+from aracmm.link.protocol import StatusFlags
 
 ANSWERS = ["--directions", "yyyyyy", "--at-rest", "--json"]
 
@@ -115,3 +117,21 @@ def test_a_port_that_is_not_there_is_a_finding() -> None:
     assert code == 1
     bad = failures(out)
     assert list(bad) == ["port"] and "dialout" in bad["port"]["fix"]
+
+
+def test_the_stuck_probe_fault_of_the_simulator() -> None:
+    """A stuck probe reads active at rest, makes every search start already triggered, and
+    never sees a collision (its input never changes)."""
+    from aracmm.config import load_model
+    from aracmm.machine import ArmMachine, ProbeAlreadyTriggered, ensure_ready, open_arm
+
+    with open_arm("sim://?world=wing&stuck_probe=1", load_model()) as arm:
+        ensure_ready(arm)
+        m = ArmMachine(arm)
+        m.travel(np.array([300.0, 0.0, 40.0]), 60.0)
+        assert arm.status().flags & StatusFlags.PROBE
+        with pytest.raises(ProbeAlreadyTriggered):
+            m.probe(np.array([300.0, 0.0, 0.0]), 5.0)
+        m.recover()
+        m.move(np.array([300.0, 0.0, 5.0]), 20.0)  # through the wing: no edge, no halt
+        assert arm.port.board.tip_now()[2] == pytest.approx(5.0, abs=0.15)

@@ -26,12 +26,15 @@ pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="pseudo-terminal
 
 #: a guard against a hung child, not a timing assertion
 GUARD_S = 120.0
+#: the simulator on the pty runs when the host has been quiet this long (s): longer than the
+#: default 1 ms, so that a host slowed down by a loaded machine still keeps the queue fed
+IDLE_S = 0.02
 TIP = re.compile(r"tip\s+X\s+(-?[\d.]+)\s+Y\s+(-?[\d.]+)\s+Z\s+(-?[\d.]+)")
 
 
 @pytest.fixture
 def sim() -> Iterator[PtyServer]:
-    server = PtyServer(make_link(parse_sim_url("sim://?world=wing")))
+    server = PtyServer(make_link(parse_sim_url("sim://?world=wing")), idle_s=IDLE_S)
     server.start()
     yield server
     server.stop()
@@ -121,10 +124,21 @@ def test_a_10_mm_jog_moves_the_tip_10_mm_and_q_leaves_the_board_idle(sim: PtySer
     before = board.tip_now().copy()
     jog.key("r", r"last\s+\+Z \(tool\) 10 mm")
     np.testing.assert_allclose(board.tip_now() - before, [0.0, 0.0, -10.0], atol=0.1)
+    # continuous motion: three repeats of a held key are three chunks of 0.25 s at 10 mm/s,
+    # and the arm stops when the repeats stop
+    jog.key("m", r"mode joint")
+    jog.key("m", r"mode base")
+    jog.key("c", r"continuous on")
+    before = board.tip_now().copy()
+    jog.key("www", r"last\s+\+Y 2.5 mm")
+    jog.key(",", r"speed level 1")  # a key after the repeats: every chunk was done before it
+    # (each chunk aims from the last one's aim: no error adds up; two or four chunks would be
+    # 2.5 mm off)
+    np.testing.assert_allclose(board.tip_now() - before, [0.0, 7.5, 0.0], atol=0.1)
     tail = jog.quit()
     assert "board IDLE" in tail
     assert board.state is State.IDLE and not board.queue and board.enabled
-    np.testing.assert_allclose(board.tip_now() - true0, [10.0, -10.0, -10.0], atol=0.15)
+    np.testing.assert_allclose(board.tip_now() - true0, [10.0, -2.5, -10.0], atol=0.1)
 
 
 def test_a_jog_into_the_part_stops_at_the_contact_and_reports_it(sim: PtyServer) -> None:

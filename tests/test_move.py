@@ -30,6 +30,9 @@ from aracmm.sim.pty import PtyServer
 
 MODEL = load_model()
 GUARD_S = 300.0  # a guard against a hung child, not a timing assertion
+#: the simulator on the pty runs when the host has been quiet this long (s): longer than the
+#: default 1 ms, so that a host slowed down by a loaded machine still keeps the queue fed
+IDLE_S = 0.02
 
 
 @pytest.fixture
@@ -102,7 +105,7 @@ def test_a_probe_search_ends_at_the_contact_or_at_the_target(machine: ArmMachine
 
 
 def test_the_command_moves_and_reports_a_contact() -> None:
-    server = PtyServer(make_link(parse_sim_url("sim://?world=wing")))
+    server = PtyServer(make_link(parse_sim_url("sim://?world=wing")), idle_s=IDLE_S)
     server.start()
     try:
 

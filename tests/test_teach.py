@@ -20,11 +20,14 @@ from aracmm.sim.port import make_link, parse_sim_url
 from aracmm.sim.pty import PtyServer
 
 GUARD_S = 300.0  # a guard against a hung child, not a timing assertion
+#: the simulator on the pty runs when the host has been quiet this long (s): longer than the
+#: default 1 ms, so that a host slowed down by a loaded machine still keeps the queue fed
+IDLE_S = 0.02
 
 
 @pytest.fixture
 def sim() -> Iterator[PtyServer]:
-    server = PtyServer(make_link(parse_sim_url("sim://?world=wing")))
+    server = PtyServer(make_link(parse_sim_url("sim://?world=wing")), idle_s=IDLE_S)
     server.start()
     yield server
     server.stop()

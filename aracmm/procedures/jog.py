@@ -46,6 +46,8 @@ JOINT_FRACTIONS = (0.02, 0.1, 0.3, 0.6)
 MODES = ("base", "tool", "joint")
 #: One chunk of continuous motion lasts this long at the speed level (s).
 CHUNK_S = 0.25
+#: A Cartesian step starts from the last one's aim if the tip is this close to it (mm).
+AIM_MM = 0.5
 
 #: Cartesian keys: (axis, sign); in joint mode the X pair moves the selected joint.
 AXIS_KEYS: dict[str, tuple[int, int]] = {
@@ -117,6 +119,9 @@ class Jogger:
     model: Any
     state: JogState = field(default_factory=JogState)
     events: list[JogEvent] = field(default_factory=list)
+    #: where the last Cartesian step aimed: the next one starts from there (while the tip is
+    #: within :data:`AIM_MM` of it), so that steps do not add up their step-quantization errors
+    aim: F64 | None = None
 
     # ------------------------------------------------------------------ readout
 
@@ -201,6 +206,8 @@ class Jogger:
         q = self.machine.joints()
         pose = K.fk(self.model.kinematics, q[None])[0]
         here = self.machine.position()
+        if self.aim is not None and float(np.linalg.norm(self.aim - here)) <= AIM_MM:
+            here = self.aim
         direction = np.eye(3)[axis] if s.mode == "base" else pose[:3, axis]
         target = here + sign * dist * direction
         name = f"{'+' if sign > 0 else '-'}{'XYZ'[axis]}{' (tool)' if s.mode == 'tool' else ''}"
@@ -215,7 +222,9 @@ class Jogger:
             )
         except AracmmError as exc:
             return JogEvent("refused", f"{what} refused, nothing moved: {exc}")
-        return self._move(what, lambda: self.machine.move(target, s.speed_mm_s))
+        ev = self._move(what, lambda: self.machine.move(target, s.speed_mm_s))
+        self.aim = target if ev.kind == "moved" else None
+        return ev
 
     def _jog_joint(self, sign: int, chunk: bool) -> JogEvent:
         s = self.state
@@ -234,6 +243,7 @@ class Jogger:
                 f"{what} refused, nothing moved: J{j + 1} would be at {t:.2f} deg, outside its"
                 f" limits {lo:g}..{hi:g} deg",
             )
+        self.aim = None
         return self._move(what, lambda: self.machine.move_joints(target, s.joint_fraction))
 
     def _move(self, what: str, move: Any) -> JogEvent:
