@@ -112,7 +112,7 @@ def test_a_10_mm_jog_moves_the_tip_10_mm_and_q_leaves_the_board_idle(sim: PtySer
     jog = JogSession(sim.path)
     screen0 = jog.screen_tip(jog.read_until(r"last\s+ready"))
     jog.key("]", r"step 10 mm")
-    after = jog.key("d", r"last\s+\+X 10 mm")
+    after = jog.key("\x1b[C", r"last\s+\+X 10 mm")  # the right arrow
     screen1 = jog.screen_tip(after)
     # the true tip (the simulated arm, ideal world) went 10 mm along +X, to a step's resolution
     np.testing.assert_allclose(board.tip_now() - true0, [10.0, 0.0, 0.0], atol=0.1)
@@ -237,3 +237,12 @@ def test_keys_change_the_settings_within_their_ranges() -> None:
     assert jog.press("q").kind == "quit"
     screen = "\n".join(jog.screen())
     assert "J4 selected" in screen and "continuous on" in screen and "q: quit" in screen
+
+
+def test_keys_and_escape_sequences_are_split() -> None:
+    from aracmm.cli.jog import _partial_escape, split_keys
+
+    assert split_keys("\x1b[Ad\x1b[5~\x1bOB[\x1b") == ["up", "d", "pgup", "down", "[", "q"]
+    assert split_keys("\x04") == ["q"]
+    assert _partial_escape(b"d\x1b") and _partial_escape(b"\x1b[") and _partial_escape(b"\x1b[6")
+    assert not _partial_escape(b"\x1b[B") and not _partial_escape(b"dd")

@@ -54,6 +54,15 @@ def split_keys(text: str) -> list[str]:
     return keys
 
 
+def _partial_escape(data: bytes) -> bool:
+    """``data`` ends inside an escape sequence (``ESC``, ``ESC [``, ``ESC [ 5`` ...)."""
+    i = data.rfind(b"\x1b")
+    if i < 0:
+        return False
+    tail = data[i:].decode("latin-1")
+    return any(seq.startswith(tail) and seq != tail for seq in ESCAPES)
+
+
 class Terminal:
     """Keys from a terminal in cbreak mode (restored at the end); the screen redrawn."""
 
@@ -84,6 +93,12 @@ class Terminal:
         data = os.read(self.fd, 256)
         if not data:
             return ["q"]  # end of input
+        # an escape sequence cut between two reads: wait briefly for its end (a lone Esc quits)
+        while _partial_escape(data) and select.select([self.fd], [], [], 0.05)[0]:
+            more = os.read(self.fd, 256)
+            if not more:
+                break
+            data += more
         return split_keys(data.decode("utf-8", "replace"))
 
     @staticmethod
