@@ -668,9 +668,7 @@ class ArmMachine:
         )
         self.lines += 1
         self.segments += plan.n_segments
-        if plan.n_segments:
-            with _translated():
-                self.arm.run(plan)
+        self._run(plan)
 
     def stats(self) -> dict[str, Any]:
         """The moves planned (lines, segments, joint fall-backs, split searches), the link's
