@@ -11,6 +11,7 @@ import dataclasses
 import itertools
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -765,3 +766,39 @@ def test_a_long_line_cruises_at_the_speed_asked():
     assert plan.peak_tool_speed_mm_s > 0.99 * 40.0
     ramps = 40.0 / MODEL.motion.tool_max_accel_mm_s2  # accelerating and braking, s
     assert plan.total_duration_s < 200.0 / 40.0 + ramps + 0.1
+
+
+def test_line_that_must_flip_the_wrist_near_the_singularity_is_refused_where_it_happens():
+    """A line passing 0.1 mm beside the wrist singularity whose probe tilts about its y axis:
+    J5 passes within 1e-4 rad of zero, so J4 and J6 must swing by degrees over less than a
+    micrometre of the line; splitting cannot make that follow the tolerance. Refused as a
+    singularity at the place (J5 near zero there, on the line), naming the joint and the
+    turn; the same line tilting about the probe's own axis (J6 alone) or its x axis plans."""
+    from aracmm.motion.line import Line
+
+    z_sing = _wrist_singular_z(300.0)
+    q0 = start_at((294, -0.1, z_sing))
+    target = down((306, 0.1, z_sing))
+    target[:3, :3] = target[:3, :3] @ tf.rot_y(math.radians(10.0))
+    with pytest.raises(M.MoveRefusedError) as info:
+        M.plan_line(MODEL, q0, target, speed_mm_s=20.0)
+    e = info.value
+    m = re.search(
+        r"too close to the wrist singularity: J(\d) would have to turn ([\d.]+) deg within "
+        r"([\d.e+-]+) mm",
+        str(e),
+    )
+    assert m, str(e)
+    assert e.kind == "singularity" and e.joint == int(m.group(1)) and e.joint in (4, 6)
+    assert 1.0 <= float(m.group(2)) < 180.0
+    assert 0.0 < float(m.group(3)) < 1e-3  # a failing segment shorter than a micrometre
+    line = Line.between(K.fk(KIN, q0[None])[0], target)
+    assert np.allclose(e.xyz_mm, line.positions(e.fraction)[0], atol=1e-9)
+    assert 0.0 < e.fraction < 1.0
+    q = K.ik(KIN, line.poses([e.fraction]), near=q0).joints[0]
+    assert abs(q[4]) < 1e-3  # J5 near zero: the wrist is singular there
+    for rot in (tf.rot_z(math.radians(10.0)), tf.rot_x(math.radians(10.0))):
+        t = down((306, 0.1, z_sing))
+        t[:3, :3] = t[:3, :3] @ rot
+        plan = M.plan_line(MODEL, q0, t, speed_mm_s=20.0)
+        check_plan(plan, q0, t, tool_speed=20.0)

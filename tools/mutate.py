@@ -78,7 +78,8 @@ MODULES: dict[str, tuple[list[str], list[str]]] = {
             "aracmm/calibration/plan.py",
             "aracmm/calibration/planfile.py",
         ],
-        ["tests/test_calibration_math.py", "tests/test_calibration_mutants.py"],
+        # the fast file first: with -x most mutants fail there in seconds
+        ["tests/test_calibration_mutants.py", "tests/test_calibration_math.py"],
     ),
 }
 
