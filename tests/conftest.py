@@ -63,10 +63,21 @@ def _open_sim(params: dict[str, Any], kw: dict[str, Any]) -> tuple[Arm, Any, Cal
     return arm, arm.port.link, arm.close  # type: ignore[attr-defined]
 
 
+#: Reply timeout (s) of the boards served by another thread or process (see _open_simavr).
+LOADED_REPLY_TIMEOUT_S = 2.0
+#: URL parameters that lose, delay or corrupt frames: their tests rely on the reply timeout
+_LINK_FAULTS = {"drop", "corrupt", "delay_ms", "lose_after_s", "reset_after_s"}
+
+
 def _open_pty(params: dict[str, Any], kw: dict[str, Any]) -> tuple[Arm, Any, Callable[[], None]]:
     link = make_link(parse_sim_url(_url(params)))
     server = PtyServer(link)
     path = server.start()
+    if not set(params) & _LINK_FAULTS:
+        # the simulator serves from a thread of this process, behind the GIL and a loaded
+        # machine's scheduler: without injected faults a reply is late, never lost (see
+        # _open_simavr); the fault tests keep the 100 ms default their timing is made for
+        kw.setdefault("reply_timeout_s", LOADED_REPLY_TIMEOUT_S)
     port = serial.Serial(path, 115200, timeout=0.01)
     try:
         arm = Arm(port, **kw)
@@ -115,6 +126,13 @@ def _open_simavr(params: dict[str, Any], kw: dict[str, Any]) -> tuple[Arm, Any, 
         pytest.skip(f"simulator-only parameters {sim_only} (no world or faults in simavr)")
     board = SimavrBoard(home_switches=True)
     board.__enter__()
+    # The rig is a process of its own that a loaded machine deschedules for a second at a time
+    # (round trips of 1.25 s measured at a load of 7 on two cores, where the board answers in
+    # 10 ms otherwise): with the 100 ms default, five resends of one frame ran out while the
+    # board was merely behind (LinkTimeoutError in the middle of a test). The line itself
+    # loses nothing and no simavr test injects faults, so a reply timeout only a hang
+    # reaches costs nothing.
+    kw.setdefault("reply_timeout_s", LOADED_REPLY_TIMEOUT_S)
     try:
         port = serial.Serial(board.port, 115200, timeout=0.01)
         arm = Arm(port, **kw)

@@ -80,6 +80,19 @@ def build(quiet: bool = True) -> Path:
     return ELF
 
 
+_built: Path | None = None
+
+
+def _build_once() -> Path:
+    """:func:`build` once per process: the sources do not change during a test run, and
+    even an up-to-date ``make`` of the Arduino core takes a second on a loaded machine, for
+    every board a test starts."""
+    global _built
+    if _built is None:
+        _built = build()
+    return _built
+
+
 class RigError(RuntimeError):
     pass
 
@@ -131,7 +144,7 @@ class SimavrBoard:
 
     def start(self) -> None:
         if self.build_first:
-            build()
+            _build_once()
         args = [str(RIG), str(self.elf)]
         if self.realtime:
             args.append("--realtime")

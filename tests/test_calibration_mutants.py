@@ -555,8 +555,8 @@ def test_touches_and_artefacts_are_checked():
     for bar in ((0, 0, 1.0), (0, 3, 1.0), (-1, 1, 1.0)):
         with pytest.raises(ValueError, match="two different spheres"):
             I.Artefacts(np.ones(3), None, (bar,))
-    a = I.Artefacts(np.ones(3), None, ((0, 2, 5),))
-    assert a.count == 3 and a.bars == ((0, 2, 5.0),)
+    a = I.Artefacts(np.ones(3), None, ((0, 2, 5), (2, 0, 6)))
+    assert a.count == 3 and a.bars == ((0, 2, 5.0), (2, 0, 6.0))
 
 
 def test_parameter_scales():

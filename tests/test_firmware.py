@@ -89,7 +89,7 @@ class Link:
             else:
                 time.sleep(0.0005)
 
-    def reply(self, seq: int, timeout: float = 5.0) -> P.Message:
+    def reply(self, seq: int, timeout: float = 60.0) -> P.Message:  # a hang's bound
         end = time.monotonic() + timeout
         while True:
             for k, (s, m) in enumerate(self.replies):
@@ -122,7 +122,7 @@ class Link:
         return r
 
     def event(
-        self, kind: type, timeout: float = 10.0, pred: Callable[[Any], bool] | None = None
+        self, kind: type, timeout: float = 60.0, pred: Callable[[Any], bool] | None = None
     ) -> Any:
         end = time.monotonic() + timeout
         while True:
@@ -155,7 +155,7 @@ class Link:
         assert isinstance(r, P.PositionReply)
         return r
 
-    def wait_state(self, state: State, timeout: float = 10.0) -> P.StatusReply:
+    def wait_state(self, state: State, timeout: float = 60.0) -> P.StatusReply:
         end = time.monotonic() + timeout
         while True:
             st = self.status()
@@ -251,7 +251,7 @@ def rt_board() -> Iterator[SimavrBoard]:
 @pytest.fixture
 def rt_link(rt_board: SimavrBoard) -> Iterator[Link]:
     lk = Link(rt_board.port)
-    lk.event(P.Boot, timeout=5)
+    lk.event(P.Boot, timeout=HANG_S)
     yield lk
     lk.close()
 
@@ -259,7 +259,7 @@ def rt_link(rt_board: SimavrBoard) -> Iterator[Link]:
 @pytest.fixture
 def link(board: SimavrBoard) -> Iterator[Link]:
     lk = Link(board.port)
-    lk.event(P.Boot, timeout=5)
+    lk.event(P.Boot, timeout=HANG_S)
     yield lk
     lk.close()
 
@@ -441,7 +441,7 @@ def test_bad_frames(link: Link) -> None:
     bad = bytearray(P.encode(P.QueryStatus(), 1))
     bad[-2] ^= 0x01  # damage the CRC's high byte
     link.write(bytes(bad))
-    nak = link.event(P.Nak, timeout=5)
+    nak = link.event(P.Nak, timeout=HANG_S)
     assert (nak.expected, nak.reason) == (1, Code.BAD_CRC)
     # at most one NAK per expected value: a second bad frame is silent
     link.write(bytes(bad))
@@ -454,14 +454,14 @@ def test_bad_frames(link: Link) -> None:
     assert isinstance(a, P.Ack) and (a.code, a.detail) == (Code.BAD_LENGTH, 16)
     # garbage between frames, invalid escape, LEN > 64
     link.write(b"\x7e\x01\x02\x03\x7e")
-    nak = link.event(P.Nak, timeout=5)
+    nak = link.event(P.Nak, timeout=HANG_S)
     assert (nak.expected, nak.reason) == (4, Code.BAD_FRAME)
     link.seq = 4
     st = link.status()
     assert st.crc_errors == 2 and st.frame_errors == 1
     # AHEAD: a lost frame
     link.write(P.encode(P.QueryStatus(), 9))
-    nak = link.event(P.Nak, timeout=5)
+    nak = link.event(P.Nak, timeout=HANG_S)
     assert (nak.expected, nak.reason) == (5, Code.OUT_OF_ORDER)
     assert link.status().status.rx_count == link.tx_count
 
@@ -713,7 +713,7 @@ def test_homing(board: SimavrBoard, link: Link) -> None:
         board.limit_above(j, 300)
     a = link.ok(P.Home.sequence(0x01, 0x3E))
     assert a.status.state == State.HOMING
-    ev = link.event(P.HomedEvent, timeout=30)
+    ev = link.event(P.HomedEvent, timeout=HANG_S)
     assert ev.referenced == 0x3F and ev.status.state == State.IDLE
     assert ev.status.flags & StatusFlags.HOMED
     pos = link.position().steps
@@ -779,7 +779,7 @@ def test_limit_debounce(rt_board: SimavrBoard, rt_link: Link) -> None:
     for _ in range(3):
         board.limit_glitch(5, 16 * 1500)  # 1.5 ms
         wait_sim(board, 0.01)
-    link.event(P.Progress, timeout=10, pred=lambda e: e.status.state == State.IDLE)
+    link.event(P.Progress, timeout=HANG_S, pred=lambda e: e.status.state == State.IDLE)
     assert moved(board, before)[4] == 1800
     assert not [e for e in link.events if isinstance(e, P.AlarmEvent)]
     before = board.steps()
@@ -854,7 +854,7 @@ def test_full_speed_stream() -> None:
     with SimavrBoard(realtime=True) as board:
         lk = Link(board.port)
         try:
-            lk.event(P.Boot, timeout=5)
+            lk.event(P.Boot, timeout=HANG_S)
             lk.ready()
             rng = np.random.default_rng(5)
             n = 400
@@ -864,7 +864,7 @@ def test_full_speed_stream() -> None:
             fl = np.zeros(n, dtype=np.int64)
             before = board.steps()
             assert lk.stream(steps, dur, fl) == n // 4
-            lk.event(P.Progress, timeout=20, pred=lambda e: e.status.done == n)
+            lk.event(P.Progress, timeout=HANG_S, pred=lambda e: e.status.done == n)
             assert not [e for e in lk.events if isinstance(e, P.Nak | P.AlarmEvent)]
             assert moved(board, before) == list(steps.sum(axis=0))
             st = lk.status()
@@ -880,13 +880,13 @@ def test_home_switches_fixture() -> None:
     with SimavrBoard(home_switches=True) as board:
         lk = Link(board.port)
         try:
-            lk.event(P.Boot, timeout=5)
+            lk.event(P.Boot, timeout=HANG_S)
             lk.hello()
             cfg = make_config()
             lk.configure(cfg)
             lk.ok(P.Enable(True, cfg.hash()))
             lk.ok(P.Home.sequence(0x3F))
-            lk.event(P.HomedEvent, timeout=30)
+            lk.event(P.HomedEvent, timeout=HANG_S)
             pos = lk.position().steps
             rig = board.steps()
             home = [0, 0, MAX_STEPS, 0, 0, MAX_STEPS]

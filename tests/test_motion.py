@@ -797,8 +797,46 @@ def test_line_that_must_flip_the_wrist_near_the_singularity_is_refused_where_it_
     assert 0.0 < e.fraction < 1.0
     q = K.ik(KIN, line.poses([e.fraction]), near=q0).joints[0]
     assert abs(q[4]) < 1e-3  # J5 near zero: the wrist is singular there
+    # the turn quoted is the joint's own over that stretch of the line (IK at both ends; the
+    # stretch is printed to 2 digits)
+    u1 = e.fraction + float(m.group(3)) / line.length_mm
+    q1 = K.ik(KIN, line.poses([u1]), near=q).joints[0]
+    turn = np.degrees(np.abs(q1 - q))
+    assert turn[e.joint - 1] >= (1 - 1e-6) * turn.max()  # the joint named turns the most
+    assert float(m.group(2)) == pytest.approx(turn[e.joint - 1], rel=0.15)
     for rot in (tf.rot_z(math.radians(10.0)), tf.rot_x(math.radians(10.0))):
         t = down((306, 0.1, z_sing))
         t[:3, :3] = t[:3, :3] @ rot
         plan = M.plan_line(MODEL, q0, t, speed_mm_s=20.0)
         check_plan(plan, q0, t, tool_speed=20.0)
+
+
+def test_a_line_split_into_thousands_that_still_fails_is_refused_at_its_first_failure():
+    """The same wrist flip cut uniformly every 2.5 um (4800 segments, none "tiny"): past 4000
+    samples splitting further is not tried; refused at the first segment that fails, with the
+    turn that segment needs (IK at its ends), the segment before it within the joint step."""
+    from aracmm.motion.line import Line
+
+    z_sing = _wrist_singular_z(300.0)
+    q0 = start_at((294, -0.1, z_sing))
+    target = down((306, 0.1, z_sing))
+    target[:3, :3] = target[:3, :3] @ tf.rot_y(math.radians(10.0))
+    with pytest.raises(M.MoveRefusedError) as info:
+        M.plan_line(
+            MODEL, q0, target, speed_mm_s=20.0, segmentation="uniform", uniform_mm=0.0025,
+            uniform_deg=10.0,
+        )  # fmt: skip
+    e = info.value
+    m = re.search(r"J(\d) would have to turn ([\d.]+) deg within ([\d.e+-]+) mm", str(e))
+    assert m and e.kind == "singularity" and e.joint == int(m.group(1)), str(e)
+    line = Line.between(K.fk(KIN, q0[None])[0], target)
+    du = float(m.group(3)) / line.length_mm
+    assert du * line.length_mm == pytest.approx(0.0025, rel=0.01)  # a uniform segment
+    q = K.ik(KIN, line.poses([e.fraction]), near=q0).joints[0]
+    after = K.ik(KIN, line.poses([e.fraction + du]), near=q).joints[0]
+    before = K.ik(KIN, line.poses([e.fraction - du]), near=q).joints[0]
+    step = MODEL.motion.max_joint_step_deg
+    turn = np.degrees(np.abs(after - q))
+    assert float(m.group(2)) == pytest.approx(turn[e.joint - 1], rel=0.15)
+    assert turn.max() > step  # this segment fails ...
+    assert np.degrees(np.abs(q - before)).max() < step  # ... the one before it does not
