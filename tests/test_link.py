@@ -567,7 +567,10 @@ def test_delayed_replies_are_resent_and_late_ones_ignored(transport):
     arm.ping()
     arm.ping()
     assert arm.stats.timeouts >= 1 and arm.stats.resends >= 1
-    for _ in range(30):
+    # the first copy's reply comes after the resend's: wait for it (a state, not a time; the
+    # bound only a hang reaches)
+    end = time.monotonic() + 60.0
+    while arm.stats.late_replies == 0 and time.monotonic() < end:
         arm.transport.pump()
     assert arm.stats.late_replies >= 1
     assert arm.status().state is State.IDLE
