@@ -381,8 +381,7 @@ def run_blocks(blocks: list[Block], scratch: Path, timeout_s: float = 900) -> li
                              check_command(cmd.text, prelude, scratch, env)]  # fmt: skip
                 continue
             script = "set -eo pipefail\n" + "\n".join(prelude) + "\n" + cmd.text + "\n"
-            r = subprocess.run(["bash", "-c", script], cwd=scratch, env=env,
-                               capture_output=True, text=True, timeout=timeout_s)  # fmt: skip
+            r = _run_once(script, cmd.text, scratch, env, timeout_s)
             exp = expects.get(k)
             want = int(exp.checks.get("exit", "0")) if exp else 0
             if r.returncode != want:
@@ -397,6 +396,68 @@ def run_blocks(blocks: list[Block], scratch: Path, timeout_s: float = 900) -> li
                 failures += [Failure(f"{block.source}:{exp.line}", w)
                              for w in check_expect(exp, r.stdout, scratch)]  # fmt: skip
     return failures
+
+
+#: Results of the commands that changed no file, by (script, the content of the files they
+#: name): the same command on the same inputs in another document (or help text) is not run
+#: again (:func:`_run_once`).
+_RESULTS: dict[tuple[str, tuple[tuple[str, str], ...]], subprocess.CompletedProcess[str]] = {}
+
+
+def _run_once(
+    script: str, text: str, scratch: Path, env: dict[str, str], timeout_s: float
+) -> subprocess.CompletedProcess[str]:
+    """Run one command line; a line already run on the same input files that wrote nothing
+    gives its recorded result instead. Lines with ``$`` (variables: paths outside what the key
+    sees) are always run."""
+    key = None
+    if "$" not in text:
+        inputs = _named_files(text, scratch)
+        if inputs is not None:
+            key = (script, inputs)
+            if key in _RESULTS:
+                return _RESULTS[key]
+    before = _tree(scratch) if key is not None else None
+    r = subprocess.run(["bash", "-c", script], cwd=scratch, env=env,
+                       capture_output=True, text=True, timeout=timeout_s)  # fmt: skip
+    if key is not None and _tree(scratch) == before:
+        _RESULTS[key] = r
+    return r
+
+
+def _named_files(text: str, scratch: Path) -> tuple[tuple[str, str], ...] | None:
+    """(name, sha256) of every word of ``text`` (or ``--opt=VALUE``'s value) that names a
+    file in ``scratch``, and of the scratch's config files; None when the line does not split
+    into words."""
+    import hashlib
+
+    try:
+        words = shlex.split(text, comments=True)
+    except ValueError:
+        return None
+    # the config files are read without being named (a qualification written into them
+    # changes later results)
+    out = [
+        (str(f.relative_to(scratch)), hashlib.sha256(f.read_bytes()).hexdigest())
+        for f in sorted((scratch / "configs").rglob("*"))
+        if f.is_file()
+    ]
+    for w in words:
+        for name in {w, w.partition("=")[2]} - {""}:
+            path = scratch / name
+            if path.is_file():
+                out.append((name, hashlib.sha256(path.read_bytes()).hexdigest()))
+    return tuple(sorted(out))
+
+
+def _tree(folder: Path) -> dict[str, tuple[int, int]]:
+    """Every file under ``folder``: (size, mtime in ns), to tell whether a command wrote."""
+    out = {}
+    for dirpath, _, names in os.walk(folder):
+        for n in names:
+            st = os.stat(os.path.join(dirpath, n))
+            out[os.path.join(dirpath, n)] = (st.st_size, st.st_mtime_ns)
+    return out
 
 
 def _tail(text: str, n: int = 6) -> str:

@@ -239,6 +239,12 @@ def test_refine_ik_error_is_position_plus_rotation_at_the_characteristic_length(
     r = M.refine_ik(KIN, p, poses, start)
     assert r.ok.all() and np.all(r.error_mm <= 1e-9)
     assert np.allclose(M.fk(KIN, p, r.joints), poses, atol=1e-9)
+    # a start a turn away on J1, J4 and J6 reaches the same pose: the joints come back
+    # wrapped into each joint's window [wrap_low, wrap_low + 2 pi)
+    turned = q + 2 * math.pi * np.array([1, 0, 0, -1, 0, 1])
+    rw = M.refine_ik(KIN, p, poses, turned)
+    assert rw.ok.all() and np.allclose(rw.joints, q, atol=1e-9)
+    assert np.all((rw.joints >= KIN.wrap_low) & (rw.joints < KIN.wrap_low + 2 * math.pi))
     # flange poses with tool=False; one pose as (4, 4)
     fl = M.fk(KIN, p, q, tool=False)
     rf = M.refine_ik(KIN, p, fl[0], start[0], tool=False)
@@ -801,6 +807,8 @@ def test_pose_selection_is_greedy_d_optimal_by_brute_force(cands, sel):
     # forced first picks and the min_per_artefact policy
     forced = PL.select_poses(KIN, cands, 8, first=[3, 2], min_per_artefact=0, names=names)
     assert forced.index[:2].tolist() == [3, 2] and len(forced.poses) == 8
+    single = PL.select_poses(KIN, cands, 1, min_per_artefact=0, names=names)
+    assert len(single.poses) == 1 and single.log_det.shape == (1,)
     lone = PL.select_poses(KIN, cands, 4, min_per_artefact=1, names=names)
     assert sorted(lone.poses.artefact.tolist()) == [0, 1, 2, 3]
     for bad in (0, len(cands) + 1):

@@ -131,12 +131,25 @@ def test_virtual_clock_and_bresenham_steps():
     n = 500
     steps = np.tile([[7, 3, -5, 0, 2, -1]], (n, 1))
     plan = motion.SegmentPlan(start, steps, np.full(n, 20_000), np.zeros(n, np.uint8))
+    # the clock also runs with the wall clock while nothing moves (before the first segment
+    # is queued, after the last): that part, however long a loaded host takes, is counted
+    # apart
+    waited = [0.0]
+    idle = board.idle
+
+    def counting(dt_us: float) -> None:
+        if not board.moving and dt_us > 0:
+            waited[0] += dt_us * 1e-6
+        idle(dt_us)
+
+    board.idle = counting
     t0 = board.stats.sim_time_us
     arm.run(plan)
     sim = (board.stats.sim_time_us - t0) * 1e-6
+    del board.idle
     # 500 x 20 ms of simulated motion (how much faster than real time that runs is
     # benchmarks/bench_wallclock.py's figure, not a test's)
-    assert sim == pytest.approx(10.0, abs=0.05)
+    assert sim - waited[0] == pytest.approx(10.0, abs=1e-6)
     assert board.stats.steps_issued >= n * 18
     # the step states of a queued segment are the reference Bresenham schedule
     seg_steps = np.array([[9, -4, 0, 3, 0, 1]])

@@ -595,15 +595,33 @@ def test_a_touch_slower_than_the_arm_can_probe_is_refused_before_moving(tmp_path
     one_line_error(code, err, "--speed")
 
 
-def test_the_dry_run_and_the_arm_agree_at_the_slowest_touch(tmp_path):
+def test_the_dry_run_and_the_arm_agree_at_the_slowest_touch(tmp_path, monkeypatch):
+    """The arm's time is the simulated board's clock, which also runs (as a real arm waits)
+    while the host plans the next move: about 1 s of these 24 s here, more on a loaded machine.
+    The estimate is within 5 % of the arm's time without that wait, and not above the arm's
+    time with it by more than 5 %."""
+    from aracmm.sim.board import SimBoard
+
+    waited = [0.0]
+    idle = SimBoard.idle
+
+    def counting(self: SimBoard, dt_us: float) -> None:
+        if not self.moving and dt_us > 0:
+            waited[0] += dt_us * 1e-6
+        idle(self, dt_us)
+
+    monkeypatch.setattr(SimBoard, "idle", counting)
     slow = ["--touch-speed", str(S.MIN_PROBE_SPEED_MM_S * 2), "--json"]
     code, out, err = run("scan", *GRID, *slow, "--dry-run", "--expect-z", "17")
     assert code == 0, err
     estimate = json.loads(out)["estimated_arm_time_s"]
+    waited[0] = 0.0
     code, out, err = run("scan", *GRID, *slow, "-o", str(tmp_path / "slow.stl"))
     assert code == 0, err
     actual = json.loads(out)["arm_time_s"]
-    assert abs(actual - estimate) < 0.05 * actual, (estimate, actual)
+    moving = actual - waited[0]
+    assert abs(moving - estimate) < 0.05 * moving, (estimate, actual, moving)
+    assert estimate < 1.05 * actual, (estimate, actual)
 
 
 # ------------------------------------------------------------------ 14. smaller
