@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import itertools
 import math
@@ -16,7 +17,7 @@ from aracmm.config import load_model
 from aracmm.errors import ConfigError
 from aracmm.metrology import plan_sphere_waypoints, sphere_pattern
 from aracmm.shapes import icosphere
-from aracmm.sim.contact import closest_point_on_triangle
+from aracmm.sim.contact import closest_points
 from aracmm.sim.world import SPHERE_MESH, load_world
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,6 +40,7 @@ def _sphere(name: str, center: str = "[300, 0, 50]", extra: str = "") -> str:
     return f'[[sphere]]\nname = "{name}"\ncenter_mm = {center}\ndiameter_mm = 10.0\n{extra}'
 
 
+@functools.cache  # three tests ask for (5.0, 4)
 def faceting_bound(radius: float, subdivisions: int) -> tuple[float, float]:
     """The largest radial gap between an icosphere and its sphere: (measured, derived bound).
 
@@ -52,7 +54,8 @@ def faceting_bound(radius: float, subdivisions: int) -> tuple[float, float]:
     """
     mesh = icosphere(radius, subdivisions)
     tri = mesh.triangles
-    closest = np.array([closest_point_on_triangle(np.zeros(3), t) for t in tri])
+    # every face at once (the same Ericson closest point as one face at a time, 20480 faces)
+    closest = closest_points(np.zeros((len(tri), 3)), tri)
     measured = radius - float(np.linalg.norm(closest, axis=1).min())
     e_max = float(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max())
     return measured, radius - math.sqrt(radius**2 - e_max**2 / 3.0)
