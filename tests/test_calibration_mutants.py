@@ -631,6 +631,14 @@ def test_rezero_recovers_a_known_shift_exactly(sel):
     p = M.ball(KIN, calibrated, t.q)
     before = np.linalg.norm(p - CENTRES[0], axis=1) - (R_SPHERE + R_PROBE)
     assert r.rms_before_mm == pytest.approx(float(np.sqrt(np.mean(before**2))), rel=1e-12)
+    # touches on two spheres, a radius each (an array); and on four with one radius for all
+    two = sel.poses.take(np.nonzero(sel.poses.artefact <= 1)[0][:8])
+    t2 = touches_of(after, two)
+    r2 = I.rezero(KIN, calibrated, t2, CENTRES[:2], [R_SPHERE, R_SPHERE], probe_radius_mm=2.0)
+    assert np.allclose(r2.delta_rad, shift, atol=1e-10)
+    t4 = touches_of(after, sel.poses.take(np.arange(12)))
+    r4 = I.rezero(KIN, calibrated, t4, CENTRES, R_SPHERE, probe_radius_mm=R_PROBE)
+    assert np.allclose(r4.delta_rad, shift, atol=1e-10)
     # a subset of joints; the others stay
     r3 = I.rezero(KIN, calibrated, t, CENTRES[:1], R_SPHERE, probe_radius_mm=R_PROBE, joints=[1])
     assert r3.delta_rad.shape == (1,) and r3.rms_mm > 1e-3
