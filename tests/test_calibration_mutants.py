@@ -52,16 +52,19 @@ def _tr(x: float, y: float, z: float) -> np.ndarray:
     return t
 
 
-def chain_reference(p: M.CalibrationParams, q: np.ndarray) -> list[np.ndarray]:
+def chain_reference(
+    p: M.CalibrationParams, q: np.ndarray, s: np.ndarray | None = None
+) -> list[np.ndarray]:
     """The module docstring's chain, one elementary matrix at a time: the 8 world frames
-    (base, 1..6, tool) at one joint vector."""
+    (base, 1..6, tool) at one joint vector, each joint last driven in ``s`` (its play)."""
     tx, ty, tz, rx, ry, rz = p.base
     t = _tr(tx, ty, tz) @ _rz(rz) @ _ry(ry) @ _rx(rx)
     out = [t]
     for i in range(6):
-        dth, dd, da, dal, dbe = p.joints[i]
+        dth, dd, da, dal, dbe, play = p.joints[i]
+        qi = q[i] - (0.0 if s is None else play * s[i])
         a_i = (
-            _rz(KIN.theta_offset[i] + dth + q[i])
+            _rz(KIN.theta_offset[i] + dth + qi)
             @ _tr(0, 0, KIN.d[i] + dd)
             @ _tr(KIN.a[i] + da, 0, 0)
             @ _rx(KIN.alpha[i] + dal)
@@ -117,6 +120,12 @@ def test_forward_kinematics_against_explicit_products():
     p0 = random_params(1, base=False)
     assert np.allclose(M.fk(KIN, p0, q), M.fk_frames(KIN, p0, q)[:, 7], atol=1e-10)
     assert np.allclose(M.fk(KIN, p0, q)[0], chain_reference(p0, q[0])[7], atol=1e-10)
+    # the joints' play, each joint driven either way (0: the middle of the play)
+    s = np.random.default_rng(3).choice([-1.0, 0.0, 1.0], q.shape)
+    for n in range(q.shape[0]):
+        ref = chain_reference(p, q[n], s[n])
+        assert np.allclose(M.fk(KIN, p, q[n : n + 1], dirs=s[n])[0], ref[7], atol=1e-10)
+        assert np.allclose(M.ball(KIN, p, q[n : n + 1], s[n])[0], ref[7][:3, 3], atol=1e-10)
     with pytest.raises(ValueError, match=r"\(N, 6\)"):
         M.link_transforms(KIN, p, np.zeros((2, 5)))
 
@@ -171,15 +180,15 @@ def test_parameters_as_dict_vector_and_by_name():
     v = np.arange(M.N_PARAMS, dtype=float) * 0.01 + 0.005
     p = M.CalibrationParams.from_vector(v)
     assert np.array_equal(p.vector(), v)
-    assert np.array_equal(p.base, v[:6]) and np.array_equal(p.tool, v[36:])
-    assert np.array_equal(p.joints, v[6:36].reshape(6, 5))
+    assert np.array_equal(p.base, v[:6]) and np.array_equal(p.tool, v[42:])
+    assert np.array_equal(p.joints, v[6:42].reshape(6, 6))
     d = p.to_dict()
     assert d["base_mm"] == pytest.approx(v[:3].tolist())
     assert d["base_deg"] == pytest.approx(np.degrees(v[3:6]).tolist())
-    assert d["tool_mm"] == pytest.approx(v[36:].tolist())
+    assert d["tool_mm"] == pytest.approx(v[42:].tolist())
     assert len(d["joints"]) == 6
     for i, row in enumerate(d["joints"]):
-        dth, dd, da, dal, dbe = v[6 + 5 * i : 11 + 5 * i]
+        dth, dd, da, dal, dbe, play = v[6 + 6 * i : 12 + 6 * i]
         assert row == pytest.approx(
             {
                 "dtheta_deg": math.degrees(dth),
@@ -187,6 +196,7 @@ def test_parameters_as_dict_vector_and_by_name():
                 "da_mm": da,
                 "dalpha_deg": math.degrees(dal),
                 "dbeta_deg": math.degrees(dbe),
+                "play_deg": math.degrees(play),
             }
         )
     assert np.allclose(M.CalibrationParams.from_dict(d).vector(), v, atol=1e-15)
@@ -194,7 +204,7 @@ def test_parameters_as_dict_vector_and_by_name():
     only = M.CalibrationParams.from_dict({"tool_mm": [1.0, 2.0, 3.0]})
     assert np.array_equal(only.tool, [1.0, 2.0, 3.0]) and not only.base.any()
     part = M.CalibrationParams.from_dict({"joints": [{"dd_mm": 1.0}] * 6})
-    assert np.array_equal(part.joints[:, 1], np.ones(6)) and part.joints[:, [0, 2, 3, 4]].sum() == 0
+    assert np.array_equal(part.joints[:, 1], np.ones(6)) and part.joints[:, [0, 2, 3, 4, 5]].sum() == 0
     with pytest.raises(ValueError, match="6 joints"):
         M.CalibrationParams.from_dict({"joints": [{}] * 5})
     assert M.CalibrationParams().is_nominal and M.nominal(KIN).is_nominal
@@ -202,8 +212,9 @@ def test_parameters_as_dict_vector_and_by_name():
     r = M.CalibrationParams().replace(**{"J3.dd": 7.0, "J2__dbeta": 0.1})
     assert r.joints[2, 1] == 7.0 and r.joints[1, 4] == 0.1 and r.vector().sum() == 7.1
     assert M.param_index("base.tx") == 0 and M.param_index("J1.dtheta") == 6
-    assert M.param_index("J6.dbeta") == 35 and M.param_index("tool.z") == 38
-    assert int(M.IS_ANGLE.sum()) == 3 + 6 * 3
+    assert M.param_index("J6.dbeta") == 40 and M.param_index("J6.play") == 41
+    assert M.param_index("tool.z") == 44
+    assert int(M.IS_ANGLE.sum()) == 3 + 6 * 4
     with pytest.raises(ValueError, match="unknown calibration parameter"):
         M.param_index("J7.dd")
     with pytest.raises(ValueError, match="shape"):
