@@ -204,7 +204,8 @@ def test_parameters_as_dict_vector_and_by_name():
     only = M.CalibrationParams.from_dict({"tool_mm": [1.0, 2.0, 3.0]})
     assert np.array_equal(only.tool, [1.0, 2.0, 3.0]) and not only.base.any()
     part = M.CalibrationParams.from_dict({"joints": [{"dd_mm": 1.0}] * 6})
-    assert np.array_equal(part.joints[:, 1], np.ones(6)) and part.joints[:, [0, 2, 3, 4, 5]].sum() == 0
+    assert np.array_equal(part.joints[:, 1], np.ones(6))
+    assert part.joints[:, [0, 2, 3, 4, 5]].sum() == 0
     with pytest.raises(ValueError, match="6 joints"):
         M.CalibrationParams.from_dict({"joints": [{}] * 5})
     assert M.CalibrationParams().is_nominal and M.nominal(KIN).is_nominal
