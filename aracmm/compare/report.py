@@ -222,7 +222,11 @@ def compare_scan(
 
         alignment = None
         if align == "icp":
-            alignment = icp(ps, index, init_transform, seed=seed)
+            alignment = icp(
+                ps, index, init_transform, seed=seed, approach=a, crop=crop,
+                scan_faces=None if sf is None else np.argsort(order)[sf],
+                facing_min_cos=opt.facing_min_cos,
+            )  # fmt: skip
             t = alignment.transform
         elif init_transform is not None:
             t = np.asarray(init_transform, dtype=np.float64).reshape(4, 4)
