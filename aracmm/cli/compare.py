@@ -249,6 +249,16 @@ def _print_human(r: cmp.ChamferReport, scan: str, ref: str) -> None:
             f"RX {np.degrees(rpy[0, 0]):.4f} RY {np.degrees(rpy[0, 1]):.4f} "
             f"RZ {np.degrees(rpy[0, 2]):.4f} deg"
         )
+        if a.score is not None:
+            ru = (
+                f"runner-up {a.runner_up_score:.4f} mm, {a.runner_up_distance_mm:.1f} mm away"
+                if a.runner_up_score is not None and a.runner_up_distance_mm is not None
+                else "no other pose found"
+            )
+            click.echo(
+                f"  search: {a.n_starts} starts, best {a.start_detail}: cropped residual "
+                f"{a.score:.4f} mm; {ru}"
+            )
     keys = list(r.scan_to_ref.percentiles)
     click.echo(f"{'(mm)':<20}{'mean':>9}{'rms':>9}{'max':>9}" + "".join(f"{k:>9}" for k in keys))
     for name, s in (("scan -> reference", r.scan_to_ref), ("reference -> scan", r.ref_to_scan)):

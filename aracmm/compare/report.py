@@ -159,6 +159,17 @@ class ChamferReport:
                 "iterations": a.iterations,
                 "converged": a.converged,
             }
+            if a.score is not None:
+                out["alignment"].update(
+                    start_detail=a.start_detail,
+                    starts=a.n_starts,
+                    cropped_residual=a.score,
+                    runner_up_cropped_residual=a.runner_up_score,
+                    runner_up_distance_mm=a.runner_up_distance_mm,
+                    runner_up_transform=None
+                    if a.runner_up_transform is None
+                    else a.runner_up_transform.tolist(),
+                )
         return out
 
 
