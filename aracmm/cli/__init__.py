@@ -8,6 +8,7 @@ stderr and exit code 2 in one place (:class:`AracmmGroup`, in :mod:`aracmm.cli._
 
 from __future__ import annotations
 
+from aracmm.cli import align as _align  # noqa: F401  (registers its commands)
 from aracmm.cli import calibrate as _calibrate  # noqa: F401  (registers its commands)
 from aracmm.cli import compare as _compare  # noqa: F401  (registers its commands)
 from aracmm.cli import firmware as _firmware  # noqa: F401  (registers its commands)

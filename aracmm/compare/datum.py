@@ -264,7 +264,7 @@ def fit_321(
     t0[:3, 3] = t_vec
     t, r, jac, it = plane_equations(c_all, normals, offsets, t0, what="3-2-1")
     labels = tuple(
-        f"{names[k]}{' ' + planes[k].name if planes[k].name else ''} #{i + 1}"
+        f"{names[k]}{'' if planes[k].name in ('', names[k]) else ' ' + planes[k].name} #{i + 1}"
         for k, f in enumerate(feats)
         for i in range(len(f))
     )
