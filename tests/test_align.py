@@ -46,8 +46,7 @@ def run(*args: str) -> tuple[int, str, str]:
 def _centres(base_T_part: np.ndarray) -> list[np.ndarray]:
     """The exact ball centres of TOUCHES (offset by the tip along each outward normal)."""
     return [
-        D.apply(base_T_part, pts + TIP * pl.normal)
-        for pts, pl in zip(TOUCHES, PLANES, strict=True)
+        D.apply(base_T_part, pts + TIP * pl.normal) for pts, pl in zip(TOUCHES, PLANES, strict=True)
     ]
 
 
@@ -161,9 +160,9 @@ def test_plan_errors_are_one_line(tmp_path: Path) -> None:
         ('method = "3-2-1"', 'method = "3-2-1"\ncolour = 1', "colour: unknown key"),
     ):
         bad.write_text(text.replace(old, new, 1))
-        code, out, err = run("align", str(bad), "-o", str(tmp_path / "f.json"), "--dry-run")
+        code, _, err = run("align", str(bad), "-o", str(tmp_path / "f.json"), "--dry-run")
         assert code == 2 and what in err and err.count("\n") == 1 and "Traceback" not in err
-    code, out, err = run("align", str(tmp_path / "none.toml"), "--dry-run")
+    code, _, err = run("align", str(tmp_path / "none.toml"), "--dry-run")
     assert code == 2 and "no such plan file" in err
 
 

@@ -112,7 +112,7 @@ SAME_POSE_MM = 1.0
 #: Two different poses fit equally well when the runner-up's cropped residual is at most
 #: ``best * AMBIGUOUS_RATIO + AMBIGUOUS_MM``.
 AMBIGUOUS_RATIO = 1.25
-AMBIGUOUS_MM = 0.01
+AMBIGUOUS_MM = 0.002
 #: Reference sampling density (per mm²) of the cropped residual that ranks the candidates.
 SCORE_DENSITY = 1.0
 
@@ -151,20 +151,23 @@ def start_poses(
     points: F64, reference: Mesh, approach: ArrayLike, turns: int = TURNS, seed: int = 0
 ) -> list[tuple[str, F64]]:
     """The starts of the search: each of the four proper principal-axes guesses (every sign
-    combination of the axes that keeps a proper rotation) after the scan is turned about its
-    approach direction through its centroid by ``k * 360° / turns``, ``k = 0 .. turns - 1``.
-    Labelled ``"principal-axes s1s2s3 turn A"`` (signs of the axes, A in degrees)."""
+    combination of the axes that keeps a rotation proper: the scan's centroid on the
+    reference's, its axes on the reference's), then turned about the approach direction (as
+    that guess puts it in the reference frame) through the reference's centroid by
+    ``k * 360° / turns``, ``k = 0 .. turns - 1``: a partial scan's axes need not be the
+    part's. Labelled ``"principal-axes s1s2s3 turn A"`` (signs of the axes, A in degrees)."""
     p = np.asarray(points, dtype=np.float64)
-    c = p.mean(axis=0)
     u = np.asarray(approach, dtype=np.float64).reshape(3)
+    guesses = principal_axes_guesses(p, reference, seed)
     out = []
-    for k in range(max(1, turns)):
-        ang = 2.0 * math.pi * k / max(1, turns)
-        turn = rotation_about(u, ang, c)
-        guesses = principal_axes_guesses(apply_transform(turn, p), reference, seed)
-        for flip, g in zip(_FLIPS, guesses, strict=True):
-            signs = "".join("+" if f > 0 else "-" for f in flip)
-            out.append((f"principal-axes {signs} turn {math.degrees(ang):g}", g @ turn))
+    for flip, g in zip(_FLIPS, guesses, strict=True):
+        signs = "".join("+" if f > 0 else "-" for f in flip)
+        centre = apply_transform(g, p.mean(axis=0)[None])[0]
+        axis = g[:3, :3] @ u
+        for k in range(max(1, turns)):
+            ang = 2.0 * math.pi * k / max(1, turns)
+            turn = rotation_about(axis, ang, centre)
+            out.append((f"principal-axes {signs} turn {math.degrees(ang):g}", turn @ g))
     return out
 
 
@@ -175,6 +178,60 @@ def pose_distance(a: F64, b: F64, points: F64) -> float:
     """RMS distance (mm) between the ``points`` ``(N, 3)`` moved by ``a`` and by ``b``."""
     d = apply_transform(a, points) - apply_transform(b, points)
     return float(np.sqrt(np.mean(np.einsum("ij,ij->i", d, d))))
+
+
+def same_fit(a: F64, b: F64, points: F64, index: MeshIndex, rms: float = 0.0) -> bool:
+    """Whether ``ref_T_scan`` ``a`` and ``b`` are one fit: they put the scan ``points`` within
+    :data:`SAME_POSE_MM` (RMS) of each other, or they differ by less than 2° of rotation and
+    move the points only along the surface (the RMS of the motion along the reference's
+    normals at ``a``, over the :data:`TRIM` share of the points it moves least, below
+    ``max(0.1 mm, 3 x rms)``): a slide the data cannot see, such as
+    along an extrusion, changes no comparison."""
+    if pose_distance(a, b, points) <= SAME_POSE_MM:
+        return True
+    cos = (float(np.trace(a[:3, :3].T @ b[:3, :3])) - 1.0) / 2.0
+    if math.degrees(math.acos(max(-1.0, min(1.0, cos)))) > 2.0:
+        return False
+    qa = apply_transform(a, points)
+    d = apply_transform(b, points) - qa
+    n = index.mesh.face_normals[index.closest(qa).face]
+    along = np.abs(np.einsum("ij,ij->i", d, n))
+    keep_n = max(1, math.ceil(TRIM * len(along)))  # points at an edge may see another face
+    along = np.partition(along, keep_n - 1)[:keep_n]
+    return float(np.sqrt(np.mean(along**2))) <= max(0.1, 3.0 * rms)
+
+
+def centre_unseen(t: F64, points: F64, index: MeshIndex, approach: F64, ratio: float = 1e-4) -> F64:
+    """``ref_T_scan`` ``t`` moved along a translation the scan cannot see, if there is one:
+    the weakest direction of the point-to-plane problem at ``t`` over the points on faces
+    that face the probe (``approach``, its direction in the scan's frame; a point at an edge
+    that sees a side face does not count), when its eigenvalue is below ``ratio`` times the
+    largest and it is mostly a translation; along it the scan's extent is centred on the
+    reference's (the middle of one on the middle of the other). A top scan of an extrusion
+    cannot fix its place along the length: this puts it in the middle instead of wherever the
+    search left it (the caller polishes again, which undoes a move the data can see). ``t``
+    itself (the same object) when every direction is seen."""
+    q = apply_transform(t, points)
+    n = index.mesh.face_normals[index.closest(q).face]
+    facing = n @ -(t[:3, :3] @ approach) > 0.5
+    if facing.sum() >= 6:
+        q, n = q[facing], n[facing]
+    m = q.mean(axis=0)
+    scale = float(np.sqrt(np.mean(np.sum((q - m) ** 2, axis=1)))) or 1.0
+    a = np.hstack([np.cross(q - m, n) / scale, n])
+    w, v = np.linalg.eigh(a.T @ a)
+    if w[0] > ratio * w[-1]:
+        return t
+    trans = v[3:, 0]
+    if float(np.linalg.norm(trans)) < 0.9:
+        return t
+    d = trans / np.linalg.norm(trans)
+    s = apply_transform(t, points) @ d
+    r = index.mesh.vertices @ d
+    shift = 0.5 * (float(r.min() + r.max()) - float(s.min() + s.max()))
+    out = t.copy()
+    out[:3, 3] += shift * d
+    return out
 
 
 def cropped_residual(
@@ -189,13 +246,15 @@ def cropped_residual(
     facing_min_cos: float = 0.0,
 ) -> float:
     """How well scan ``points`` ``(N, 3)`` (already in the reference frame; ``approach`` the
-    probe's unit direction there) fit: the Chamfer distance of :func:`aracmm.compare.compare_scan`
-    at ``density``, i.e. the mean distance of the scan points to the reference surface plus
-    the mean distance of the cropped reference samples (facing the probe, inside the scan's
-    footprint, not occluded) to the scan's surface (``scan_faces``) or points (mm). A pose
-    that puts the scan where the reference has nothing to compare is ``inf``. The second
-    term is what tells a right pose from a wrong one that fits the scan's points as closely:
-    the reference surface the scan should have seen must be near it."""
+    probe's unit direction there) fit, in mm: the mean distance of the scan's points to the
+    reference surface, plus the mean distance of the cropped reference samples (``density`` per mm²,
+    facing the probe, inside the scan's footprint, not occluded; as in
+    :func:`aracmm.compare.compare_scan`) to the scan's surface (``scan_faces``), or without
+    faces, along the reference's normal to the nearest scan point (so that a point cloud's
+    spacing adds no floor). A pose that puts the scan where the reference has nothing to
+    compare is ``inf``. The second term tells a right pose from a wrong one that fits the
+    scan's points as closely: the reference surface the scan should have seen must be near
+    it."""
     from scipy.spatial import cKDTree
 
     from aracmm.compare.options import NoOverlapError
@@ -212,7 +271,9 @@ def cropped_residual(
         sub = "igl" if index.backend == "igl" else "numpy"
         d_ref = MeshIndex(Mesh(points, scan_faces), sub).closest(samples).distance  # type: ignore[arg-type]
     else:
-        d_ref, _ = cKDTree(points).query(samples, workers=-1)
+        _, near = cKDTree(points).query(samples, workers=-1)
+        normal = index.mesh.face_normals[index.closest(samples).face]
+        d_ref = np.abs(np.einsum("ij,ij->i", points[near] - samples, normal))
     return float(np.mean(d_scan) + np.mean(d_ref))
 
 
@@ -236,45 +297,83 @@ def _icp_step(q: F64, c: Closest, normals: F64) -> F64:
 def _run_icp(
     p: F64, index: MeshIndex, t0: F64, n_iter: int, tol: float, trim: float
 ) -> tuple[F64, float, int, bool]:
-    """ICP from ``t0``: every iteration uses the ``trim`` share of the points nearest the
-    surface (all with ``trim=1``). Returns the transform, the (trimmed) RMS residual, the
-    iterations and whether it converged (relative drop of the RMS below ``tol``)."""
+    """ICP from ``t0``: every iteration pairs the ``trim`` share of the points nearest the
+    surface (all with ``trim=1``) with their closest surface points and takes a damped
+    point-to-plane step (Levenberg-Marquardt: a step that does not lower the RMS
+    point-to-surface residual is refused and the damping raised), so the residual never
+    grows. Returns the transform, the (trimmed) RMS residual, the iterations and whether it
+    converged (the RMS dropped by no more than ``tol``, relative, or no step lowers it)."""
     normals = index.mesh.face_normals
-    diag = float(np.linalg.norm(index.mesh.bounds[1] - index.mesh.bounds[0]))
     keep_n = max(3, min(len(p), math.ceil(trim * len(p))))
-    t = t0.copy()
-    prev = math.inf
-    rms = math.inf
-    for it in range(1, n_iter + 1):
+
+    def evaluate(t: F64) -> tuple[float, F64, Closest]:
         q = apply_transform(t, p)
-        c = index.closest(q)
+        c = index.closest(q, presorted=True)  # in the order given: only the speed differs
         if keep_n < len(p):
             sel = np.argpartition(c.distance, keep_n - 1)[:keep_n]
             q = q[sel]
             c = Closest(c.distance[sel], c.face[sel], c.point[sel])
-        rms = float(np.sqrt(np.mean(c.distance**2)))
-        if prev - rms <= tol * (1.0 + rms):
+        return float(np.sqrt(np.mean(c.distance**2))), q, c
+
+    t = t0.copy()
+    rms, q, c = evaluate(t)
+    lam = 1e-4
+    for it in range(1, n_iter + 1):
+        n = normals[c.face]
+        m = q.mean(axis=0)
+        a = np.hstack([np.cross(q - m, n), n])
+        b = np.einsum("ij,ij->i", c.point - q, n)
+        h = a.T @ a
+        g = a.T @ b
+        floor = 1e-9 * float(np.trace(h)) + 1e-12
+        accepted = None
+        for _ in range(10):
+            x = np.linalg.solve(h + lam * np.diag(np.diag(h)) + floor * np.eye(6), g)
+            step = rotation_about(x[:3], float(np.linalg.norm(x[:3]))) if x[:3].any() else np.eye(4)
+            step[:3, 3] = m + x[3:] - step[:3, :3] @ m
+            got = evaluate(step @ t)
+            if got[0] < rms:
+                accepted = (step @ t, got)
+                lam = max(lam / 3.0, 1e-9)
+                break
+            lam *= 4.0
+        if accepted is None:
             return t, rms, it, True
         prev = rms
-        # a point-to-point (Kabsch) step far from the surface, point-to-plane close to it
-        t = (kabsch(q, c.point) if rms > 0.1 * diag else _icp_step(q, c, normals)) @ t
-    d = index.closest(apply_transform(t, p)).distance
-    if keep_n < len(p):
-        d = np.partition(d, keep_n - 1)[:keep_n]
-    return t, float(np.sqrt(np.mean(d**2))), n_iter, False
+        t, (rms, q, c) = accepted
+        if prev - rms <= tol * (1.0 + rms):
+            return t, rms, it, True
+    return t, rms, n_iter, False
+
+
+#: The polish keeps the points within ``max(OUTLIER_FACTOR x the trimmed RMS, OUTLIER_MM)``.
+OUTLIER_FACTOR = 4.0
+OUTLIER_MM = 5.0
 
 
 def _polish(
     p: F64, index: MeshIndex, t0: F64, max_iter: int, tol: float
 ) -> tuple[F64, float, int, bool]:
-    """The final ICP on every point except outliers: points farther from the surface than
-    ``max(5 x the trimmed RMS, 0.5 mm)`` at the start (off the part: the table, a fixture)."""
-    d = index.closest(apply_transform(t0, p)).distance
+    """The final ICP on every point but outliers (off the part: the table, a fixture): the
+    points farther from the surface than ``max(OUTLIER_FACTOR x the trimmed RMS,
+    OUTLIER_MM)``, chosen again after each run until the choice stays (at most 5 runs)."""
     keep_n = max(3, math.ceil(TRIM * len(p)))
-    trimmed = np.sqrt(np.mean(np.partition(d, keep_n - 1)[:keep_n] ** 2))
-    inliers = d <= max(5.0 * float(trimmed), 0.5)
-    q = p[inliers] if inliers.sum() >= 3 else p
-    return _run_icp(q, index, t0, max_iter, tol, 1.0)
+    t = t0
+    inliers = np.ones(len(p), dtype=bool)
+    total = 0
+    rms, ok = math.inf, False
+    for _ in range(3):
+        d = index.closest(apply_transform(t, p)).distance
+        trimmed = float(np.sqrt(np.mean(np.partition(d, keep_n - 1)[:keep_n] ** 2)))
+        now = d <= max(OUTLIER_FACTOR * trimmed, OUTLIER_MM)
+        if now.sum() < 3:
+            now = np.ones(len(p), dtype=bool)
+        if total and np.array_equal(now, inliers):
+            break
+        inliers = now
+        t, rms, it, ok = _run_icp(p[inliers], index, t, max_iter, tol, 1.0)
+        total += it
+    return t, rms, total, ok
 
 
 def icp(
@@ -299,8 +398,8 @@ def icp(
     rigid motion point-to-plane (linearised, then made an exact rotation by Rodrigues'
     formula; point-to-point with :func:`kabsch` while far away). Proper rotations only: no
     scale, no reflection. It ends with a polish on every point but outliers (farther than
-    ``max(5 x trimmed RMS, 0.5 mm)``) until the RMS no longer drops by more than ``tol``
-    (relative).
+    ``max(4 x trimmed RMS, 0.5 mm)``, chosen again until the choice stays) until the RMS no
+    longer drops by more than ``tol`` (relative).
 
     With ``init`` (``ref_T_scan``) it starts there and nowhere else (``start="given"``).
     Without, it searches: from every start of :func:`start_poses` (the four principal-axes
@@ -334,14 +433,14 @@ def icp(
     short.sort(key=lambda r: r[2])
     iterations = sum(r[3] for r in short)
     distinct: list[tuple[str, F64]] = []
-    for label, t, _, _, _ in short:
-        if all(pose_distance(t, o, p) > SAME_POSE_MM for _, o in distinct):
+    for label, t, rms, _, _ in short:
+        if not any(same_fit(o, t, sub, index, rms) for _, o in distinct):
             distinct.append((label, t))
     cands: list[Candidate] = []
     for label, t0 in distinct[:8]:
-        t, rms, it, _ = _polish(p, index, t0, max_iter, tol)
+        t, rms, it, _ = _polish(sub, index, t0, 30, 1e-7)
         iterations += it
-        if any(pose_distance(t, c.transform, p) <= SAME_POSE_MM for c in cands):
+        if any(same_fit(c.transform, t, p, index, max(rms, c.rms)) for c in cands):
             continue
         score = cropped_residual(
             apply_transform(t, p), index, t[:3, :3] @ u, crop=crop, seed=seed,
@@ -356,8 +455,21 @@ def icp(
     apart = None if runner is None else pose_distance(best.transform, runner.transform, p)
     t, rms, it, ok = _polish(p, index, best.transform, max_iter, tol)
     iterations += it
+    # the search's turns can leave the scan slid along a direction the data cannot see (an
+    # extrusion's length): centred there instead (see centre_unseen)
+    t2 = centre_unseen(t, p, index, u)
+    if t2 is not t:
+        t2, rms2, it2, ok2 = _polish(p, index, t2, max_iter, tol)
+        iterations += it2
+        if rms2 <= rms * 1.01 + 1e-6:
+            t, rms, ok = t2, rms2, ok2
+    score = cropped_residual(
+        apply_transform(t, p), index, t[:3, :3] @ u, crop=crop, seed=seed,
+        scan_faces=faces, facing_min_cos=facing_min_cos,
+    )  # fmt: skip
     out = Alignment(
-        t, rms, iterations, ok, "principal-axes", score=best.score, start_detail=best.start,
+        t, rms, iterations, ok, "principal-axes", score=min(score, best.score),
+        start_detail=best.start,
         n_starts=len(short), candidates=tuple(cands),
         runner_up_score=None if runner is None else runner.score,
         runner_up_transform=None if runner is None else runner.transform,
@@ -365,18 +477,10 @@ def icp(
     )  # fmt: skip
     if refuse_ambiguous and out.ambiguous:
         assert runner is not None and out.runner_up_distance_mm is not None
-        ang = math.degrees(
-            math.acos(
-                max(
-                    -1.0,
-                    min(
-                        1.0, (np.trace(best.transform[:3, :3].T @ runner.transform[:3, :3]) - 1) / 2
-                    ),
-                )
-            )
-        )
+        cos = (np.trace(best.transform[:3, :3].T @ runner.transform[:3, :3]) - 1.0) / 2.0
+        ang = math.degrees(math.acos(max(-1.0, min(1.0, float(cos)))))
         raise AmbiguousAlignmentError(
-            f"two different poses fit equally well (cropped residual {best.score:.4f} and "
+            f"two different poses fit equally well (cropped residual {out.score:.4f} and "
             f"{runner.score:.4f} mm; {out.runner_up_distance_mm:.1f} mm RMS and {ang:.1f} deg "
             "apart): the scan cannot tell them apart; give --init-transform near the right "
             "one or a part frame from datums (aracmm align)"
