@@ -102,14 +102,24 @@ MAX_DENSITY = 1000.0
     type=click.Choice(["none", "icp"]),
     default="none",
     show_default=True,
-    help="icp: rigid ICP of the scan onto the reference first (no scale, no reflection).",
+    help="icp: rigid ICP of the scan onto the reference first (no scale, no reflection); "
+    "without a start it searches (principal axes, turns about the approach) and refuses an "
+    "ambiguous fit.",
 )
 @click.option(
     "--init-transform",
     default=None,
     metavar="T",
     help="Initial ref_T_scan: X,Y,Z,RX,RY,RZ (mm, deg), 16 numbers or a JSON/text file. "
-    "With --align none it is applied as is; with icp it is the start (default: principal axes).",
+    "With --align none it is applied as is; with icp it is the only start (default: search).",
+)
+@click.option(
+    "--part-frame",
+    type=click.Path(dir_okay=False),
+    default=None,
+    metavar="FILE",
+    help="A part-frame file from aracmm align: the scan (in the arm's base frame) is moved "
+    "into the part's frame, the model's, with its part_T_base (as --init-transform).",
 )
 @click.option(
     "--approach",
@@ -151,6 +161,7 @@ def chamfer_cmd(
     crop: Crop,
     align: Align,
     init_transform: str | None,
+    part_frame: str | None,
     approach: tuple[float, float, float],
     density: float,
     seed: int,
@@ -165,10 +176,16 @@ def chamfer_cmd(
     (a mesh) or points. Reports both one-sided means, their sum (the Chamfer distance of the
     paper's eq. 12), RMS, Hausdorff and percentiles, in mm.
 
+    The scan is in the arm's base frame, the model in its own (the part's): --align icp finds
+    the part by itself (several starts, the best cropped residual wins; refused when two
+    different poses fit equally well), --part-frame FILE (from aracmm align) or
+    --init-transform says where it is.
+
     \b
     Examples (wing.stl, .csv, .ply from `aracmm scan --help`'s example; the simulator's wing
     sits at X 250, Y -75, so --init-transform brings the scan into the model's frame, and
     starts ICP there):
+      aracmm chamfer wing.stl examples/wing/naca6409.stl --align icp --json
       aracmm chamfer wing.stl examples/wing/naca6409.stl --init-transform=-250,75,0,0,0,0 --json
       aracmm chamfer wing.csv examples/wing/naca6409.stl --init-transform=-250,75,0,0,0,0 \\
           --mode points --density 10
@@ -185,7 +202,13 @@ def chamfer_cmd(
     for out in (ply_out, png_out):
         if out is not None and not Path(out).resolve().parent.is_dir():
             raise usage_error(f"cannot write {out}: its directory does not exist")
+    if part_frame is not None and init_transform is not None:
+        raise usage_error("give --part-frame or --init-transform, not both")
     init = parse_transform(init_transform) if init_transform is not None else None
+    if part_frame is not None:
+        from aracmm.procedures.align import load_part_frame
+
+        init = load_part_frame(part_frame)
     points, faces, scan_format = _read_scan(scan)
     ref_data = io.read_mesh(ref, merge=False)
     reference = Mesh(ref_data.vertices, ref_data.faces)
@@ -217,6 +240,7 @@ def chamfer_cmd(
     summary["scan"] = {"file": scan, "format": scan_format}
     summary["ref"] = {"file": ref, "format": ref_data.format}
     summary["outputs"] = {"ply": ply_out, "png": png_out}
+    summary["part_frame"] = part_frame
     summary["timings_s"] = report.timings
     if as_json:
         echo_json(summary)

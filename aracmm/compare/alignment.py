@@ -295,22 +295,36 @@ def _icp_step(q: F64, c: Closest, normals: F64) -> F64:
 
 
 def _run_icp(
-    p: F64, index: MeshIndex, t0: F64, n_iter: int, tol: float, trim: float
+    p: F64,
+    index: MeshIndex,
+    t0: F64,
+    n_iter: int,
+    tol: float,
+    trim: float,
+    approach: F64 | None = None,
 ) -> tuple[F64, float, int, bool]:
     """ICP from ``t0``: every iteration pairs the ``trim`` share of the points nearest the
     surface (all with ``trim=1``) with their closest surface points and takes a damped
     point-to-plane step (Levenberg-Marquardt: a step that does not lower the RMS
     point-to-surface residual is refused and the damping raised), so the residual never
-    grows. Returns the transform, the (trimmed) RMS residual, the iterations and whether it
-    converged (the RMS dropped by no more than ``tol``, relative, or no step lowers it)."""
+    grows. With ``approach`` (the probe's direction in the scan's frame) a point is only paired
+    with a face that faces the probe as the pose being tried puts it (a probe cannot touch the
+    other side of a thin part: near a trailing edge the nearest face can be the underside).
+    Returns the transform, the (trimmed) RMS residual, the iterations and whether it converged
+    (the RMS dropped by no more than ``tol``, relative, or no step lowers it)."""
     normals = index.mesh.face_normals
-    keep_n = max(3, min(len(p), math.ceil(trim * len(p))))
 
     def evaluate(t: F64) -> tuple[float, F64, Closest]:
         q = apply_transform(t, p)
         c = index.closest(q, presorted=True)  # in the order given: only the speed differs
-        if keep_n < len(p):
-            sel = np.argpartition(c.distance, keep_n - 1)[:keep_n]
+        if approach is not None:
+            faces = normals[c.face] @ -(t[:3, :3] @ approach) > 0.0
+            if faces.sum() >= max(6, len(p) // 4):
+                q = q[faces]
+                c = Closest(c.distance[faces], c.face[faces], c.point[faces])
+        keep_n = max(3, min(len(q), math.ceil(trim * len(q))))
+        if keep_n < len(q):
+            sel = np.argpartition(c.distance, keep_n - 1)[:keep_n]  # the nearest
             q = q[sel]
             c = Closest(c.distance[sel], c.face[sel], c.point[sel])
         return float(np.sqrt(np.mean(c.distance**2))), q, c
@@ -427,7 +441,7 @@ def icp(
     # the short runs on at most 400 points spread over the scan (a stride through it)
     sub = p[:: max(1, len(p) // 400)]
     short = [
-        (label, *_run_icp(sub, index, g, 12, 1e-6, trim))
+        (label, *_run_icp(sub, index, g, 12, 1e-6, trim, u))
         for label, g in start_poses(p, index.mesh, u, turns, seed)
     ]
     short.sort(key=lambda r: r[2])
@@ -438,7 +452,7 @@ def icp(
             distinct.append((label, t))
     cands: list[Candidate] = []
     for label, t0 in distinct[:8]:
-        t, rms, it, _ = _polish(sub, index, t0, 30, 1e-7)
+        t, rms, it, _ = _run_icp(sub, index, t0, 30, 1e-7, trim, u)
         iterations += it
         if any(same_fit(c.transform, t, p, index, max(rms, c.rms)) for c in cands):
             continue
