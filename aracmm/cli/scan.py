@@ -17,6 +17,7 @@ from aracmm.config import load_model
 from aracmm.errors import AracmmError
 from aracmm.machine import TRAVEL_SPEED_MM_S, machine_session
 from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid
+from aracmm.procedures import align as A
 from aracmm.procedures import scan as S
 
 _CYCLE = ProbeCycle()  # the defaults, one source: aracmm.planning
@@ -186,6 +187,14 @@ class _Progress:
     default=None,
     help="Height of the part for --dry-run's estimate (default: half the search).",
 )
+@click.option(
+    "--part-frame",
+    type=click.Path(dir_okay=False),
+    default=None,
+    metavar="FILE",
+    help="A part-frame file from aracmm align: also write STEM.part.stl, the scan in the "
+    "part's frame (the outputs and the grid stay in the arm's base frame).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable summary.")
 @port_option
 @config_option
@@ -222,6 +231,9 @@ def scan_cmd(**o: Any) -> None:
             model, settings, o["output"], o["port"], o["ascii_stl"], overwrite=o["force"],
             world_sha256=_world_digest(o["port"]), dry_run=o["dry_run"],
         )  # fmt: skip
+    frame = None if o["part_frame"] is None else A.load_part_frame(o["part_frame"])
+    if frame is not None and not o["dry_run"]:
+        A.check_part_copy(job.stl, o["force"])
     try:
         if o["outputs_only"]:
             result = S.write_results(job, S.outputs_only_run(job))
@@ -233,8 +245,14 @@ def scan_cmd(**o: Any) -> None:
             result = _run(model, job, o["as_json"])
     finally:
         job.close()
+    part_copy = None
+    if frame is not None and "stl" in result.files:
+        part_copy = str(A.write_part_copy(result.files["stl"], frame, o["force"]))
     if o["as_json"]:
-        echo_json(result.to_dict())
+        summary = result.to_dict()
+        if part_copy is not None:
+            summary["files"]["part_stl"] = part_copy
+        echo_json(summary)
         return
     counts, n = result.counts, result.points
     pending = n - sum(counts.values())
@@ -250,6 +268,8 @@ def scan_cmd(**o: Any) -> None:
     for k in S.OUTPUT_KINDS:
         if k in result.files:
             click.echo(f"  {result.files[k]}")
+    if part_copy is not None:
+        click.echo(f"  {part_copy} (in the part frame of {o['part_frame']})")
 
 
 def _given(ctx: click.Context, name: str) -> bool:

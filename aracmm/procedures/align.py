@@ -10,7 +10,8 @@ A plan is a TOML file (``docs/alignment.md`` has the keys). Three methods:
 - ``best-fit``: ``model_points`` on the CAD model (part frame) with their outward
   ``model_normals`` (or a ``model`` mesh they are picked on, whose faces give the normals),
   and ``rough``, where the first three of them roughly are on the table (base frame). Every
-  point is touched along its normal where the rough frame predicts it, the fit refined, and
+  point is touched where the rough frame predicts it, along its normal (straight down where
+  that is within 60° of it), the fit refined, and
   (``passes = 2``, the default) touched again where the refined frame predicts it;
 - ``spheres``: ``model_centres`` (part frame), their ``rough`` positions (base frame) and the
   ``diameter_mm``: each sphere is found near its rough position, touched on the sphere test's
@@ -41,6 +42,7 @@ from aracmm.config import TomlTable
 from aracmm.errors import AracmmError, ConfigError
 from aracmm.fitting import fit_sphere
 from aracmm.machine import TRAVEL_SPEED_MM_S, Machine, check_reachable
+from aracmm.motion import MoveRefusedError
 from aracmm.procedures.probe_point import ProbePointSettings, check_probe_point, run_probe_point
 from aracmm.procedures.sphere import SphereSettings, check_sphere, touch_sphere
 
@@ -257,6 +259,10 @@ def planned_touches(plan: AlignPlan, part_T_base: F64 | None = None) -> list[Tou
         base_T_part = D.invert(t)
         at = D.apply(base_T_part, plan.model_points)
         dirs = -(plan.model_normals @ base_T_part[:3, :3].T)
+        # within 60 deg of straight down, touched straight down (the AR3's wrist reaches any
+        # place that way; the fit uses the ball centre, so the direction does not matter)
+        down = dirs[:, 2] < -0.5
+        dirs[down] = [0.0, 0.0, -1.0]
         return [
             Touch(f"point #{i + 1}", a, d) for i, (a, d) in enumerate(zip(at, dirs, strict=True))
         ]
@@ -344,15 +350,30 @@ class AlignResult:
         return out
 
 
+def _rise(machine: Machine, z: float) -> None:
+    """Straight up to the safe height ``z``; where the straight line cannot keep the tool's
+    orientation (a wrist limit on the way), a joint move there (from the standoff, already
+    clear of the part)."""
+    here = machine.position()
+    top = np.array([here[0], here[1], z])
+    try:
+        machine.move(top, TRAVEL_SPEED_MM_S)
+    except MoveRefusedError:
+        machine.travel(top, TRAVEL_SPEED_MM_S)
+
+
 def _touch(machine: Machine, model: Any, plan: AlignPlan, t: Touch, tip: float, z: float) -> F64:
     """One touch from the safe height and back up to it: the mean ball centre ``(3,)``."""
     s = _probe_settings(model, plan, t, tip)
     start, _ = s.ends()
     machine.set_orientation(tf.approach_poses(start[None], t.direction[None])[0, :3, :3])
     machine.travel(np.array([start[0], start[1], z]), TRAVEL_SPEED_MM_S)
+    try:  # straight down to the start: a joint move could swing into the part
+        machine.move(start, TRAVEL_SPEED_MM_S)
+    except MoveRefusedError:
+        pass  # run_probe_point's joint move gets there
     res = run_probe_point(machine, s)
-    here = machine.position()
-    machine.move(np.array([here[0], here[1], z]), TRAVEL_SPEED_MM_S)
+    _rise(machine, z)
     return np.asarray(res.centres.mean(axis=0), dtype=np.float64)
 
 
@@ -392,8 +413,7 @@ def run_align(machine: Machine, model: Any, plan: AlignPlan, tip: float) -> Alig
             machine.travel(np.array([c[0], c[1], z]), TRAVEL_SPEED_MM_S)
             _, cs, _ = touch_sphere(machine, _sphere_settings(model, plan, c, tip))
             found.append(fit_sphere(cs).center)
-            here = machine.position()
-            machine.move(np.array([here[0], here[1], z]), TRAVEL_SPEED_MM_S)
+            _rise(machine, z)
         centres = np.array(found)
         fit = D.fit_spheres(centres, plan.model_points)
         features = fit.features
@@ -476,3 +496,41 @@ def load_part_frame(path: str | Path) -> F64:
     ):
         raise AlignError(f"{p}: part_T_base must be a rigid 4x4 transform (a proper rotation)")
     return m
+
+
+def part_copy_path(stl: str | Path) -> Path:
+    """Where ``aracmm scan --part-frame`` writes the scan moved into the part frame:
+    ``STEM.part.stl`` beside the STL."""
+    p = Path(stl)
+    return p.with_name(p.stem + ".part.stl")
+
+
+def check_part_copy(stl: str | Path, overwrite: bool = False) -> Path:
+    """Before the scan: the part-frame copy of ``stl`` may be written (or an error)."""
+    out = part_copy_path(stl)
+    if out.exists() and not overwrite:
+        raise AlignError(f"{out} exists: give --force to overwrite it")
+    return out
+
+
+def write_part_copy(stl: str | Path, part_T_base: F64, overwrite: bool = False) -> Path:
+    """The scan's STL (base frame) moved into the part frame with ``part_T_base``, written
+    atomically to :func:`part_copy_path`; returns that path."""
+    from aracmm import io
+
+    out = check_part_copy(stl, overwrite)
+    data = io.read_mesh(stl, merge=False)
+    io.write_stl(out, D.apply(part_T_base, data.vertices), data.faces)
+    return out
+
+
+def to_part(part_T_base: F64, points: Any) -> F64:
+    """``(N, 3)`` base-frame points in the part frame."""
+    return D.apply(part_T_base, points)
+
+
+def to_base(part_T_base: F64, point: Any, direction: Any) -> tuple[F64, F64]:
+    """A part-frame point ``(3,)`` and direction ``(3,)`` in the base frame."""
+    base_T_part = D.invert(part_T_base)
+    d = base_T_part[:3, :3] @ np.asarray(direction, dtype=np.float64).reshape(3)
+    return D.apply(base_T_part, point)[0], d
