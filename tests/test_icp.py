@@ -141,11 +141,11 @@ def scans(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     readme = ["--corner", "263", "-72", "40", "--rows", "10", "--cols", "13", "--pitch", "12"]
     turned = ["--corner", "252", "-52", "40", "--rows", "7", "--cols", "8", "--pitch", "12"]
     jobs = {
-        "readme": (readme, "sim://"),
-        "seed1": (readme, "sim://?world=wing&errors=realistic&seed=1"),
-        "seed2": (readme, "sim://?world=wing&errors=realistic&seed=2"),
-        "seed3": (readme, "sim://?world=wing&errors=realistic&seed=3"),
-        "turned": (turned, "sim://?world=wing_turned"),
+        "readme": (readme, "sim://?homing_seed=1"),
+        "seed1": (readme, "sim://?world=wing&errors=realistic&seed=1&homing_seed=1"),
+        "seed2": (readme, "sim://?world=wing&errors=realistic&seed=2&homing_seed=1"),
+        "seed3": (readme, "sim://?world=wing&errors=realistic&seed=3&homing_seed=1"),
+        "turned": (turned, "sim://?world=wing_turned&homing_seed=1"),
     }
     out = {}
     for name, (grid, port) in jobs.items():

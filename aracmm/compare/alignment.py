@@ -469,20 +469,25 @@ def icp(
     apart = None if runner is None else pose_distance(best.transform, runner.transform, p)
     t, rms, it, ok = _polish(p, index, best.transform, max_iter, tol)
     iterations += it
+
     # the search's turns can leave the scan slid along a direction the data cannot see (an
-    # extrusion's length): centred there instead (see centre_unseen)
+    # extrusion's length): centred there instead (see centre_unseen), kept if it fits as well
+    def scored(tt: F64) -> float:
+        return cropped_residual(
+            apply_transform(tt, p), index, tt[:3, :3] @ u, crop=crop, seed=seed,
+            scan_faces=faces, facing_min_cos=facing_min_cos,
+        )  # fmt: skip
+
+    score = scored(t)
     t2 = centre_unseen(t, p, index, u)
     if t2 is not t:
         t2, rms2, it2, ok2 = _polish(p, index, t2, max_iter, tol)
         iterations += it2
-        if rms2 <= rms * 1.01 + 1e-6:
-            t, rms, ok = t2, rms2, ok2
-    score = cropped_residual(
-        apply_transform(t, p), index, t[:3, :3] @ u, crop=crop, seed=seed,
-        scan_faces=faces, facing_min_cos=facing_min_cos,
-    )  # fmt: skip
+        score2 = scored(t2)
+        if same_fit(t, t2, p, index, max(rms, rms2)) and score2 <= score:
+            t, rms, ok, score = t2, rms2, ok2, score2
     out = Alignment(
-        t, rms, iterations, ok, "principal-axes", score=min(score, best.score),
+        t, rms, iterations, ok, "principal-axes", score=score,
         start_detail=best.start,
         n_starts=len(short), candidates=tuple(cands),
         runner_up_score=None if runner is None else runner.score,
