@@ -38,7 +38,8 @@ The package, by concern:
 - :mod:`~aracmm.compare.index`: :class:`MeshIndex` and its backends, closest-point and ray
   queries, signed distances;
 - :mod:`~aracmm.compare.sampling`: surface sampling, the footprint, facing masks, the crop;
-- :mod:`~aracmm.compare.alignment`: Kabsch, principal-axes guesses, ICP;
+- :mod:`~aracmm.compare.alignment`: Kabsch, the starts, the trimmed ICP and its search;
+- :mod:`~aracmm.compare.datum`: the datum fits of ``aracmm align`` (3-2-1, best fit, spheres);
 - :mod:`~aracmm.compare.report`: :func:`compare_scan`, :class:`SideStats`,
   :class:`ChamferReport`, the point-set Chamfer distance;
 - :mod:`~aracmm.compare.sections`: cross-sections and the arrays of the deviation plots.

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from aracmm.compare.index import Closest, MeshIndex
-from aracmm.compare.options import CompareInputError
+from aracmm.compare.options import Backend, CompareInputError
 from aracmm.compare.sampling import sample_surface
 from aracmm.shapes import Mesh
 
@@ -294,6 +294,33 @@ def _icp_step(q: F64, c: Closest, normals: F64) -> F64:
     return out
 
 
+#: The facing part of a reference, per approach direction rounded to a quarter (about 15°).
+_FACING: dict[tuple[int, tuple[float, ...]], tuple[MeshIndex, NDArray[np.int64]] | None] = {}
+
+
+def _facing_closest(index: MeshIndex, u_ref: F64, q: F64) -> Closest:
+    """Closest points of ``q`` on the faces of the reference that face a probe travelling
+    along ``u_ref`` (reference frame; ``n . -u_ref > 0``, the direction rounded to a quarter),
+    face indices of the whole mesh; the whole mesh when no face faces it."""
+    key = (id(index), tuple(float(v) for v in np.round(u_ref * 4.0) / 4.0))
+    if key not in _FACING:
+        if len(_FACING) > 256:
+            _FACING.clear()
+        mesh = index.mesh
+        ids = np.flatnonzero((mesh.face_normals @ -u_ref > 0.0) & (mesh.face_areas > 0))
+        sub = None
+        if len(ids):
+            backend: Backend = "igl" if index.backend == "igl" else "numpy"
+            sub = (MeshIndex(Mesh(mesh.vertices, mesh.faces[ids]), backend), ids)
+        _FACING[key] = sub
+    entry = _FACING[key]
+    if entry is None:
+        return index.closest(q, presorted=True)
+    sub_index, ids = entry
+    c = sub_index.closest(q, presorted=True)
+    return Closest(c.distance, ids[c.face], c.point)
+
+
 def _run_icp(
     p: F64,
     index: MeshIndex,
@@ -316,12 +343,10 @@ def _run_icp(
 
     def evaluate(t: F64) -> tuple[float, F64, Closest]:
         q = apply_transform(t, p)
-        c = index.closest(q, presorted=True)  # in the order given: only the speed differs
-        if approach is not None:
-            faces = normals[c.face] @ -(t[:3, :3] @ approach) > 0.0
-            if faces.sum() >= max(6, len(p) // 4):
-                q = q[faces]
-                c = Closest(c.distance[faces], c.face[faces], c.point[faces])
+        if approach is None:
+            c = index.closest(q, presorted=True)  # in the order given: only the speed differs
+        else:
+            c = _facing_closest(index, t[:3, :3] @ approach, q)
         keep_n = max(3, min(len(q), math.ceil(trim * len(q))))
         if keep_n < len(q):
             sel = np.argpartition(c.distance, keep_n - 1)[:keep_n]  # the nearest
@@ -419,8 +444,9 @@ def icp(
     Without, it searches: from every start of :func:`start_poses` (the four principal-axes
     guesses, each after ``turns`` turns of the scan about ``approach``, its probe direction
     in the scan's frame), 12 iterations of a *trimmed* ICP (the ``trim`` share of the points
-    nearest the surface); the distinct results (more than :data:`SAME_POSE_MM` apart) are
-    polished and ranked by their :func:`cropped_residual` (with ``crop``, ``scan_faces``,
+    nearest the surface); the distinct results (not :func:`same_fit`; the 8 with the lowest
+    cropped residual when there are more) are polished and ranked by their
+    :func:`cropped_residual` (with ``crop``, ``scan_faces``,
     ``facing_min_cos``). The best wins; the runner-up, the best of the poses different from
     it, is reported. When it fits as well (``runner-up <= best * AMBIGUOUS_RATIO +
     AMBIGUOUS_MM``) the scan cannot tell them apart: :class:`AmbiguousAlignmentError` (unless
@@ -450,42 +476,66 @@ def icp(
     for label, t, rms, _, _ in short:
         if not any(same_fit(o, t, sub, index, rms) for _, o in distinct):
             distinct.append((label, t))
-    cands: list[Candidate] = []
-    for label, t0 in distinct[:8]:
-        t, rms, it, _ = _run_icp(sub, index, t0, 30, 1e-7, trim, u)
-        iterations += it
-        if any(same_fit(c.transform, t, p, index, max(rms, c.rms)) for c in cands):
-            continue
-        score = cropped_residual(
-            apply_transform(t, p), index, t[:3, :3] @ u, crop=crop, seed=seed,
-            scan_faces=faces, facing_min_cos=facing_min_cos,
-        )  # fmt: skip
-        cands.append(Candidate(t, rms, score, label))
-    cands.sort(key=lambda c: (c.score, c.rms))
-    best = cands[0]
-    if not math.isfinite(best.score):
-        best = min(cands, key=lambda c: c.rms)
-    runner = next((c for c in cands if c is not best), None)
-    apart = None if runner is None else pose_distance(best.transform, runner.transform, p)
-    t, rms, it, ok = _polish(p, index, best.transform, max_iter, tol)
-    iterations += it
+    if len(distinct) > 8:
+        # many poses fit the points alike (a flat face fits turned any way): the 8 refined are
+        # those whose cropped residual, on the short runs' points, is lowest
+        def rough_score(t: F64) -> float:
+            return cropped_residual(
+                apply_transform(t, sub), index, t[:3, :3] @ u, crop=crop,
+                density=SCORE_DENSITY / 4.0, seed=seed, facing_min_cos=facing_min_cos,
+            )  # fmt: skip
 
-    # the search's turns can leave the scan slid along a direction the data cannot see (an
-    # extrusion's length): centred there instead (see centre_unseen), kept if it fits as well
+        distinct.sort(key=lambda d: rough_score(d[1]))
+    cands: list[Candidate] = []
+
     def scored(tt: F64) -> float:
         return cropped_residual(
             apply_transform(tt, p), index, tt[:3, :3] @ u, crop=crop, seed=seed,
             scan_faces=faces, facing_min_cos=facing_min_cos,
         )  # fmt: skip
 
-    score = scored(t)
-    t2 = centre_unseen(t, p, index, u)
-    if t2 is not t:
-        t2, rms2, it2, ok2 = _polish(p, index, t2, max_iter, tol)
-        iterations += it2
-        score2 = scored(t2)
-        if same_fit(t, t2, p, index, max(rms, rms2)) and score2 <= score:
-            t, rms, ok, score = t2, rms2, ok2, score2
+    for label, t0 in distinct[:8]:
+        t, rms, it, _ = _run_icp(sub, index, t0, 30, 1e-7, trim, u)
+        iterations += it
+        score = scored(t)
+        # a slide the data cannot see is centred (see centre_unseen), kept if no worse: every
+        # candidate alike, so that two poses are compared at their best
+        moved = centre_unseen(t, sub, index, u)
+        if moved is not t:
+            t2, rms2, it2, _ = _run_icp(sub, index, moved, 30, 1e-7, trim, u)
+            iterations += it2
+            score2 = scored(t2)
+            if score2 <= score:
+                t, rms, score = t2, rms2, score2
+        if any(same_fit(c.transform, t, p, index, max(rms, c.rms)) for c in cands):
+            continue
+        cands.append(Candidate(t, rms, score, label))
+    cands.sort(key=lambda c: (c.score, c.rms))
+    best = cands[0]
+    if not math.isfinite(best.score):
+        best = min(cands, key=lambda c: c.rms)
+    runner = next((c for c in cands if c is not best), None)
+
+    def finish(t0: F64) -> tuple[F64, float, int, bool, float]:
+        """Polished on every point; a slide along what the data cannot see centred again."""
+        t, rms, it, ok = _polish(p, index, t0, max_iter, tol)
+        score = scored(t)
+        t2 = centre_unseen(t, p, index, u)
+        if t2 is not t:
+            t2, rms2, it2, ok2 = _polish(p, index, t2, max_iter, tol)
+            it += it2
+            score2 = scored(t2)
+            if same_fit(t, t2, p, index, max(rms, rms2)) and score2 <= score:
+                t, rms, ok, score = t2, rms2, ok2, score2
+        return t, rms, it, ok, score
+
+    t, rms, it, ok, score = finish(best.transform)
+    iterations += it
+    if runner is not None:  # the runner-up finished alike, so that both are at their best
+        rt, rrms, rit, _, rscore = finish(runner.transform)
+        iterations += rit
+        runner = Candidate(rt, rrms, rscore, runner.start)
+    apart = None if runner is None else pose_distance(t, runner.transform, p)
     out = Alignment(
         t, rms, iterations, ok, "principal-axes", score=score,
         start_detail=best.start,
@@ -496,7 +546,7 @@ def icp(
     )  # fmt: skip
     if refuse_ambiguous and out.ambiguous:
         assert runner is not None and out.runner_up_distance_mm is not None
-        cos = (np.trace(best.transform[:3, :3].T @ runner.transform[:3, :3]) - 1.0) / 2.0
+        cos = (np.trace(t[:3, :3].T @ runner.transform[:3, :3]) - 1.0) / 2.0
         ang = math.degrees(math.acos(max(-1.0, min(1.0, float(cos)))))
         raise AmbiguousAlignmentError(
             f"two different poses fit equally well (cropped residual {out.score:.4f} and "

@@ -8,7 +8,8 @@
 - :mod:`~aracmm.procedures.artefacts`: touching reference spheres (pattern, locate, find);
 - :mod:`~aracmm.procedures.sphere`, :mod:`~aracmm.procedures.point`,
   :mod:`~aracmm.procedures.volumetric`: the ASME B89.4.22 tests;
-- :mod:`~aracmm.procedures.qualify`: the probe's qualification.
+- :mod:`~aracmm.procedures.qualify`: the probe's qualification;
+- :mod:`~aracmm.procedures.align`: datum alignment, the part frame (``aracmm align``).
 
 Each test is ``run_*(machine, settings) -> result``: ``machine`` an
 :class:`aracmm.machine.Machine`, ``settings`` a frozen dataclass (units in the field names),
