@@ -249,3 +249,47 @@ def test_cli_align_writes_the_frame_once(tmp_path: Path) -> None:
     assert code == 2 and "--force" in err and out.read_bytes() == before
     with pytest.raises(AracmmError):
         A.check_output(tmp_path / "no" / "f.json")
+
+
+def test_part_frame_on_probe_point_scan_and_chamfer(tmp_path: Path) -> None:
+    """With the block's part frame: probe-point takes --at in the part frame and reports the
+    point in it; scan writes STEM.part.stl in the part frame; chamfer places the base-frame
+    scan on the model with it; and the two ways of placing cannot be given together."""
+    frame = tmp_path / "block.frame.json"
+    code, _, err = run("align", str(PLAN), "-o", str(frame), "--port", "sim://?world=block")
+    assert code == 0, err
+    code, out, err = run(
+        "probe-point", "--at", "40", "25", "40", "--part-frame", str(frame), "--json",
+        "--port", "sim://?world=block",
+    )  # fmt: skip
+    assert code == 0, err
+    data = json.loads(out)
+    assert np.allclose(data["part_frame"]["point"], [40, 25, 40], atol=0.3)
+    assert np.allclose(data["point"], D.apply(BLOCK_T, [40, 25, 40])[0], atol=0.3)
+    stl = tmp_path / "top.stl"
+    scan = (
+        "scan", "--corner", "300", "-25", "60", "--rows", "3", "--cols", "3", "--pitch", "8",
+        "--max-travel", "30", "-o", str(stl), "--port", "sim://?world=block",
+        "--part-frame", str(frame),
+    )  # fmt: skip
+    code, out, err = run(*scan)
+    assert code == 0, err
+    part = A.part_copy_path(stl)
+    assert part.name == "top.part.stl" and str(part) in out
+    from aracmm import io
+
+    v = io.read_mesh(part, merge=False).vertices
+    assert np.abs(v[:, 2] - 40.0).max() < 0.3  # the block's top, in the part frame
+    assert ((v[:, 0] > 0) & (v[:, 0] < 80) & (v[:, 1] > 0) & (v[:, 1] < 50)).all()
+    before = part.read_bytes()
+    code, _, err = run(*scan)
+    assert code == 2 and err.count("\n") == 1 and part.read_bytes() == before
+    model = ROOT / "aracmm" / "data" / "sim" / "meshes" / "block80x50x40.stl"
+    code, out, err = run("chamfer", str(stl), str(model), "--part-frame", str(frame), "--json")
+    assert code == 0, err
+    assert json.loads(out)["scan_to_ref_mean"] < 0.3
+    code, _, err = run(
+        "chamfer", str(stl), str(model), "--part-frame", str(frame), "--init-transform",
+        "0,0,0,0,0,0",
+    )  # fmt: skip
+    assert code == 2 and "not both" in err and err.count("\n") == 1

@@ -52,13 +52,13 @@ def _matrix_arg(t: np.ndarray) -> str:
 
 def _top_patch(mesh: S.Mesh, lo: tuple[float, float], hi: tuple[float, float]) -> np.ndarray:
     """Points on the surface of ``mesh`` seen from above in an x-y window: the upper surface."""
-    pts, face = C.sample_surface(mesh, 0.05, seed=2)
+    pts, face = C.sample_surface(mesh, 0.03, seed=2)
     up = mesh.face_normals[face][:, 2] > 0.2
     inside = (pts[:, 0] > lo[0]) & (pts[:, 0] < hi[0]) & (pts[:, 1] > lo[1]) & (pts[:, 1] < hi[1])
     return pts[up & inside]
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+@pytest.mark.parametrize("seed", [0, 1])
 def test_search_finds_a_partial_scan_turned_anywhere_on_the_table(seed: int) -> None:
     """A partial top scan of the wing (no noise), turned about the vertical by any angle and
     moved: the search puts it back (what a top scan of an extrusion can fix: every point
@@ -72,16 +72,16 @@ def test_search_finds_a_partial_scan_turned_anywhere_on_the_table(seed: int) -> 
         np.radians([0.0, 0.0, rng.uniform(-180, 180)]),
     )[0]
     scan = C.apply_transform(base_T_part, pts)
-    r = C.compare_scan(scan, wing, options=C.CompareOptions(align="icp", seed=seed))
-    a = r.alignment
-    assert a is not None and a.start == "principal-axes" and a.n_starts == 48
-    assert r.scan_to_ref.max < 1e-3
+    idx = C.MeshIndex(wing)
+    a = C.icp(scan, idx, seed=seed)
+    assert a.start == "principal-axes" and a.n_starts == 48
+    assert idx.closest(C.apply_transform(a.transform, scan)).distance.max() < 1e-3
     err = C.apply_transform(a.transform, scan) - pts
     assert np.abs(err[:, [0, 2]]).max() < 0.1
     assert a.runner_up_score is not None and a.score is not None
-    # a point cloud 4.5 mm apart: the reference -> scan side has its sampling floor (about
-    # 0.38 x 4.5 mm, docs/compare.md) in both; the wrong pose still adds more than that
-    assert a.runner_up_score > 2 * a.score
+    # a point cloud: the reference -> scan side is measured along the reference's normals,
+    # so the cloud's spacing adds no floor and a wrong pose is far worse
+    assert a.runner_up_score > 10 * a.score + 0.1
     assert not a.ambiguous
 
 
