@@ -1,4 +1,7 @@
-"""Rigid alignment of a scan onto its reference: Kabsch, principal-axes guesses, ICP.
+"""Rigid alignment of a scan onto its reference: Kabsch, principal-axes guesses, ICP, and the
+search that finds the part by itself (:func:`icp` without a start: 48 starts, a trimmed ICP
+from each, the poses found ranked by their :func:`cropped_residual`, the runner-up reported,
+an ambiguous fit refused with :class:`AmbiguousAlignmentError`; ``docs/alignment.md``).
 
 Transforms are ``(4, 4)`` ``ref_T_scan`` (reference-frame points = ``R @ scan + t``, mm); proper
 rotations only (no scale, no reflection).
