@@ -159,6 +159,17 @@ class ChamferReport:
                 "iterations": a.iterations,
                 "converged": a.converged,
             }
+            if a.score is not None:
+                out["alignment"].update(
+                    start_detail=a.start_detail,
+                    starts=a.n_starts,
+                    cropped_residual=a.score,
+                    runner_up_cropped_residual=a.runner_up_score,
+                    runner_up_distance_mm=a.runner_up_distance_mm,
+                    runner_up_transform=None
+                    if a.runner_up_transform is None
+                    else a.runner_up_transform.tolist(),
+                )
         return out
 
 
@@ -222,7 +233,11 @@ def compare_scan(
 
         alignment = None
         if align == "icp":
-            alignment = icp(ps, index, init_transform, seed=seed)
+            alignment = icp(
+                ps, index, init_transform, seed=seed, approach=a, crop=crop,
+                scan_faces=None if sf is None else np.argsort(order)[sf],
+                facing_min_cos=opt.facing_min_cos,
+            )  # fmt: skip
             t = alignment.transform
         elif init_transform is not None:
             t = np.asarray(init_transform, dtype=np.float64).reshape(4, 4)
