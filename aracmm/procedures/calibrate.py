@@ -462,17 +462,20 @@ def measure_poses(
     progress: ProgressFn | None = None,
 ) -> tuple[F64, F64, float]:
     """Every planned pose not in the journal: ``(joints (P, 5, 6) rad, their directions
-    (P, 5, 6), arm time s)``."""
+    (P, 5, 6), arm time s)``. The arm time is the journal's (its last pose's, to the
+    millisecond it keeps) plus what the poses measured now took until the last of them: a
+    run resumed from a complete journal reports exactly the first run's."""
     t0 = machine.elapsed_s()
     out = np.zeros((len(planned.poses), TOUCHES_PER_POSE, 6))
     dirs = np.zeros_like(out)
-    spent = 0.0
+    records = journal.records if journal is not None else {}
+    spent = max((float(r["elapsed_s"]) for r in records.values()), default=0.0)
+    last: float | None = None  # the arm time after the last pose measured now
     aim = _Aim(s) if s.find else None
     for i, p in enumerate(planned.poses):
-        if journal is not None and i in journal.records:
-            out[i] = journal.records[i]["q"]
-            dirs[i] = journal.records[i]["dirs"]
-            spent = max(spent, journal.records[i]["elapsed_s"])
+        if i in records:
+            out[i] = records[i]["q"]
+            dirs[i] = records[i]["dirs"]
             if aim is not None:
                 aim.add(p.artefact, out[i], dirs[i])
             continue
@@ -487,11 +490,12 @@ def measure_poses(
         out[i], dirs[i], _ = measure_pose(machine, s, p, shift)
         if aim is not None:
             aim.add(p.artefact, out[i], dirs[i])
+        last = round(spent + machine.elapsed_s() - t0, 3)
         if journal is not None:
-            journal.add(i, out[i], spent + machine.elapsed_s() - t0, dirs[i])
+            journal.add(i, out[i], last, dirs[i])
         if progress is not None:
             progress(i + 1, len(planned.poses), s.plan.artefacts[p.artefact].name)
-    return out, dirs, spent + machine.elapsed_s() - t0
+    return out, dirs, spent if last is None else last
 
 
 # ------------------------------------------------------------------------------ identifying
