@@ -44,7 +44,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from aracmm import kinematics as K
-from aracmm.kinematics.inverse import run_in_chunks
+from aracmm.calibration.ik_newton import CHUNK, Chain, refine
 
 F64 = NDArray[np.float64]
 
@@ -379,262 +379,15 @@ def jacobian(
 
 
 # --------------------------------------------------------------------------------------------
-# IK on the calibrated model
-#
-# Everything in the solver is component-major (joints (6, M), frames (4 columns, 3, M),
-# Jacobians (6 rows, 6 joints, M)), so that every numpy operation streams over the M poses.
+# IK on the calibrated model (the solver: aracmm.calibration.ik_newton; arrays under ik()
+# are component-major, (6, M) joints, (8, 6, N) branches)
 
 
-@dataclass(frozen=True)
-class _Chain:
-    """The calibrated chain without base and tool, split for speed: ``A_i = Rz(t_i) · C_i``
-    with ``C_i = Tz(d) Tx(a) Rx(alpha) Ry(beta)`` constant; ``t_i = q_i + off_i``."""
-
-    off: F64  # (6, 1)
-    ct: F64  # (6, 4, 4): C_i transposed
-
-    @classmethod
-    def of(cls, kin: K.Kinematics, params: CalibrationParams) -> _Chain:
-        a = link_transforms(kin, params, -(kin.theta_offset + params.joints[:, 0])[None])[0]
-        off = kin.theta_offset + params.joints[:, 0]
-        return cls(off[:, None], np.ascontiguousarray(np.swapaxes(a, 1, 2)))
-
-
-def _chain_frames(ch: _Chain, q: F64) -> tuple[F64, F64, F64]:
-    """Flange pose and joint axes of the chain (base at the identity) at joints ``(6, M)``.
-
-    Returns the flange's columns ``(4, 3, M)`` (x, y, z axes and origin), the joint axes ``z``
-    and their origins ``o`` ``(6, 3, M)``. Each link is a column rotation by the joint angle
-    then one small gemm by the constant ``C_i``; the first one rotates the identity.
-    """
-    m = q.shape[1]
-    th = q + ch.off
-    c, s = np.cos(th), np.sin(th)
-    z = np.empty((6, 3, m))
-    o = np.empty((6, 3, m))
-    rot = np.zeros((4, 3, m))
-    rot[0, 0], rot[0, 1], rot[1, 0], rot[1, 1], rot[2, 2] = c[0], s[0], -s[0], c[0], 1.0
-    z[0] = rot[2]
-    o[0] = 0.0
-    cols = (ch.ct[0] @ rot.reshape(4, -1)).reshape(4, 3, m)
-    for i in range(1, 6):
-        z[i] = cols[2]
-        o[i] = cols[3]
-        np.multiply(cols[0], c[i], out=rot[0])
-        rot[0] += s[i] * cols[1]
-        np.multiply(cols[1], c[i], out=rot[1])
-        rot[1] -= s[i] * cols[0]
-        rot[2:] = cols[2:]
-        # columns of (T Rz) C: new_j = sum_k C[k, j] col_k
-        cols = (ch.ct[i] @ rot.reshape(4, -1)).reshape(4, 3, m)
-    return cols, z, o
-
-
-def _rot_err(r: F64, rd: F64) -> F64:
-    """``(3, M)`` rotation vector of ``rd r^T`` (rad) for column stacks ``(3 axes, 3, M)``,
-    exact (axis times angle) below 180 deg: the sine part is half the sum of the columns'
-    cross products ``r_k x rd_k``, the cosine part half the trace ``sum r_k . rd_k`` less one."""
-    v = np.empty((3, r.shape[2]))
-    v[0] = np.sum(r[:, 1] * rd[:, 2] - r[:, 2] * rd[:, 1], axis=0)
-    v[1] = np.sum(r[:, 2] * rd[:, 0] - r[:, 0] * rd[:, 2], axis=0)
-    v[2] = np.sum(r[:, 0] * rd[:, 1] - r[:, 1] * rd[:, 0], axis=0)
-    v *= 0.5
-    sn = np.sqrt(np.sum(v * v, axis=0))
-    cs = 0.5 * (np.sum(r * rd, axis=(0, 1)) - 1.0)
-    ang = np.arctan2(sn, cs)
-    v *= np.where(sn > 1e-12, ang / np.maximum(sn, 1e-300), 1.0)
-    return v
-
-
-def _solve6(a: F64, b: F64) -> F64:
-    """``x`` with ``a x = b`` for component-major systems ``a`` ``(6, 6, M)``, ``b`` ``(6, M)``:
-    Householder QR (stable without pivoting), vectorised over M (``np.linalg.solve``'s
-    per-matrix calls, or an LU's pivot search and row swaps, cost more than the arithmetic).
-    Not finite where ``a`` is exactly singular."""
-    ab = np.concatenate([a, b[:, None]], axis=1)  # (6, 7, M): b is the last column
-    diag = np.empty_like(b)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for k in range(5):
-            x = ab[k:, k]
-            nx = np.sqrt(np.sum(x * x, axis=0))
-            alpha = np.copysign(nx, -x[0])
-            diag[k] = alpha
-            v = x.copy()
-            v[0] -= alpha  # the reflection I - v v^T / (|x|^2 - alpha x_0) maps x to alpha e_0
-            rest = ab[k:, k + 1 :]
-            w = np.sum(v[:, None] * rest, axis=0)
-            w *= 1.0 / (nx * nx - alpha * x[0])
-            rest -= v[:, None] * w
-        diag[5] = ab[5, 5]
-        y = ab[:, 6]
-        out = np.empty_like(b)
-        out[5] = y[5] / diag[5]
-        for k in range(4, -1, -1):
-            out[k] = (y[k] - np.sum(ab[k, k + 1 : 6] * out[k + 1 :], axis=0)) / diag[k]
-    return out
-
-
-@dataclass
-class _Newton:
-    """The working set of :func:`_newton` (component-major): batch rows ``idx``, flange
-    targets ``tg`` ``(4, 3, m)``, the trial joints ``q`` and the best so far ``best``
-    ``(6, m)``, its error ``err``, the damping ``lam``, and the Jacobian ``jac`` ``(6, 6, m)``
-    and error ``rhs`` ``(6, m)`` at ``best``."""
-
-    idx: NDArray[np.intp]
-    tg: F64
-    q: F64
-    best: F64
-    err: F64
-    lam: F64
-    jac: F64
-    rhs: F64
-
-    @classmethod
-    def start(cls, idx: NDArray[np.intp], tg: F64, q0: F64) -> _Newton:
-        m = idx.size
-        z6 = np.zeros((6, m))
-        return cls(idx, tg, q0, q0.copy(), np.full(m, np.inf), np.zeros(m), np.zeros((6, 6, m)), z6)
-
-    def take(self, sel: Any) -> _Newton:
-        return _Newton(*(getattr(self, f)[..., sel] for f in self.__dataclass_fields__))
-
-    @classmethod
-    def concat(cls, parts: list[_Newton]) -> _Newton:
-        return cls(
-            *(np.concatenate([getattr(p, f) for p in parts], -1) for f in cls.__dataclass_fields__)
-        )
-
-
-def _newton(
-    ch: _Chain,
-    st: _Newton,
-    its: range,
-    length: float,
-    tol_mm: float,
-    max_iter: int,
-    out_q: F64,
-    out_err: F64,
-) -> _Newton:
-    """Iterations ``its`` of Newton with Levenberg-Marquardt fallback on the working set
-    ``st``; rows that end (converged, or at iteration ``max_iter``) are written to ``out_q``
-    ``(6, N)`` and ``out_err`` ``(N,)`` at ``st.idx``; returns the rows still going.
-
-    Errors and steps are in mm (rotation rows times ``length``). A step that lowers the error
-    is kept and the next one is a plain Newton step (``J dq = e``: quadratic convergence); a
-    step that raises it is undone and retried with damping ``(J^T J + lam I) dq = J^T e``,
-    ``lam`` growing tenfold each time (singular or far starts). Converged rows leave the
-    working set as soon as they are an eighth of it (until then their step is zero).
-    """
-    for it in its:
-        cols, z, o = _chain_frames(ch, st.q)
-        ep = st.tg[3] - cols[3]
-        er = _rot_err(cols[:3], st.tg[:3])
-        er *= length
-        e = np.sqrt(np.sum(ep * ep, axis=0)) + np.sqrt(np.sum(er * er, axis=0))
-        act = st.err > tol_mm
-        better = (e < st.err) & act
-        rej = act & ~better
-        np.copyto(st.err, e, where=better)
-        np.copyto(st.best, st.q, where=better)
-        st.lam[better] = 0.0
-        any_rej = bool(rej.any())
-        if any_rej:
-            st.lam[rej] = np.maximum(st.lam[rej] * 10.0, 1e-6)
-        keep = st.err > tol_mm
-        n_done = keep.size - int(np.count_nonzero(keep))
-        if it == max_iter or n_done == keep.size:
-            out_q[:, st.idx], out_err[st.idx] = st.best, st.err
-            return st.take(slice(0, 0))
-        if 8 * n_done >= keep.size:
-            done = ~keep
-            out_q[:, st.idx[done]], out_err[st.idx[done]] = st.best[:, done], st.err[done]
-            st = st.take(keep)
-            z, o, p, ep, er, rej = (x[..., keep] for x in (z, o, cols[3], ep, er, rej))
-            keep = keep[keep]
-            n_done = 0
-        else:
-            p = cols[3]
-        # the Jacobian and the error at the new best (the rejected rows keep theirs)
-        d = p[None] - o
-        jac = np.empty((6, 6, st.idx.size))
-        jac[0] = z[:, 1] * d[:, 2] - z[:, 2] * d[:, 1]
-        jac[1] = z[:, 2] * d[:, 0] - z[:, 0] * d[:, 2]
-        jac[2] = z[:, 0] * d[:, 1] - z[:, 1] * d[:, 0]
-        np.multiply(z.transpose(1, 0, 2), length, out=jac[3:])
-        rhs = np.concatenate([ep, er])
-        if any_rej:
-            np.copyto(jac, st.jac, where=rej)
-            np.copyto(rhs, st.rhs, where=rej)
-        st.jac, st.rhs = jac, rhs
-        dq = _solve6(jac, rhs)
-        singular = ~np.all(np.isfinite(dq), axis=0) & (st.lam == 0.0)
-        st.lam[singular] = 1e-9  # an exactly singular Jacobian: damp these rows
-        damped = np.nonzero((st.lam > 0.0) & keep)[0]
-        if damped.size:
-            jd = np.transpose(jac[:, :, damped], (2, 0, 1))
-            jt = np.swapaxes(jd, 1, 2)
-            jtj = jt @ jd
-            scale = np.trace(jtj, axis1=1, axis2=2)[:, None, None] / 6.0
-            g = jt @ rhs[:, damped].T[..., None]
-            a_ = jtj + (st.lam[damped, None, None] * scale) * np.eye(6)
-            dq[:, damped] = np.linalg.solve(a_, g)[..., 0].T
-        if n_done:
-            dq[:, ~keep] = 0.0
-        big = np.max(np.abs(dq), axis=0)
-        dq *= np.minimum(1.0, 0.5 / np.maximum(big, 1e-300))
-        st.q = st.best + dq
-    done = st.err <= tol_mm
-    out_q[:, st.idx[done]], out_err[st.idx[done]] = st.best[:, done], st.err[done]
-    return st.take(~done)
-
-
-#: Newton iterations run chunk by chunk; the few rows still going after them are gathered
-#: from every chunk and finished together (a chunk of a few stragglers costs as much per
-#: iteration as a full one).
-_FIRST_ITERATIONS = 5
-#: Rows per chunk: the solver's arrays of a chunk stay in cache.
-_CHUNK = 8192
-
-
-def _refine(
-    ch: _Chain,
-    flange: F64,
-    pose_of: NDArray[np.intp] | None,
-    q0: F64,
-    length: float,
-    tol_mm: float,
-    max_iter: int,
-    chunk: int,
-) -> tuple[F64, NDArray[np.bool_], F64]:
-    """Newton (:func:`_newton`) on flange targets ``flange[pose_of]`` ``(M, 4, 4)`` (``pose_of``
-    None: all of ``flange``) from ``q0`` ``(6, M)``, in chunks on the threads of
-    :func:`aracmm.kinematics.inverse.run_in_chunks`; returns the joints ``(6, M)``, the
-    converged mask and the errors (mm)."""
-    n = q0.shape[1]
-    out_q = np.empty((6, n))
-    out_err = np.empty(n)
-    rest: list[_Newton] = []
-    first = range(min(_FIRST_ITERATIONS, max_iter + 1))
-
-    def work(s: int, e: int) -> None:
-        t = flange[s:e] if pose_of is None else flange[pose_of[s:e]]
-        tg = np.ascontiguousarray(np.transpose(t[:, :3, :], (2, 1, 0)))
-        st = _Newton.start(np.arange(s, e), tg, q0[:, s:e])
-        st = _newton(ch, st, first, length, tol_mm, max_iter, out_q, out_err)
-        if st.idx.size:
-            rest.append(st)
-
-    run_in_chunks(n, chunk, work)
-    if rest:
-        late = _Newton.concat(rest)
-        more = range(first.stop, max_iter + 1)
-
-        def finish(s: int, e: int) -> None:
-            _newton(ch, late.take(slice(s, e)), more, length, tol_mm, max_iter, out_q, out_err)
-
-        run_in_chunks(late.idx.size, chunk, finish)
-    return out_q, out_err <= tol_mm, out_err
+def _chain(kin: K.Kinematics, params: CalibrationParams) -> Chain:
+    """The joints' part of the calibrated chain (:class:`aracmm.calibration.ik_newton.Chain`)."""
+    a = link_transforms(kin, params, -(kin.theta_offset + params.joints[:, 0])[None])[0]
+    off = kin.theta_offset + params.joints[:, 0]
+    return Chain(off[:, None], np.ascontiguousarray(np.swapaxes(a, 1, 2)))
 
 
 def _flange_targets(kin: K.Kinematics, params: CalibrationParams, poses: F64, tool: bool) -> F64:
@@ -679,7 +432,7 @@ def refine_ik(
     tol_mm: float = 1e-9,
     tool: bool = True,
     max_iter: int = 12,
-    chunk: int = 2048,
+    chunk: int = CHUNK,
 ) -> Refined:
     """Batched damped Newton: joints that put the calibrated arm at ``(N, 4, 4)`` world poses
     (``tool=False``: flange poses), starting from ``(N, 6)`` ``q0`` (rad), e.g. the nominal
@@ -693,8 +446,8 @@ def refine_ik(
     if t.ndim != 3 or t.shape[1:] != (4, 4) or qs.shape != (t.shape[0], 6):
         raise ValueError(f"poses (N, 4, 4) and q0 (N, 6) expected, got {t.shape}, {qs.shape}")
     target = _flange_targets(kin, params, t, tool)
-    q, ok, err = _refine(
-        _Chain.of(kin, params),
+    q, ok, err = refine(
+        _chain(kin, params),
         target,
         None,
         np.ascontiguousarray(qs.T),
@@ -794,7 +547,7 @@ def _pick(
         return valid[b_fixed].copy(), np.full(n, b_fixed, dtype=np.intp)
     cost = np.sum((sol - ref.T[None]) ** 2, axis=1)
     cost[~valid] = np.inf
-    return valid.any(axis=0), np.argmin(cost, axis=0)
+    return np.asarray(valid.any(axis=0)), np.argmin(cost, axis=0)
 
 
 #: How far (rad) a start at the nominal edge of reach is bent off the stretched elbow.
@@ -832,8 +585,8 @@ def _refine_rows(
     if b.size == 0:
         return
     q0 = np.ascontiguousarray(sol[b, :, p].T)
-    ch = _Chain.of(kin, params)  # the joints' corrections only: base and tool are off
-    q, ok, _ = _refine(ch, flange, p, q0, kin.characteristic_length_mm, tol_mm, 12, _CHUNK)
+    ch = _chain(kin, params)  # the joints' corrections only: base and tool are off
+    q, ok, _ = refine(ch, flange, p, q0, kin.characteristic_length_mm, tol_mm, 12, CHUNK)
     q = _wrap(kin, q)
     sol[b, :, p] = q.T
     reach[b, p] = ok
