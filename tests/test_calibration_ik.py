@@ -237,10 +237,10 @@ def test_turn_matches_numpy_trigonometry():
     rng = np.random.default_rng(16)
     th = rng.uniform(-4.0, 4.0, (6, 400))
     dq = np.concatenate([rng.uniform(-0.5, 0.5, (6, 200)), rng.normal(0, 1e-3, (6, 200))], 1)
-    cs = N._turn(np.stack([np.cos(th), np.sin(th)]), th, dq)
+    cs = N._turn(np.stack([np.cos(th), np.sin(th)]), th - 0.25, np.full((6, 1), 0.25), dq)
     assert np.abs(cs[0] - np.cos(th + dq)).max() < 1e-15
     assert np.abs(cs[1] - np.sin(th + dq)).max() < 1e-15
-    assert (np.abs(dq) >= 0.1).any() and (np.abs(dq) < 0.1).any()  # both paths ran
+    assert (np.abs(dq) >= 0.01).any() and (np.abs(dq) < 0.01).any()  # both paths ran
 
 
 def _rodrigues(axis: np.ndarray, ang: np.ndarray) -> np.ndarray:

@@ -61,19 +61,19 @@ def _chain_frames(ch: Chain, cs: F64) -> tuple[F64, F64, F64]:
     return cols, z, o
 
 
-def _turn(cs: F64, th: F64, dq: F64) -> F64:
-    """``(2, 6, M)`` cosines and sines of ``th + dq`` from ``cs`` those of ``th``: the angle sum
-    with the series of ``dq`` (to 1e-18 below 0.1 rad), ``np.cos``/``np.sin`` for larger steps
-    (numpy's trigonometry costs as much as a Newton step's arithmetic)."""
+def _turn(cs: F64, q: F64, off: F64, dq: F64) -> F64:
+    """``(2, 6, M)`` cosines and sines of ``q + off + dq`` from ``cs`` those of ``q + off``: the
+    angle sum with the series of ``dq`` (to 1e-18 below 0.01 rad), ``np.cos``/``np.sin`` for
+    larger steps (numpy's trigonometry costs as much as a Newton step's arithmetic)."""
     x2 = dq * dq
-    sd = dq * (1.0 - x2 / 6.0 * (1.0 - x2 / 20.0 * (1.0 - x2 / 42.0 * (1.0 - x2 / 72.0))))
-    cd = 1.0 - x2 / 2.0 * (1.0 - x2 / 12.0 * (1.0 - x2 / 30.0 * (1.0 - x2 / 56.0 * (1 - x2 / 90))))
+    sd = dq * (1.0 - x2 / 6.0 * (1.0 - x2 / 20.0 * (1.0 - x2 / 42.0)))
+    cd = 1.0 - x2 / 2.0 * (1.0 - x2 / 12.0 * (1.0 - x2 / 30.0 * (1.0 - x2 / 56.0)))
     out = np.empty_like(cs)
     np.subtract(cs[0] * cd, cs[1] * sd, out=out[0])
     np.add(cs[1] * cd, cs[0] * sd, out=out[1])
-    big = np.nonzero(np.abs(dq) >= 0.1)
+    big = np.nonzero(np.abs(dq) >= 0.01)
     if big[0].size:
-        t = th[big] + dq[big]
+        t = q[big] + off[big[0], 0] + dq[big]
         out[0][big], out[1][big] = np.cos(t), np.sin(t)
     return out
 
@@ -230,7 +230,10 @@ def _newton(
             np.copyto(rhs, st.rhs, where=rej)
         st.jac, st.rhs = jac, rhs
         dq = _solve6(jac, rhs, (o[4] - p) / length)
-        singular = ~np.all(np.isfinite(dq), axis=0) & (st.lam == 0.0)
+        if n_done:
+            dq[:, ~keep] = 0.0
+        big = np.max(np.abs(dq), axis=0)  # NaN where the solve was singular
+        singular = ~np.isfinite(big) & (st.lam == 0.0)
         st.lam[singular] = 1e-9  # an exactly singular Jacobian: damp these rows
         damped = np.nonzero((st.lam > 0.0) & keep)[0]
         if damped.size:
@@ -241,12 +244,10 @@ def _newton(
             g = jt @ rhs[:, damped].T[..., None]
             a_ = jtj + (st.lam[damped, None, None] * scale) * np.eye(6)
             dq[:, damped] = np.linalg.solve(a_, g)[..., 0].T
-        if n_done:
-            dq[:, ~keep] = 0.0
-        big = np.max(np.abs(dq), axis=0)
+            big[damped] = np.max(np.abs(dq[:, damped]), axis=0)
         dq *= np.minimum(1.0, 0.5 / np.maximum(big, 1e-300))
         st.q = st.best + dq
-        st.cs = _turn(st.csb, st.best + ch.off, dq)
+        st.cs = _turn(st.csb, st.best, ch.off, dq)
     done = st.err <= tol_mm
     out_q[:, st.idx[done]], out_err[st.idx[done]] = st.best[:, done], st.err[done]
     return st.take(~done)

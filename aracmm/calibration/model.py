@@ -482,11 +482,12 @@ def ik(
     ``all_branches=False`` only the branch picked on those starts is refined (about 8 times
     faster): the other rows of ``solutions`` are then the unrefined starts (off by the joint
     corrections' effect, up to a few mm) with the nominal masks, and where the refined pick
-    falls outside the limits the pose's other branches are refined too. The pick can then
-    differ from ``all_branches=True`` only for poses whose nearest branches tie to within the
-    calibration's effect on the joint angles (a few mrad). Like the nominal IK's,
-    ``solutions``, ``reachable`` and ``within_limits`` are transposed views of branch-major
-    arrays.
+    falls outside the limits or is not met the pose's other branches are refined too (where
+    no start is valid, branch 0, or ``branch``, is tried first). ``ok`` is then the same as
+    with ``all_branches=True``; the pick differs where the calibration changes the order of
+    the branches' distances to ``near`` (near ties; J4/J6 near the wrist singularity; a start
+    just outside a limit), a few % of random poses. Like the nominal IK's, ``solutions``,
+    ``reachable`` and ``within_limits`` are transposed views of branch-major arrays.
     """
     t = np.asarray(poses, dtype=float)
     if t.shape == (4, 4):
