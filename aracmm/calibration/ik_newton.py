@@ -258,7 +258,7 @@ def _newton(
 #: iteration as a full one).
 _FIRST_ITERATIONS = 5
 #: Rows per chunk: the solver's arrays of a chunk stay in cache.
-CHUNK = 8192
+CHUNK = 4096
 
 
 def refine(
