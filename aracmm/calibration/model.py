@@ -44,7 +44,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from aracmm import kinematics as K
-from aracmm.kinematics.inverse import run_in_chunks
+from aracmm.calibration.ik_newton import CHUNK, Chain, refine
 
 F64 = NDArray[np.float64]
 
@@ -379,154 +379,37 @@ def jacobian(
 
 
 # --------------------------------------------------------------------------------------------
-# IK on the calibrated model
+# IK on the calibrated model (the solver: aracmm.calibration.ik_newton; arrays under ik()
+# are component-major, (6, M) joints, (8, 6, N) branches)
 
 
-@dataclass(frozen=True)
-class _Chain:
-    """The calibrated chain without base and tool, split for speed: ``A_i = Rz(t_i) · C_i``
-    with ``C_i = Tz(d) Tx(a) Rx(alpha) Ry(beta)`` constant; ``t_i = q_i + off_i``."""
-
-    off: F64  # (6,)
-    c: F64  # (6, 4, 4)
-
-    @classmethod
-    def of(cls, kin: K.Kinematics, params: CalibrationParams) -> _Chain:
-        a = link_transforms(kin, params, -(kin.theta_offset + params.joints[:, 0])[None])[0]
-        return cls(kin.theta_offset + params.joints[:, 0], a)
-
-
-def _chain_frames(ch: _Chain, q: F64) -> tuple[F64, F64, F64]:
-    """Flange pose and joint axes of the chain (base at the identity) at ``(M, 6)`` joints.
-
-    Returns the flange's columns ``(4, 3, M)`` (x, y, z axes and origin, component-major so
-    that every operation streams), the joint axes ``z`` and their origins ``o`` ``(6, 3, M)``.
-    Each link is a column rotation by the joint angle then one small gemm by the constant
-    ``C_i``.
-    """
-    m = q.shape[0]
-    th = (q + ch.off).T
-    c, s = np.cos(th), np.sin(th)
-    z = np.empty((6, 3, m))
-    o = np.empty((6, 3, m))
-    cols = np.zeros((4, 3, m))
-    cols[0, 0] = cols[1, 1] = cols[2, 2] = 1.0
-    rot = np.empty((4, 3, m))
-    for i in range(6):
-        z[i] = cols[2]
-        o[i] = cols[3]
-        ci, si = c[i], s[i]
-        np.multiply(cols[0], ci, out=rot[0])
-        rot[0] += si * cols[1]
-        np.multiply(cols[1], ci, out=rot[1])
-        rot[1] -= si * cols[0]
-        rot[2:] = cols[2:]
-        # columns of (T Rz) C: new_j = sum_k C[k, j] col_k
-        cols = (ch.c[i].T @ rot.reshape(4, -1)).reshape(4, 3, m)
-    return cols, z, o
-
-
-def _rot_err(r: F64, rd: F64) -> F64:
-    """``(3, M)`` rotation vector of ``rd r^T`` (rad) for column stacks ``(3 axes, 3, M)``,
-    exact (axis times angle) below 180 deg."""
-    # e = rd r^T = sum_k rd_k r_k^T (outer products of matching columns)
-    e = np.einsum("kim,kjm->ijm", rd, r)
-    v = 0.5 * np.stack([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])
-    sn = np.sqrt(np.sum(v * v, axis=0))
-    cs = 0.5 * (e[0, 0] + e[1, 1] + e[2, 2] - 1.0)
-    ang = np.arctan2(sn, cs)
-    scale = np.where(sn > 1e-12, ang / np.maximum(sn, 1e-300), 1.0)
-    return v * scale
-
-
-def _newton(
-    ch: _Chain,
-    target: F64,
-    q0: F64,
-    length: float,
-    tol_mm: float,
-    max_iter: int,
-) -> tuple[F64, NDArray[np.bool_], F64]:
-    """Newton with Levenberg-Marquardt fallback on flange poses ``target`` ``(M, 4, 4)`` from
-    ``q0`` ``(M, 6)``; returns joints, the converged mask and the final error (position plus
-    rotation at the characteristic ``length``, mm).
-
-    Errors and steps are in mm (rotation rows times ``length``). A step that lowers the error
-    is kept and the next one is a plain Newton step (``J dq = e``: quadratic convergence); a
-    step that raises it is undone and retried with damping ``(J^T J + lam I) dq = J^T e``,
-    ``lam`` growing tenfold each time (singular or far starts).
-    """
-    m = q0.shape[0]
-    tg = np.ascontiguousarray(np.transpose(target[:, :3, :], (2, 1, 0)))  # (4, 3, M)
-    q = q0.copy()
-    err = np.full(m, np.inf)
-    best_q = q0.copy()
-    lam = np.zeros(m)
-    jac_s = np.zeros((m, 6, 6))
-    rhs_s = np.zeros((m, 6))
-    active = np.arange(m)
-    eye = np.eye(6)
-    for it in range(max_iter + 1):
-        cols, z, o = _chain_frames(ch, q[active])
-        t_a = tg[:, :, active]
-        ep = t_a[3] - cols[3]
-        er = _rot_err(cols[:3], t_a[:3]) * length
-        e = np.sqrt(np.sum(ep * ep, axis=0)) + np.sqrt(np.sum(er * er, axis=0))
-        better = e < err[active]
-        acc = active[better]
-        err[acc] = e[better]
-        best_q[acc] = q[acc]
-        lam[acc] = 0.0
-        rej = active[~better]
-        lam[rej] = np.maximum(lam[rej] * 10.0, 1e-6)
-        keep = err[active] > tol_mm
-        if it == max_iter or not keep.any():
-            break
-        fresh = better & keep
-        if fresh.any():
-            zb, ob, pb = z[:, :, fresh], o[:, :, fresh], cols[3][:, fresh]
-            jv = np.cross(zb, pb[None] - ob, axis=1)  # (6, 3, Mb): joint, row
-            jac_s[active[fresh]] = np.concatenate([jv, zb * length], axis=1).transpose(2, 1, 0)
-            rhs_s[active[fresh]] = np.concatenate([ep[:, fresh], er[:, fresh]], axis=0).T
-        active = active[keep]
-        dq = np.empty((active.size, 6))
-        plain = lam[active] == 0.0
-        if plain.any():
-            rows = active[plain]
-            try:
-                dq[plain] = np.linalg.solve(jac_s[rows], rhs_s[rows][..., None])[..., 0]
-            except np.linalg.LinAlgError:  # an exactly singular Jacobian: damp these rows
-                lam[rows] = 1e-9
-                plain[:] = False
-        if not plain.all():
-            rows = active[~plain]
-            jac = jac_s[rows]
-            jt = np.swapaxes(jac, 1, 2)
-            jtj = jt @ jac
-            scale = np.trace(jtj, axis1=1, axis2=2)[:, None, None] / 6.0
-            g = np.einsum("mij,mj->mi", jt, rhs_s[rows])
-            a_ = jtj + (lam[rows, None, None] * scale) * eye
-            dq[~plain] = np.linalg.solve(a_, g[..., None])[..., 0]
-        big = np.max(np.abs(dq), axis=1)
-        dq *= np.minimum(1.0, 0.5 / np.maximum(big, 1e-300))[:, None]
-        q[active] = best_q[active] + dq
-    return best_q, err <= tol_mm, err
+def _chain(kin: K.Kinematics, params: CalibrationParams) -> Chain:
+    """The joints' part of the calibrated chain (:class:`aracmm.calibration.ik_newton.Chain`)."""
+    a = link_transforms(kin, params, -(kin.theta_offset + params.joints[:, 0])[None])[0]
+    off = kin.theta_offset + params.joints[:, 0]
+    return Chain(off[:, None], np.ascontiguousarray(np.swapaxes(a, 1, 2)))
 
 
 def _flange_targets(kin: K.Kinematics, params: CalibrationParams, poses: F64, tool: bool) -> F64:
     """Tool (or flange) poses in the world to flange poses in the calibrated base frame."""
-    left = np.linalg.inv(base_transform(params))
-    right = np.linalg.inv(tool_transform(kin, params)) if tool else np.eye(4)
-    return left @ poses @ right
+    out = poses
+    if tool:
+        out = out @ np.linalg.inv(tool_transform(kin, params))
+    if params.base.any():
+        out = np.linalg.inv(base_transform(params)) @ out
+    return out
 
 
 def _wrap(kin: K.Kinematics, q: F64) -> F64:
-    lo = kin.wrap_low
+    """Joints ``(6, M)`` into each joint's 360 deg window."""
+    lo = kin.wrap_low[:, None]
     return lo + np.mod(q - lo, 2.0 * math.pi)
 
 
 def _within(kin: K.Kinematics, q: F64) -> NDArray[np.bool_]:
-    return np.all((q >= kin.q_min - K.LIMIT_EPS_RAD) & (q <= kin.q_max + K.LIMIT_EPS_RAD), axis=-1)
+    """``(M,)`` joints ``(6, M)`` inside the limits (with the nominal IK's slack)."""
+    lo, hi = kin.q_min[:, None] - K.LIMIT_EPS_RAD, kin.q_max[:, None] + K.LIMIT_EPS_RAD
+    return np.all((q >= lo) & (q <= hi), axis=0)
 
 
 @dataclass(frozen=True)
@@ -549,7 +432,7 @@ def refine_ik(
     tol_mm: float = 1e-9,
     tool: bool = True,
     max_iter: int = 12,
-    chunk: int = 2048,
+    chunk: int = CHUNK,
 ) -> Refined:
     """Batched damped Newton: joints that put the calibrated arm at ``(N, 4, 4)`` world poses
     (``tool=False``: flange poses), starting from ``(N, 6)`` ``q0`` (rad), e.g. the nominal
@@ -563,18 +446,17 @@ def refine_ik(
     if t.ndim != 3 or t.shape[1:] != (4, 4) or qs.shape != (t.shape[0], 6):
         raise ValueError(f"poses (N, 4, 4) and q0 (N, 6) expected, got {t.shape}, {qs.shape}")
     target = _flange_targets(kin, params, t, tool)
-    ch = _Chain.of(kin, params)
-    length = kin.characteristic_length_mm
-    n = t.shape[0]
-    q = np.empty((n, 6))
-    ok = np.empty(n, dtype=bool)
-    err = np.empty(n)
-
-    def work(s: int, e: int) -> None:
-        q[s:e], ok[s:e], err[s:e] = _newton(ch, target[s:e], qs[s:e], length, tol_mm, max_iter)
-
-    run_in_chunks(n, chunk, work)
-    return Refined(_wrap(kin, q), ok, err)
+    q, ok, err = refine(
+        _chain(kin, params),
+        target,
+        None,
+        np.ascontiguousarray(qs.T),
+        kin.characteristic_length_mm,
+        tol_mm,
+        max_iter,
+        chunk,
+    )
+    return Refined(np.ascontiguousarray(_wrap(kin, q).T), ok, err)
 
 
 def ik(
@@ -600,9 +482,12 @@ def ik(
     ``all_branches=False`` only the branch picked on those starts is refined (about 8 times
     faster): the other rows of ``solutions`` are then the unrefined starts (off by the joint
     corrections' effect, up to a few mm) with the nominal masks, and where the refined pick
-    falls outside the limits the pose's other branches are refined too. The pick can then
-    differ from ``all_branches=True`` only for poses whose nearest branches tie to within the
-    calibration's effect on the joint angles (a few mrad).
+    falls outside the limits or is not met the pose's other branches are refined too (where
+    no start is valid, branch 0, or ``branch``, is tried first). ``ok`` is then the same as
+    with ``all_branches=True``; the pick differs where the calibration changes the order of
+    the branches' distances to ``near`` (near ties; J4/J6 near the wrist singularity; a start
+    just outside a limit), a few % of random poses. Like the nominal IK's, ``solutions``,
+    ``reachable`` and ``within_limits`` are transposed views of branch-major arrays.
     """
     t = np.asarray(poses, dtype=float)
     if t.shape == (4, 4):
@@ -620,37 +505,50 @@ def ik(
     ref = np.broadcast_to(kin.q_rest if near is None else np.asarray(near, float), (n, 6))
     flange = _flange_targets(kin, params, t, tool)
     start = K.ik(kin, flange, near=ref, branch=branch, tool=False)
-    sol = np.array(start.solutions)
-    reach = np.array(start.reachable)
-    lim = np.array(start.within_limits)
+    # the branch-major arrays under the nominal result: (8, 6, N) and (8, N), refined in place
+    sol = start.solutions.transpose(1, 2, 0)
+    reach = start.reachable.T
+    lim = start.within_limits.T
     _nudge_stretched(kin, sol, reach)
+    ar = np.arange(n)
     if all_branches:
-        rows = np.ones((n, K.N_BRANCHES), dtype=bool)
+        rows = (np.repeat(np.arange(K.N_BRANCHES), n), np.tile(ar, K.N_BRANCHES))
+        _refine_rows(kin, params, flange, sol, reach, lim, rows, tol_mm)
+        ok, best = _pick(sol, reach & lim, ref, b_fixed)
     else:
-        rows = np.zeros((n, K.N_BRANCHES), dtype=bool)
-        pick0 = np.where(start.ok, start.branch, max(b_fixed, 0)).astype(np.intp)
-        rows[np.arange(n), pick0] = True
-    _refine_rows(kin, params, flange, sol, reach, lim, rows, tol_mm)
-    if not all_branches:
-        bad = ~(reach & lim)[rows.nonzero()]
-        more = np.zeros_like(rows)
-        more[np.nonzero(rows)[0][bad]] = True
-        more &= ~rows
-        _refine_rows(kin, params, flange, sol, reach, lim, more, tol_mm)
-        rows |= more
-    valid = reach & lim
-    if not all_branches:
-        valid &= rows
+        best = np.where(start.ok, start.branch, max(b_fixed, 0)).astype(np.intp)
+        _refine_rows(kin, params, flange, sol, reach, lim, (best, ar), tol_mm)
+        ok = reach[best, ar] & lim[best, ar]
+        bad = np.nonzero(~ok)[0]
+        if bad.size:  # the refined pick is out of the limits or not met: try the others
+            b_all = np.tile(np.arange(K.N_BRANCHES), bad.size)
+            p_all = np.repeat(bad, K.N_BRANCHES)
+            other = b_all != best[p_all]
+            _refine_rows(kin, params, flange, sol, reach, lim, (b_all[other], p_all[other]), tol_mm)
+            v = reach[:, bad] & lim[:, bad]
+            ok[bad], best[bad] = _pick(sol[:, :, bad], v, ref[bad], b_fixed)
+    joints = np.where(ok[:, None], sol[best, :, ar], ref)
+    return K.IKResult(
+        sol.transpose(2, 0, 1),
+        reach.T,
+        lim.T,
+        joints,
+        ok,
+        np.where(ok, best, -1).astype(np.int8),
+    )
+
+
+def _pick(
+    sol: F64, valid: NDArray[np.bool_], ref: F64, b_fixed: int
+) -> tuple[NDArray[np.bool_], NDArray[np.intp]]:
+    """``ok`` and the branch per pose of ``(8, 6, n)`` solutions and ``(8, n)`` masks: branch
+    ``b_fixed`` if >= 0, else the valid one nearest to ``ref`` ``(n, 6)``."""
+    n = valid.shape[1]
     if b_fixed >= 0:
-        best = np.full(n, b_fixed)
-        ok = np.asarray(valid[:, b_fixed])
-    else:
-        cost = np.sum((sol - ref[:, None, :]) ** 2, axis=2)
-        cost[~valid] = np.inf
-        best = np.argmin(cost, axis=1)
-        ok = np.asarray(valid.any(axis=1))
-    joints = np.where(ok[:, None], sol[np.arange(n), best], ref)
-    return K.IKResult(sol, reach, lim, joints, ok, np.where(ok, best, -1).astype(np.int8))
+        return valid[b_fixed].copy(), np.full(n, b_fixed, dtype=np.intp)
+    cost = np.sum((sol - ref.T[None]) ** 2, axis=1)
+    cost[~valid] = np.inf
+    return np.asarray(valid.any(axis=0)), np.argmin(cost, axis=0)
 
 
 #: How far (rad) a start at the nominal edge of reach is bent off the stretched elbow.
@@ -661,15 +559,15 @@ def _nudge_stretched(kin: K.Kinematics, sol: F64, reach: NDArray[np.bool_]) -> N
     """Where the nominal closed form found a branch out of reach (its angles are the arm
     stretched towards the point: the elbow singularity), bend the start's elbow by
     :data:`STRETCH_NUDGE_RAD` towards the branch's side, so that Newton starts from a regular
-    Jacobian; the calibrated arm may reach a little further than the nominal one."""
+    Jacobian; the calibrated arm may reach a little further than the nominal one. ``sol``
+    ``(8, 6, N)``, ``reach`` ``(8, N)``."""
     if reach.all():
         return
     sg = 1.0 if kin.a[1] * -kin.d[3] > 0 else -1.0
     side = np.array(
         [sg if (b // 2 % 2 == 0) == (b // 4 == 0) else -sg for b in range(K.N_BRANCHES)]
     )
-    far = ~reach
-    sol[..., 2] += np.where(far, side * STRETCH_NUDGE_RAD, 0.0)
+    sol[:, 2] += np.where(reach, 0.0, side[:, None] * STRETCH_NUDGE_RAD)
 
 
 def _refine_rows(
@@ -679,15 +577,18 @@ def _refine_rows(
     sol: F64,
     reach: NDArray[np.bool_],
     lim: NDArray[np.bool_],
-    rows: NDArray[np.bool_],
+    rows: tuple[NDArray[np.intp], NDArray[np.intp]],
     tol_mm: float,
 ) -> None:
-    """Refine ``sol[rows]`` in place (flange targets, base already off) and update the masks."""
-    idx = np.nonzero(rows)
-    if idx[0].size == 0:
+    """Refine the (branch, pose) ``rows`` of ``sol`` ``(8, 6, N)`` in place (flange targets,
+    base already off) and update the masks ``(8, N)``."""
+    b, p = rows
+    if b.size == 0:
         return
-    no_base = CalibrationParams(np.zeros(6), params.joints, params.tool)
-    r = refine_ik(kin, no_base, flange[idx[0]], sol[idx], tool=False, tol_mm=tol_mm)
-    sol[idx] = r.joints
-    reach[idx] = r.ok
-    lim[idx] = _within(kin, r.joints)
+    q0 = np.ascontiguousarray(sol[b, :, p].T)
+    ch = _chain(kin, params)  # the joints' corrections only: base and tool are off
+    q, ok, _ = refine(ch, flange, p, q0, kin.characteristic_length_mm, tol_mm, 12, CHUNK)
+    q = _wrap(kin, q)
+    sol[b, :, p] = q.T
+    reach[b, p] = ok
+    lim[b, p] = _within(kin, q)
