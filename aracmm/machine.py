@@ -583,8 +583,9 @@ class ArmMachine:
         the plan's joints when that cannot be told)."""
         try:
             here = self.arm.position()
-        except Exception:
-            self.dirs = drive_directions(plan, self.dirs, np.full(6, -(2**40)))
+        except Exception:  # the link is gone: whatever the plan moved is in doubt
+            moved = np.any(np.asarray(plan.steps) != 0, axis=0)
+            self.dirs = np.where(moved, 0.0, self.dirs)
         else:
             self.dirs = drive_directions(plan, self.dirs, here)
 
