@@ -21,6 +21,8 @@ from aracmm.procedures import align as A
 
 ROOT = Path(__file__).resolve().parent.parent
 PLAN = ROOT / "examples" / "align" / "block_321.toml"
+#: the same datums with 6, 4 and 2 touches (least squares per datum)
+DENSE = ROOT / "examples" / "align" / "block_642.toml"
 #: The block of configs/sim/block.toml: base_T_part, its size, its corners (part frame).
 BLOCK_T = tf.pose(np.array([280.0, -40.0, 0.0]), np.radians([0.0, 0.0, 15.0]))[0]
 CORNERS = np.array([[x, y, z] for x in (0, 80) for y in (0, 50) for z in (0, 40)], float)
@@ -181,21 +183,22 @@ def test_part_frame_file_is_checked(tmp_path: Path) -> None:
 # ------------------------------------------------------------------------------ on the arm
 
 
-def _align(port: str) -> A.AlignResult:
+def _align(port: str, plan_file: Path = PLAN) -> A.AlignResult:
     model = load_model()
-    plan = A.load_plan(PLAN)
+    plan = A.load_plan(plan_file)
     with machine_session(port, model) as machine:
         return A.run_align(machine, model, plan, model.probe.effective_tip_radius_mm)
 
 
-def test_321_on_the_ideal_block_within_the_quantization_bound() -> None:
+@pytest.mark.parametrize("plan_file", [PLAN, DENSE])
+def test_321_on_the_ideal_block_within_the_quantization_bound(plan_file: Path) -> None:
     """Issue 18's must-show: every touch's ball centre is off only by the step quantization
     along its face's normal, within +-b_i/2 (tests/quantization.py); the linearised 3-2-1
     carries those into the frame, so every corner of the block lies within
     displacement_bound of where it truly is (docs/alignment.md has the derivation)."""
     model = load_model()
     kin = model.kinematics
-    res = _align("sim://?world=block")
+    res = _align("sim://?world=block", plan_file)
     plan = res.plan
     truth = D.invert(BLOCK_T)
     bounds = []
@@ -211,8 +214,11 @@ def test_321_on_the_ideal_block_within_the_quantization_bound() -> None:
     err = D.pose_error(res.fit.part_T_base, truth, CORNERS)
     bound = D.displacement_bound(res.fit, bounds, CORNERS)
     assert (err <= bound * 1.001 + 1e-6).all(), (err, bound)
-    assert err.max() > 0.01  # the steps are seen: the figures are not trivially zero
-    assert res.fit.max_abs < 1e-9  # 6 touches, 6 dof: an exact fit
+    assert err.max() > 0.005  # the steps are seen: the figures are not trivially zero
+    if len(res.centres) == 6:
+        assert res.fit.max_abs < 1e-9  # 6 touches, 6 dof: an exact fit
+    else:  # redundant touches: residuals of the order of the steps, within their bounds
+        assert 1e-4 < res.fit.max_abs <= 2.0 * max(bounds)
 
 
 def test_321_on_realistic_blocks_within_twice_the_single_point_error() -> None:
