@@ -601,3 +601,39 @@ def test_board_reset_mid_session_keeps_received_data(transport):
         for _ in range(20):
             arm.run(random_plan(arm.position(), 200, amp=3, dur=20_000))
     assert len(arm.probe_records) == n_records and arm.probe_records[0].steps == c.steps
+
+
+def test_a_halt_while_frames_are_in_flight_keeps_the_segment_index(monkeypatch):
+    """A board that halts at once (the probe already triggered) while the host is still
+    sending the plan's frames refuses those that come after the halt; the host must take the
+    board's next index then, or the first plan after the clear is refused (SEGMENT_INDEX). A
+    slow host on a real pty (4 ms after each segment frame, the board running after 1 ms of
+    quiet) makes the frames come after the halt, as a loaded host or a real serial line does."""
+    import serial
+
+    from aracmm.link import transport as TR
+    from aracmm.sim.port import make_link, parse_sim_url
+    from aracmm.sim.pty import PtyServer
+
+    slow = [False]
+    real_send = TR.Transport.send
+
+    def send(self, msg, *a, **k):
+        r = real_send(self, msg, *a, **k)
+        if slow[0] and isinstance(msg, P.Segments):
+            time.sleep(0.004)
+        return r
+
+    monkeypatch.setattr(TR.Transport, "send", send)
+    with PtyServer(make_link(parse_sim_url("sim://?world=table")), idle_s=0.001) as server:
+        port = serial.Serial(server.path, 115200, timeout=0.01)
+        with Arm(port, reply_timeout_s=2.0) as arm:
+            ready(arm)
+            line(arm, (300, 0, -4.0), probe=True, speed=5.0)  # a contact
+            slow[0] = True
+            with pytest.raises(E.ProbeAlreadyTriggeredError):
+                line(arm, (300, 0, -40.0), probe=True, speed=2.0)  # ~180 segments
+            slow[0] = False
+            arm.clear()
+            line(arm, (300, 0, 20.0))  # accepted and run
+            assert arm.status().state is State.IDLE

@@ -50,11 +50,17 @@ def one_line_error(code: int, err: str, needle: str = "") -> None:
 # ------------------------------------------------------------------ 1. a halted board
 
 
+#: the simulator on the pty runs once the host has been quiet this long (s): longer than the
+#: default 1 ms, so that a host slowed down by a loaded machine still keeps the queue fed
+LOADED_IDLE_S = 0.02
+
+
 @pytest.fixture
 def pty_board():
     """The simulator (a table) on a real pseudo-terminal: it keeps its state between
     commands, as a board does."""
-    with PtyServer(make_link(parse_sim_url("sim://?world=table"))) as server:
+    link = make_link(parse_sim_url("sim://?world=table"))
+    with PtyServer(link, idle_s=LOADED_IDLE_S) as server:  # a loaded host still keeps up
         yield server.path
 
 

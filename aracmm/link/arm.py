@@ -657,6 +657,7 @@ class Arm:
         n_halts = len(self.transport.halts)
         sent: list[Pending] = []  # frames whose reply has not been checked
         queued_any = False  # some segments of this plan were accepted (they may be running)
+        refused = False  # some were refused because the board had halted meanwhile
         i = 0
         self.transport.last_rx = time.monotonic()
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
@@ -684,12 +685,15 @@ class Arm:
                         queued_any = True
                         continue
                     if len(self.transport.halts) > n_halts:
-                        continue  # refused because of the halt: the halt is the news
+                        refused = True  # refused because of the halt: the halt is the news
+                        continue
                     if r.code is Code.HALTED:
                         q = self.transact(P.QueryStatus())
                         assert isinstance(q, P.StatusReply)
                         ours = (q.halt_index - start_index) & 0xFFFF
                         if ours <= (self._next_index - start_index) & 0xFFFF and queued_any:
+                            self._drain(sent)  # the frames after the halt were refused too
+                            self._next_index = q.next_index
                             return self._recover_halt(n_halts, q)
                         self._drain(sent)
                         self._next_index = q.next_index
@@ -700,6 +704,11 @@ class Arm:
                 sent = still
                 if len(self.transport.halts) > n_halts:
                     self._drain(sent)
+                    refused = refused or any(
+                        isinstance(p.reply, P.Ack) and p.reply.code is not Code.OK for p in sent
+                    )
+                    if refused:  # frames sent after the halt were not queued: back in step
+                        self._sync_index()
                     return self.transport.halts[n_halts]
                 st = self.status_block
                 if (
@@ -729,6 +738,12 @@ class Arm:
         except KeyboardInterrupt:
             self.transport.send_stop()
             raise
+
+    def _sync_index(self) -> None:
+        """Take the next segment index from the board (after frames it refused)."""
+        st = self.transact(P.QueryStatus())
+        assert isinstance(st, P.StatusReply)
+        self._next_index = st.next_index
 
     def _drain(self, sent: list[Pending]) -> None:
         while any(p.reply is None for p in sent):
