@@ -17,6 +17,7 @@ calibration) and
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Iterator, Sequence
 from dataclasses import replace
 from typing import Any, Protocol, runtime_checkable
@@ -28,6 +29,8 @@ from aracmm import kinematics as K
 from aracmm import motion
 from aracmm import transforms as tf
 from aracmm.errors import AracmmError, UnreachableError
+from aracmm.motion import vernier
+from aracmm.motion.states import drive_directions, previous_step_state
 
 F64 = NDArray[np.float64]
 
@@ -169,77 +172,6 @@ def contact_center(
     """The ball centre ``(3,)`` mm a contact means (:func:`contact_joints`,
     :func:`measured_balls`)."""
     return measured_balls(model, contact_joints(model, steps, before)[None])[0]
-
-
-def _locate(plan: Any, steps: ArrayLike) -> tuple[int, int] | None:
-    """``(k, i)``: the step state ``steps`` is the ``i``-th (1-based) of ``plan``'s segment
-    ``k`` as the firmware's Bresenham steps it, or None when it is not on the plan."""
-    from aracmm.link.protocol import bresenham_offsets
-
-    target = np.asarray(steps, dtype=np.int64).reshape(6)
-    start = np.asarray(plan.start_steps, dtype=np.int64).reshape(6)
-    deltas = np.asarray(plan.steps, dtype=np.int64)
-    for k in range(deltas.shape[0]):
-        d = deltas[k]
-        end = start + d
-        lo, hi = np.minimum(start, end), np.maximum(start, end)
-        n = int(np.abs(d).max())
-        if n and np.all(target >= lo) and np.all(target <= hi):
-            j = int(np.argmax(np.abs(d)))  # the leading joint steps at every tick
-            i = abs(int(target[j] - start[j]))
-            if 0 < i <= n and np.array_equal(start + bresenham_offsets(d, [i])[0], target):
-                return k, i
-        start = end
-    return None
-
-
-def drive_directions(
-    plan: Any, before: ArrayLike, steps: ArrayLike | None = None
-) -> NDArray[np.float64]:
-    """``(6,)`` the direction each joint was last driven in (+1 / -1; 0 unknown) after
-    ``plan`` ran up to the step state ``steps`` (None: to its end), the joints having been
-    driven in ``before`` until it started. A joint's steps within one segment all go one way,
-    so its direction is the sign of the last segment that stepped it (in the segment of
-    ``steps``: only if it has stepped there yet). A state not on the plan (a halt the plan
-    does not explain) leaves every joint the plan moves unknown."""
-    out = np.array(before, dtype=float).reshape(6)
-    deltas = np.asarray(plan.steps, dtype=np.int64).reshape(-1, 6)
-    if steps is None:
-        upto, part = deltas.shape[0], None
-    else:
-        at = _locate(plan, steps)
-        if at is None:
-            out[np.any(deltas != 0, axis=0)] = 0.0
-            return out
-        upto = at[0]
-        start = np.asarray(plan.start_steps, dtype=np.int64).reshape(6) + deltas[:upto].sum(0)
-        part = np.asarray(steps, dtype=np.int64).reshape(6) - start
-    for d in deltas[:upto]:
-        out = np.where(d != 0, np.sign(d), out)
-    if part is not None:
-        out = np.where(part != 0, np.sign(part), out)
-    return out
-
-
-def previous_step_state(plan: Any, steps: ArrayLike) -> NDArray[np.int64] | None:
-    """The step state just before the latched ``steps`` along ``plan`` (its segments stepped
-    the way the firmware's Bresenham steps them), or None when the latch is not on the plan
-    (or is its first state).
-
-    The trigger happened between that state and the latched one: the board latches the first
-    state at which the probe reads active. Taking the contact half way between the two
-    (:meth:`ArmMachine.probe`) halves the step quantization of a touch and removes its bias
-    (the latched ball is always past the contact, by up to one joint step at the tip:
-    0.1-0.2 mm for a J1 or J2 step)."""
-    from aracmm.link.protocol import bresenham_offsets
-
-    at = _locate(plan, steps)
-    if at is None:
-        return None
-    k, i = at
-    deltas = np.asarray(plan.steps, dtype=np.int64)
-    start = np.asarray(plan.start_steps, dtype=np.int64).reshape(6) + deltas[:k].sum(axis=0)
-    return start + bresenham_offsets(deltas[k], [i - 1])[0]
 
 
 def check_reachable(
@@ -436,11 +368,15 @@ class ArmMachine:
         self.joint_fallbacks = 0
         self.split_searches = 0
         self.split_moves = 0
+        #: vernier touches that kept the ordinary contact (no increment there, or none reached)
+        self.vernier_kept = 0
         self._contact_q: F64 | None = None
         #: the direction each joint was last driven in (+1 / -1; 0 unknown), for the play of
         #: a calibrated arm (:func:`drive_directions`); at the last contact, ``_contact_dirs``
         self.dirs = np.zeros(6)
         self._contact_dirs = np.zeros(6)
+        #: the last contact: latched steps, the untriggered state before them, the way (unit)
+        self._touch: tuple[Any, Any, F64] | None = None
 
     def joints(self) -> F64:
         """The joints (rad) the arm's step counters say (after a probe: the latched stop)."""
@@ -595,6 +531,7 @@ class ArmMachine:
         ending right on it can need the flip branch there) is searched in two halves, each
         again straight or, once at most SHORT_MOVE_MM long, as a joint move; between the
         halves the arm stops, so a touch just after the split comes at a lower speed."""
+        start = self.position()
         try:
             plan = self._plan_short(target, speed, probe=True)
         except motion.MoveRefusedError as exc:
@@ -620,12 +557,90 @@ class ArmMachine:
             self._stopped_in(plan)
             raise
         before = previous_step_state(plan, contact.steps)
-        self._contact_q = contact_joints(self.arm.model, contact.steps, before)
-        self._contact_dirs = drive_directions(plan, self.dirs, contact.steps)
+        return self._commit(plan, contact.steps, before, np.asarray(target) - start)
+
+    def _commit(self, plan: motion.SegmentPlan, latched: Any, before: Any, way: F64) -> F64:
+        """Take the contact latched at ``latched`` on ``plan`` as half way between it and the
+        untriggered state ``before`` (None: the latched state itself); ``way``: the direction
+        of travel. The ball centre."""
+        self._contact_q = contact_joints(self.arm.model, latched, before)
+        self._contact_dirs = drive_directions(plan, self.dirs, latched)
         # the board stops within the contact's segment: later steps go the same way
-        moved = np.asarray(self.arm.position()) - np.asarray(contact.steps)
+        moved = np.asarray(self.arm.position()) - np.asarray(latched)
         self.dirs = np.where(moved != 0, np.sign(moved), self._contact_dirs)
+        norm = float(np.linalg.norm(way))
+        self._touch = (np.asarray(latched), before, way / norm if norm else way)
         return measured_balls(self.arm.model, self._contact_q[None], self._contact_dirs)[0]
+
+    def refine_contact(self, advance_mm: float = vernier.ADVANCE_MM) -> F64:
+        """The last contact again, located to ``advance_mm`` instead of a joint step (the
+        vernier touch, :mod:`aracmm.motion.vernier`): back to the untriggered state before
+        the contact, then increments of a fraction of a step along the approach (chosen afresh
+        every few, since they are linear in the joints) until the probe triggers; the contact
+        is half way between the latched state and the untriggered state farthest along the
+        approach. Where no combination of joints makes such an increment, the increments do
+        not reach the surface within vernier.REACH_STEPS, or the probe reads active where it
+        did not before, the contact stays as it was. The ball centre."""
+        if self._touch is None or self._touch[1] is None or self._contact_q is None:
+            raise MachineProbeError("no contact to refine")
+        latched, before, way = self._touch
+        kept = measured_balls(self.arm.model, self._contact_q[None], self._contact_dirs)[0]
+        # back, then forward again to the untriggered state, so that every joint is driven the
+        # way it was at the contact (its play taken up as it was there);
+        # a joint the increments turn round has its play turned over in the first of them,
+        # which the model follows (drive_directions)
+        tick = latched - before
+        self._goto_steps(before - 2 * tick)
+        self._goto_steps(before)
+        here = np.asarray(before, dtype=np.int64)
+        for _ in range(vernier.ROUNDS):
+            q0 = K.steps_to_angles(self.kin, here[None])
+            jac = K.jacobian(self.kin, q0)[0, :3, :]
+            inc = vernier.choose_increment(jac, self.kin.steps_per_rad, way, target_mm=advance_mm)
+            if inc is None or np.abs(here - before).max() > vernier.REACH_STEPS:
+                break
+            x = K.fk(self.kin, K.steps_to_angles(self.kin, np.stack([here, latched])))[:, :3, 3]
+            need = max(float(way @ (x[1] - x[0])), 0.0)
+            count = min(max(math.ceil(1.2 * need / inc.advance_mm) + 2, 3), vernier.CHUNK)
+            plan = vernier.increment_plan(here, inc, count)
+            try:
+                with _translated():
+                    contact = self.arm.probe(plan)
+            except ProbeMissed:  # not yet: on from where the increments ended
+                self.dirs = drive_directions(plan, self.dirs)
+                self.arm.clear()
+                here = np.asarray(self.arm.position(), dtype=np.int64)
+                continue
+            except ProbeAlreadyTriggered:  # in contact where it was not: keep the contact
+                self.arm.clear()
+                break
+            except BaseException:
+                self._stopped_in(plan)
+                raise
+            lower = vernier.lower_state(self.kin, plan, inc, contact.steps, way)
+            ball = self._commit(plan, contact.steps, lower, way)
+            # off the surface slowly: the increments stop just past the contact, where a fast
+            # move away could touch it again on its first steps, at speed
+            self._goto_steps(before - 2 * tick)
+            return ball
+        self._goto_steps(before - 2 * tick)
+        self.vernier_kept += 1
+        return kept
+
+    def _goto_steps(self, target: Any, tries: int = 3) -> None:
+        """To the step state ``target``, slowly, not armed (a retreat from a contact: a step
+        sideways that touches again is cleared and the move goes on, as in a back-off)."""
+        for k in range(tries):
+            plan = vernier.step_plan(self.arm.position(), target)
+            if not plan.n_segments:
+                return
+            try:
+                self._run(plan)
+                return
+            except ProbeUnexpected:
+                if k == tries - 1:
+                    raise
+                self.arm.clear()
 
     def contact_joints(self) -> F64:
         """The joints (rad) the last contact's ball centre is computed from: half way between

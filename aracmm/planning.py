@@ -180,7 +180,8 @@ class ProbeCycle:
     at ``fast_speed``, back off ``backoff`` mm, touch again at ``touch_speed``: the second touch
     is the measurement. Each point is touched ``repeats`` times (statistic ``median`` or
     ``mean``); if their spread (max - min) exceeds ``spread_tol`` the point is measured again,
-    up to ``retries`` times.
+    up to ``retries`` times. ``vernier``: each measuring touch is then located finer than one
+    joint step (:meth:`aracmm.machine.ArmMachine.refine_contact`).
     """
 
     double_touch: bool = True
@@ -191,6 +192,7 @@ class ProbeCycle:
     statistic: str = "median"
     spread_tol: float = math.inf
     retries: int = 0
+    vernier: bool = False
 
     def __post_init__(self) -> None:
         for name, v in (

@@ -62,6 +62,12 @@ _TOUCH_SPEED = ProbeCycle().touch_speed  # the default, one source: aracmm.plann
 )
 @click.option("--single-touch", is_flag=True, help="No fast first touch.")
 @click.option(
+    "--vernier",
+    is_flag=True,
+    help="Locate each touch finer than one joint step (about 0.01 mm along the approach) by "
+    "increments of several joints; where the arm's pose allows none, the touch is as usual.",
+)
+@click.option(
     "--part-frame",
     type=click.Path(dir_okay=False),
     default=None,
@@ -93,6 +99,7 @@ def probe_point_cmd(**o: Any) -> None:
     settings = P.ProbePointSettings(
         model, at, direction, o["repeat"], o["standoff"],
         o["max_travel"], o["speed"], o["single_touch"], model.probe.effective_tip_radius_mm,
+        o["vernier"],
     )  # fmt: skip
     P.check_probe_point(settings)
     with machine_session(o["port"], model, settings.direction_unit) as machine:

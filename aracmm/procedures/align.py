@@ -90,6 +90,7 @@ class AlignPlan:
     single_touch: bool = False
     repeat: int = 1
     clearance_mm: float = 30.0
+    vernier: bool = False
 
 
 # ------------------------------------------------------------------------------- the plan
@@ -139,6 +140,7 @@ def parse_plan(text: str, source: str = "<memory>") -> AlignPlan:
         "max_travel_mm": top.number("max_travel_mm", 0.0, 200.0, lo_open=True, default=10.0),
         "speed_mm_s": top.number("speed_mm_s", 0.0, 1000.0, lo_open=True, default=5.0),
         "single_touch": top.boolean("single_touch", False),
+        "vernier": top.boolean("vernier", False),
         "repeat": int(top.number("repeat", 1, 100, default=1)),
         "clearance_mm": top.number("clearance_mm", 0.0, 500.0, lo_open=True, default=30.0),
     }
@@ -245,6 +247,7 @@ def _probe_settings(model: Any, plan: AlignPlan, t: Touch, tip: float) -> ProbeP
     return ProbePointSettings(
         model, _xyz(t.at), _xyz(t.direction), plan.repeat,
         plan.standoff_mm, plan.max_travel_mm, plan.speed_mm_s, plan.single_touch, tip,
+        plan.vernier,
     )  # fmt: skip
 
 

@@ -68,9 +68,17 @@ def touch(
     nothing). Probe errors propagate."""
     first = search(machine, end, cycle)
     if not cycle.double_touch:
-        return first
+        return refine(machine, first, cycle)
     speed = cycle.fast_speed if backoff_speed is None else backoff_speed
-    return retouch(machine, first, approach, cycle, speed)
+    return refine(machine, retouch(machine, first, approach, cycle, speed), cycle)
+
+
+def refine(machine: Machine, centre: F64, cycle: ProbeCycle) -> F64:
+    """With ``cycle.vernier``, the contact just made located finer than a joint step (the
+    vernier touch, :meth:`aracmm.machine.ArmMachine.refine_contact`); else ``centre``. A
+    machine without the vernier touch (the dry run's estimate) keeps ``centre``."""
+    fine = getattr(machine, "refine_contact", None) if cycle.vernier else None
+    return centre if fine is None else np.asarray(fine(), dtype=float)
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ MIN_PROBE_SPEED_MM_S = 0.05
 class ProbePointSettings:
     """The expected surface point (mm), the approach direction (any length), the touches, the
     standoff and the search past the point (mm), the measuring speed (mm/s), single or double
-    touch, and the tip radius (mm)."""
+    touch, the tip radius (mm), and whether each touch is refined by the vernier touch."""
 
     model: Any
     at_mm: tuple[float, float, float]
@@ -44,6 +44,7 @@ class ProbePointSettings:
     speed_mm_s: float = 5.0
     single_touch: bool = False
     tip_radius_mm: float = 2.0
+    vernier: bool = False
 
     @property
     def direction_unit(self) -> F64:
@@ -123,7 +124,7 @@ def run_probe_point(machine: Machine, s: ProbePointSettings) -> ProbePointResult
     check_probe_point(s)
     d = s.direction_unit
     start, end = s.ends()
-    cycle = ProbeCycle(double_touch=not s.single_touch, touch_speed=s.speed_mm_s)
+    cycle = ProbeCycle(double_touch=not s.single_touch, touch_speed=s.speed_mm_s, vernier=s.vernier)
     centres = []
     machine.travel(start, TRAVEL_SPEED_MM_S)
     for _ in range(s.repeat):
