@@ -620,10 +620,11 @@ class ArmMachine:
             lower = vernier.lower_state(self.kin, plan, inc, contact.steps, way)
             ball = self._commit(plan, contact.steps, lower, way)
             # off the surface slowly: the increments stop just past the contact, where a fast
-            # move away could touch it again on its first steps, at speed
-            self._goto_steps(before - 2 * tick)
+            # move away could touch it again on its first steps, at speed; four states back,
+            # clear of a curved surface and of the play the retreat turns over
+            self._goto_steps(before - 4 * tick)
             return ball
-        self._goto_steps(before - 2 * tick)
+        self._goto_steps(before - 4 * tick)
         self.vernier_kept += 1
         return kept
 
