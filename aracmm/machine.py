@@ -619,14 +619,19 @@ class ArmMachine:
                 raise
             lower = vernier.lower_state(self.kin, plan, inc, contact.steps, way)
             ball = self._commit(plan, contact.steps, lower, way)
-            # off the surface slowly: the increments stop just past the contact, where a fast
-            # move away could touch it again on its first steps, at speed; four states back,
-            # clear of a curved surface and of the play the retreat turns over
-            self._goto_steps(before - 4 * tick)
+            self._retreat(tick, before)
             return ball
-        self._goto_steps(before - 4 * tick)
+        self._retreat(tick, before)
         self.vernier_kept += 1
         return kept
+
+    def _retreat(self, tick: Any, before: Any) -> None:
+        """Off the surface after a vernier, slowly (the increments stop just past the contact,
+        where a fast move away could touch it again at speed): four states of the search back
+        along it, which takes the ball straight away from the surface, then the increments'
+        joints back to where they began."""
+        self._goto_steps(np.asarray(self.arm.position(), dtype=np.int64) - 4 * tick)
+        self._goto_steps(before - 4 * tick)
 
     def _goto_steps(self, target: Any, tries: int = 3) -> None:
         """To the step state ``target``, slowly, not armed (a retreat from a contact: a step
