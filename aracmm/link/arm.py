@@ -755,9 +755,7 @@ class Arm:
         self._drain(sent)
         if queued_any or any(isinstance(p.reply, P.Ack) and p.reply.code is Code.OK for p in sent):
             self.transport.send_stop()
-        st = self.transact(P.QueryStatus())
-        assert isinstance(st, P.StatusReply)
-        self._next_index = st.next_index
+        self._sync_index()
 
     def _recover_halt(self, n_halts: int, st: P.StatusReply | None = None) -> Halt:
         """The board is HALTED but its event never arrived: ask for it."""
