@@ -531,7 +531,6 @@ class ArmMachine:
         ending right on it can need the flip branch there) is searched in two halves, each
         again straight or, once at most SHORT_MOVE_MM long, as a joint move; between the
         halves the arm stops, so a touch just after the split comes at a lower speed."""
-        start = self.position()
         try:
             plan = self._plan_short(target, speed, probe=True)
         except motion.MoveRefusedError as exc:
@@ -557,6 +556,7 @@ class ArmMachine:
             self._stopped_in(plan)
             raise
         before = previous_step_state(plan, contact.steps)
+        start = K.fk(self.kin, K.steps_to_angles(self.kin, plan.start_steps[None]))[0, :3, 3]
         return self._commit(plan, contact.steps, before, np.asarray(target) - start)
 
     def _commit(self, plan: motion.SegmentPlan, latched: Any, before: Any, way: F64) -> F64:

@@ -118,6 +118,8 @@ class ScanSettings:
         c = asdict(self.cycle)
         if math.isinf(c["spread_tol"]):
             c["spread_tol"] = None
+        if not c["vernier"]:  # absent means off, as in the journals written before it
+            del c["vernier"]
         return {
             "grid": g,
             "cycle": c,
