@@ -118,8 +118,7 @@ class ScanSettings:
         c = asdict(self.cycle)
         if math.isinf(c["spread_tol"]):
             c["spread_tol"] = None
-        if not c["vernier"]:  # absent means off, as in the journals written before it
-            del c["vernier"]
+        c = {k: v for k, v in c.items() if k != "vernier" or v}  # absent: off (older journals)
         return {
             "grid": g,
             "cycle": c,
