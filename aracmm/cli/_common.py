@@ -4,6 +4,7 @@ helpers."""
 from __future__ import annotations
 
 import errno
+import importlib
 import json
 import math
 import os
@@ -11,7 +12,6 @@ import sys
 from typing import Any
 
 import click
-import numpy as np
 
 from aracmm import __version__
 from aracmm.errors import AracmmError
@@ -93,7 +93,40 @@ def expand_taught_points(args: list[str]) -> list[str]:
 class AracmmGroup(click.Group):
     """Every failure a user can cause as ``aracmm: <message>`` on stderr and exit code 2:
     :class:`AracmmError`, click's usage errors, OS errors (a full disk, a read-only folder),
-    running out of memory; Ctrl-C, SIGTERM and SIGHUP end a command as an interrupt."""
+    running out of memory; Ctrl-C, SIGTERM and SIGHUP end a command as an interrupt.
+
+    Commands may be registered lazily (:attr:`lazy`): a command's module is imported when the
+    command is looked up (to run it, or for its own ``--help``), not at start-up, so that
+    ``aracmm fk`` does not pay for the comparison code and its libraries. The group's
+    ``--help`` lists a lazy command from its table entry, importing nothing.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        #: name -> (the module that registers the command, the first paragraph of its help)
+        self.lazy: dict[str, tuple[str, str]] = {}
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted({*self.commands, *self.lazy})
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name not in self.commands and cmd_name in self.lazy:
+            importlib.import_module(self.lazy[cmd_name][0])  # registers it on this group
+        return super().get_command(ctx, cmd_name)
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        """click's listing, with a command not yet imported shown from its table entry."""
+        listed: list[tuple[str, click.Command]] = []
+        for name in self.list_commands(ctx):
+            cmd = self.commands.get(name)
+            if cmd is None:
+                cmd = click.Command(name, help=self.lazy[name][1])
+            if not cmd.hidden:
+                listed.append((name, cmd))
+        if listed:
+            limit = formatter.width - 6 - max(len(name) for name, _ in listed)
+            with formatter.section("Commands"):
+                formatter.write_dl([(name, c.get_short_help_str(limit)) for name, c in listed])
 
     def main(
         self,
@@ -159,18 +192,19 @@ def usage_error(message: str) -> AracmmError:
 
 
 def to_jsonable(value: Any) -> Any:
-    """numpy arrays and scalars to plain lists and floats, rounding away float noise."""
+    """numpy arrays and scalars as plain lists, bools, ints, floats; a non-finite float as None."""
+    np = sys.modules.get("numpy")  # not imported: no value can be a numpy one (start-up time)
     if isinstance(value, dict):
         return {k: to_jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [to_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
+    if np is not None and isinstance(value, np.ndarray):
         return to_jsonable(value.tolist())
-    if isinstance(value, np.bool_):
+    if np is not None and isinstance(value, np.bool_):
         return bool(value)
-    if isinstance(value, np.integer):
+    if np is not None and isinstance(value, np.integer):
         return int(value)
-    if isinstance(value, float | np.floating):
+    if isinstance(value, float) or (np is not None and isinstance(value, np.floating)):
         f = float(value)
         if not math.isfinite(f):
             return None
