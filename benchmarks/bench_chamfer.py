@@ -15,6 +15,11 @@ on the upper surface with 0.05 mm normal noise (seeded). In the same process, pe
   the whole closed wing it is far slower (the underside's samples are 10-16 mm from any scan
   point, and KD-tree searches from far off visit many cells): run with ``--uncropped-kdtree``.
 
+- ``open3d``, when it is importable (it is no dependency of aracmm): Open3D's
+  ``RaycastingScene``, building its scene from the reference and computing the unsigned
+  distances of the 1e6 scan points (one side only, float32, as Open3D computes): the time to
+  beat for the exact two-sided comparison. The output says so when Open3D is not installed.
+
 Then reading a 2,003,996-triangle binary STL (100 MB) with :func:`aracmm.io.read_stl`
 (``merge=False``, float64 arrays) against ``trimesh.load``. Medians of ``--repeats`` runs; the
 last line is one JSON object.
@@ -66,6 +71,20 @@ def trimesh_default(ref: S.Mesh, pts: np.ndarray, samples: np.ndarray) -> float:
     return float(np.mean(d_scan) + np.mean(d_ref))
 
 
+def open3d_one_sided(ref: S.Mesh, pts: np.ndarray) -> float:
+    """Open3D's one-sided exact distances (scan -> reference), scene build included: the
+    mean distance (mm)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(ref.vertices.astype(np.float32)),
+        o3d.core.Tensor(ref.faces.astype(np.uint32)),
+    )
+    d = scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()
+    return float(d.mean())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=3)
@@ -89,6 +108,14 @@ def main() -> None:
     except ImportError:
         have_rtree = False
         print("trimesh.proximity needs rtree (pip install rtree): trimesh baseline skipped")
+
+    try:
+        import open3d  # noqa: F401
+
+        have_open3d = True
+    except ImportError:
+        have_open3d = False
+        print("open3d is not installed (pip install open3d): its one-sided timing is skipped")
 
     results: dict[str, Any] = {}
     for n in (10_000, 100_000, 1_000_000):
@@ -122,6 +149,15 @@ def main() -> None:
             results[n]["numpy_backend"] = t_np
             line += f"\n{'':13}numpy backend  {t_np:7.3f} s (CD {rn.chamfer:.4f} mm)"
             assert abs(rn.chamfer - r.chamfer) < 1e-9
+        if n == 1_000_000 and have_open3d:
+            t_o3d, mean_o3d = median_time(lambda p=pts: open3d_one_sided(ref, p), rep)
+            results[n]["open3d"] = t_o3d
+            line += (
+                f"\n{'':13}open3d         {t_o3d:7.3f} s (one side only, scan -> reference, mean"
+                f" {mean_o3d:.4f} mm against aracmm's {r.scan_to_ref.mean:.4f} mm): aracmm's"
+                f" both sides take {t_exact / t_o3d:.2f}x its time"
+            )
+            assert abs(mean_o3d - r.scan_to_ref.mean) < 1e-4, "open3d and aracmm disagree"
         line += f"\n{'':13}ratio cKDTree / aracmm default: {t_kd / t_exact:.2f}"
         print(line, flush=True)
 
@@ -153,6 +189,9 @@ def main() -> None:
         "speedup_vs_trimesh_1e5": None if speedup is None else round(speedup, 2),
         "stl_read_2m_s": round(t_read, 4),
         "kdtree_cd_1e6_s": round(results[1_000_000]["kdtree"], 4),
+        "open3d_one_sided_1e6_s": round(results[1_000_000]["open3d"], 4)
+        if "open3d" in results[1_000_000]
+        else None,
         "backend": C.default_backend(),
         "ref_faces": len(ref.faces),
         "repeats": rep,

@@ -62,9 +62,10 @@ class MeshIndex:
         if name == "igl" and not _have_igl():
             raise CompareInputError("backend 'igl' needs the libigl package (pip install libigl)")
         self.backend = name
-        tri = mesh.triangles
-        # faces in Morton order of their centroids: better locality for either backend
-        self._perm = morton_order(tri.mean(axis=1))
+        v, f = mesh.vertices, mesh.faces
+        # faces in Morton order of their centroids: better locality for either backend (the
+        # sum of the corners orders them as the centroids do, and is cheaper than a mean)
+        self._perm = morton_order(v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]])
         self._faces = np.ascontiguousarray(mesh.faces[self._perm])
         self._v = np.ascontiguousarray(mesh.vertices)
         self._tree: Any = None

@@ -257,6 +257,12 @@ def compare_scan(
         lap("crop_s")
 
         need_exact = mode == "exact" or signed
+        ref_job: Future[tuple[F64, Any]] | None = None
+        if mode == "exact" and sf is None:
+            # the KD-tree query runs without the GIL: overlap it with the exact queries
+            assert tree_job is not None
+            scan_tree = tree_job.result()
+            ref_job = pool.submit(scan_tree.query, samples, workers=-1)
         closest = index.closest(ps, presorted=True) if need_exact else None
         lap("scan_to_ref_s")
         if mode == "exact":
@@ -270,8 +276,8 @@ def compare_scan(
                 d_ref = MeshIndex(scan_mesh, sub).closest(samples).distance
                 target = "scan surface (exact)"
             else:
-                assert tree_job is not None
-                d_ref, _ = tree_job.result().query(samples, workers=-1)
+                assert ref_job is not None
+                d_ref, _ = ref_job.result()
                 target = "scan points"
         else:
             assert tree_job is not None

@@ -169,8 +169,11 @@ def crop_samples(
     fc = ref.faces[cand]
     lo, hi = fp.hull.min(axis=0), fp.hull.max(axis=0)
     for axis, e in enumerate((fp.e1, fp.e2)):
-        t = (ref.vertices @ e)[fc]
-        keep = (t.max(axis=1) >= lo[axis]) & (t.min(axis=1) <= hi[axis])
+        h = ref.vertices @ e
+        a, b, c = h[fc[:, 0]], h[fc[:, 1]], h[fc[:, 2]]  # (faster than reducing (F, 3) rows)
+        keep = (np.maximum(np.maximum(a, b), c) >= lo[axis]) & (
+            np.minimum(np.minimum(a, b), c) <= hi[axis]
+        )
         cand, fc = cand[keep], fc[keep]
     near = np.zeros(len(ref.faces), dtype=bool)
     near[cand] = True
