@@ -196,6 +196,14 @@ class _Progress:
     help="A part-frame file from aracmm align: also write STEM.part.stl, the scan in the "
     "part's frame (the outputs and the grid stay in the arm's base frame).",
 )
+@click.option(
+    "--refine",
+    type=FINITE,
+    metavar="TOL",
+    help="Then add points where the surface departs from the triangles by more than TOL mm"
+    " (down to a quarter of the pitch; docs/scanning.md, 'Adaptive refinement').",
+)
+@click.option("--budget", type=int, help="With --refine: at most this many points added.")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable summary.")
 @port_option
 @config_option
@@ -218,6 +226,8 @@ def scan_cmd(**o: Any) -> None:
     model = load_model(config)
     if o["outputs_only"] and not o["resume"]:
         raise usage_error("--outputs-only needs --resume JOURNAL (the journal to write from)")
+    if o["resume"] and (o["refine"] is not None or o["budget"] is not None):
+        raise usage_error("--refine and --budget come from the journal with --resume")
     if o["resume"]:
         # the journal's port unless one was given on the command line or in $ARACMM_PORT
         explicit = _given(ctx, "port")
@@ -230,7 +240,8 @@ def scan_cmd(**o: Any) -> None:
         settings = _settings_from_options(o)
         job = S.new_job(
             model, settings, o["output"], o["port"], o["ascii_stl"], overwrite=o["force"],
-            world_sha256=_world_digest(o["port"]), dry_run=o["dry_run"],
+            world_sha256=_world_digest(o["port"]), dry_run=o["dry_run"], refine=o["refine"],
+            budget=o["budget"],
         )  # fmt: skip
     frame = None if o["part_frame"] is None else A.load_part_frame(o["part_frame"])
     if frame is not None and not o["dry_run"]:
@@ -303,7 +314,7 @@ def _run(model: Any, job: S.ScanJob, as_json: bool) -> S.ScanResult:
             run = S.run_job(machine, job, progress, wall_start=wall0)
     except (AracmmError, KeyboardInterrupt) as exc:
         err = job.interrupted(exc)
-        if job.journal is not None and _complete(job):
+        if job.journal is not None and job.complete():
             # every point is on disk: a failure after the last one (the final retract) must
             # not cost the outputs
             try:
@@ -322,14 +333,6 @@ def _run(model: Any, job: S.ScanJob, as_json: bool) -> S.ScanResult:
         ) from None
     finally:
         job.close()
-
-
-def _complete(job: S.ScanJob) -> bool:
-    assert job.journal is not None
-    latest = job.journal.latest()
-    return len(latest) == job.settings.grid.n_points and all(
-        r.status in ("ok", "missing") for r in latest.values()
-    )
 
 
 def _settings_from_options(o: dict[str, Any]) -> S.ScanSettings:
@@ -375,4 +378,6 @@ def _dry_run(model: Any, job: S.ScanJob, expect_z: float | None, as_json: bool) 
         f"estimate (a flat part at height {h:g} mm): arm time {t:.1f} s"
         f" ({t / 60:.1f} min), travel {est.travel_mm / 1000:.2f} m, {est.lines} lines"
     )
+    if job.refine is not None:
+        click.echo("the refinement's added points are not in the estimate")
     click.echo("dry run: nothing moved")

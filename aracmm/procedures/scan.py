@@ -35,6 +35,16 @@ from aracmm.machine import TRAVEL_SPEED_MM_S, EstimatingMachine, Machine, ProbeU
 from aracmm.motion import MoveRefusedError
 from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid, iter_points, next_approach_height
 from aracmm.procedures.cycle import measure_point
+from aracmm.procedures.refine import (
+    RefineSettings,
+    is_complete,
+    planned_count,
+    refine_from_params,
+    refine_settings,
+    refined_surface,
+    report_part,
+    run_refine,
+)
 from aracmm.procedures.scan_files import (
     MAX_POINTS,
     MIN_PROBE_SPEED_MM_S,
@@ -53,38 +63,12 @@ from aracmm.procedures.scan_files import (
 from aracmm.signals import deferred_interrupts
 
 __all__ = [
-    "MAX_POINTS",
-    "MIN_PROBE_SPEED_MM_S",
-    "OUTPUT_KINDS",
-    "DryRunResult",
-    "Journal",
-    "PointProblem",
-    "PointRecord",
-    "ScanError",
-    "ScanJob",
-    "ScanProgress",
-    "ScanResult",
-    "ScanRun",
-    "ScanSettings",
-    "ScanStopped",
-    "ScanSurface",
-    "build_surface",
-    "check_grid",
-    "check_job",
-    "check_outputs",
-    "check_settings",
-    "create_journal",
-    "describe_problems",
-    "dry_run",
-    "file_digest",
-    "journal_params",
-    "new_job",
-    "output_paths",
-    "outputs_only_run",
-    "resume_job",
-    "run_job",
-    "run_scan",
-    "write_outputs",
+    "MAX_POINTS", "MIN_PROBE_SPEED_MM_S", "OUTPUT_KINDS", "DryRunResult", "Journal",
+    "PointProblem", "PointRecord", "RefineSettings", "ScanError", "ScanJob", "ScanProgress",
+    "ScanResult", "ScanRun", "ScanSettings", "ScanStopped", "ScanSurface", "build_surface",
+    "check_grid", "check_job", "check_outputs", "check_settings", "create_journal",
+    "describe_problems", "dry_run", "file_digest", "journal_params", "measure_at", "new_job",
+    "output_paths", "outputs_only_run", "resume_job", "run_job", "run_scan", "write_outputs",
     "write_results",
 ]  # fmt: skip
 
@@ -167,6 +151,57 @@ def _at_height(grid: ScanGrid, p: F64, h: float) -> F64:
     return p + (h - float(p @ up)) * up
 
 
+def measure_at(
+    machine: Machine,
+    settings: ScanSettings,
+    journal: Journal,
+    point: tuple[int, int],
+    start: F64,
+    end: F64,
+    done_of: tuple[int, int],
+    *,
+    hop_limit: float | None = None,
+) -> PointRecord:
+    """Travel to ``start`` (the approach start of grid point ``point``), search towards
+    ``end``, measure the point and append its record to the journal (on disk before the next
+    motion). A trigger during travel clears the alarm, rises to the corner's height and
+    approaches from there. ``done_of``: (points done, total) for the message when the journal
+    cannot be written (the arm retracts, :class:`ScanStopped`). ``hop_limit`` (mm): a hop
+    longer than this goes over at the corner's height (see :func:`_travel`)."""
+    grid = settings.grid
+    i, k = point
+    top = grid.corner_height
+    note = ""
+    try:
+        _travel(machine, grid, start, settings.travel_speed, settings.retract.lift, hop_limit)
+    except ProbeUnexpected:
+        machine.recover()
+        note = "contact during travel; approached from the corner height"
+        here = machine.position()
+        machine.move(_at_height(grid, here, top), settings.travel_speed)
+        start = _at_height(grid, start, top)
+        _travel(machine, grid, start, settings.travel_speed, settings.retract.lift)
+    res = measure_point(machine, end, grid.approach_unit, settings.cycle, note)
+    rec = PointRecord(
+        i, k, res.status,
+        tuple(float(v) for v in res.centre) if res.centre is not None else None,  # type: ignore[arg-type]
+        tuple(tuple(float(v) for v in t) for t in res.touches),  # type: ignore[misc]
+        res.attempts, machine.elapsed_s(), res.note,
+    )  # fmt: skip
+    try:
+        journal.append(rec)  # on disk before the next motion
+    except OSError as exc:
+        _retract(machine, grid, top, settings.travel_speed)
+        done, total = done_of
+        raise ScanStopped(
+            f"cannot write the journal {journal.path}: {exc.strerror or exc}; the arm"
+            f" retracted and the point row {i} col {k} was not saved. {done} of"
+            f" {total} points are in {journal.path}: fix that and resume with aracmm"
+            f" scan --resume {journal.path}"
+        ) from None
+    return rec
+
+
 def run_scan(
     machine: Machine,
     settings: ScanSettings,
@@ -193,7 +228,6 @@ def run_scan(
     total = grid.n_points
     t0 = time.monotonic()
     m0 = machine.elapsed_s()
-    lift = settings.retract.lift
     order = grid.order()
     before = {p: (order[n - 1] if n else None) for n, p in enumerate(order)}
     try:
@@ -204,33 +238,9 @@ def run_scan(
                 grid, heights, (i, k), before[(i, k)], settings.retract, tip_radius
             )
             start = _at_height(grid, starts[i, k], h_start)
-            note = ""
-            try:
-                _travel(machine, grid, start, settings.travel_speed, lift)
-            except ProbeUnexpected:
-                machine.recover()
-                note = "contact during travel; approached from the corner height"
-                here = machine.position()
-                machine.move(_at_height(grid, here, top), settings.travel_speed)
-                start = _at_height(grid, starts[i, k], top)
-                _travel(machine, grid, start, settings.travel_speed, lift)
-            res = measure_point(machine, ends[i, k], a, settings.cycle, note)
-            rec = PointRecord(
-                i, k, res.status,
-                tuple(float(v) for v in res.centre) if res.centre is not None else None,  # type: ignore[arg-type]
-                tuple(tuple(float(v) for v in t) for t in res.touches),  # type: ignore[misc]
-                res.attempts, machine.elapsed_s(), res.note,
-            )  # fmt: skip
-            try:
-                journal.append(rec)  # on disk before the next motion
-            except OSError as exc:
-                _retract(machine, grid, top, settings.travel_speed)
-                raise ScanStopped(
-                    f"cannot write the journal {journal.path}: {exc.strerror or exc}; the arm"
-                    f" retracted and the point row {i} col {k} was not saved. {len(done)} of"
-                    f" {total} points are in {journal.path}: fix that and resume with aracmm"
-                    f" scan --resume {journal.path}"
-                ) from None
+            rec = measure_at(
+                machine, settings, journal, (i, k), start, ends[i, k], (len(done), total)
+            )
             latest[(i, k)] = rec
             if rec.status == "ok" and rec.centre is not None:
                 heights[i, k] = float(np.asarray(rec.centre) @ (-a))
@@ -271,28 +281,39 @@ def _retract(machine: Machine, grid: ScanGrid, top: float, speed: float) -> None
     machine.move(_at_height(grid, here, max(top, float(here @ up))), speed)
 
 
-def _travel(machine: Machine, grid: ScanGrid, start: F64, speed: float, lift: float) -> None:
+def _travel(
+    machine: Machine,
+    grid: ScanGrid,
+    start: F64,
+    speed: float,
+    lift: float,
+    hop_limit: float | None = None,
+) -> None:
     """From here to the next approach start, clear of the part.
 
     Up by ``lift`` (or to the start's height if that is lower), then a joint-interpolated hop
     straight to the start when it is short (:data:`JOINT_HOP_MM`): both ends of the hop are at
     least the retract clearance above every surface measured around them and a grid pitch
     apart, and the hop climbs or descends monotonically between them. Longer travel goes up to
-    the higher of the two heights, across and down, in straight lines.
+    the higher of the two heights, across and down, in straight lines. With ``hop_limit``
+    (mm; the refinement's points, whose neighbours in the measuring order may be far apart),
+    travel farther than that goes over at the corner's height: nothing measured says that the
+    surface between the two points is lower.
     """
     here = machine.position()
     up = -grid.approach_unit
     h_here = float(here @ up)
     h_to = float(start @ up)
     hop = float(np.linalg.norm((start - here) - ((start - here) @ up) * up))
-    if hop <= JOINT_HOP_MM:
+    far = hop_limit is not None and hop > hop_limit
+    if hop <= JOINT_HOP_MM and not far:
         h_lift = min(h_here + lift, max(h_to, h_here))
         if h_lift > h_here + 1e-9:
             machine.move(_at_height(grid, here, h_lift), speed)
         if np.linalg.norm(start - machine.position()) > 1e-9:
             machine.travel(start, speed)
         return
-    h_travel = max(h_here, h_to)
+    h_travel = max(h_here, h_to, grid.corner_height if far else h_to)
     if h_travel > h_here + 1e-9:
         machine.move(_at_height(grid, here, h_travel), speed)
     across = _at_height(grid, start, h_travel)
@@ -382,6 +403,18 @@ class ScanJob:
     config_sha256: str | None = None
     world_sha256: str | None = None
     overwrite: bool = False
+    refine: RefineSettings | None = None
+
+    @property
+    def planned_points(self) -> int:
+        """The points the job measures: the grid's, or a refined scan's planned so far."""
+        latest = self.journal.latest() if self.journal is not None else {}
+        return planned_count(self.settings.grid, self.refine, latest)
+
+    def complete(self) -> bool:
+        """Every point is in the journal, ok or missing (a refined scan: every level's)."""
+        assert self.journal is not None
+        return is_complete(self.settings.grid, self.refine, self.journal.latest())
 
     @property
     def journal_path(self) -> Path:
@@ -400,7 +433,7 @@ class ScanJob:
             )
         done = len(self.journal.latest())
         return ScanError(
-            f"{what} ({done} of {self.settings.grid.n_points} points are in {self.journal.path};"
+            f"{what} ({done} of {self.planned_points} points are in {self.journal.path};"
             f" resume with aracmm scan --resume {self.journal.path})"
         )
 
@@ -420,17 +453,24 @@ def new_job(
     overwrite: bool = False,
     world_sha256: str | None = None,
     dry_run: bool = False,
+    refine: float | None = None,
+    budget: int | None = None,
 ) -> ScanJob:
     """A new scan writing ``output`` (its journal not created yet: :func:`create_journal`):
     the settings checked (:func:`check_settings`), the outputs' names and folder checked, no
     output overwritten unless ``overwrite``, no journal of that name already there (``dry_run``:
-    only the names, a dry run writes nothing)."""
+    only the names, a dry run writes nothing). ``refine`` (mm) and ``budget`` (points, default
+    the grid's count): an adaptively refined scan (:mod:`aracmm.procedures.refine`) on the
+    lattice over the grid."""
+    lattice_settings, ref = refine_settings(settings, refine, budget)
+    if not dry_run:  # a dry run estimates the grid (the refinement depends on the surface)
+        settings = lattice_settings
     check_settings(model, settings)
     paths = output_paths(output) if dry_run else check_outputs(output, overwrite=overwrite)
     if dry_run:
         return ScanJob(
             settings, str(output), port, ascii_stl, model.probe.effective_tip_radius_mm,
-            str(model.source),
+            str(model.source), refine=ref,
         )  # fmt: skip
     if paths["journal"].exists():
         j = paths["journal"]
@@ -440,7 +480,7 @@ def new_job(
         )
     return ScanJob(
         settings, str(output), port, ascii_stl, model.probe.effective_tip_radius_mm,
-        str(model.source), None, file_digest(model.source), world_sha256, overwrite,
+        str(model.source), None, file_digest(model.source), world_sha256, overwrite, ref,
     )  # fmt: skip
 
 
@@ -548,9 +588,10 @@ def _resumed(
     stl = output if output is not None else _stl_beside(jp, params)
     check_outputs(stl, overwrite=overwrite)
     ascii_stl = bool(params.get("ascii", False))
+    ref = refine_from_params(jp, params.get("refine"), settings.grid)
     return ScanJob(
         settings, stl, port, ascii_stl, model.probe.effective_tip_radius_mm, str(model.source),
-        journal, digest, world_sha256, overwrite,
+        journal, digest, world_sha256, overwrite, ref,
     )  # fmt: skip
 
 
@@ -580,6 +621,8 @@ def create_journal(job: ScanJob) -> ScanJob:
         "world_sha256": job.world_sha256,
         "tip_radius_mm": job.tip_radius_mm,
     }
+    if job.refine is not None:
+        extra["refine"] = job.refine.to_params()
     journal = Journal.create(paths["journal"], journal_params(job.settings, extra), lock=True)
     return replace(job, journal=journal)
 
@@ -611,7 +654,10 @@ def run_job(
     settings = job.settings
     machine.travel(settings.grid.starts()[0, 0], settings.travel_speed)
     m0 = machine.elapsed_s()
-    latest = run_scan(machine, settings, job.journal, job.tip_radius_mm, progress)
+    if job.refine is not None:
+        latest = run_refine(machine, settings, job.refine, job.journal, job.tip_radius_mm, progress)
+    else:
+        latest = run_scan(machine, settings, job.journal, job.tip_radius_mm, progress)
     arm_s = machine.elapsed_s() - m0
     return ScanRun(latest, arm_s, m0, w0, machine.stats())
 
@@ -654,7 +700,13 @@ def write_results(job: ScanJob, run: ScanRun) -> ScanResult:
     check_outputs(job.stl, overwrite=job.overwrite)
     grid = job.settings.grid
     latest = run.latest
-    surf = build_surface(grid, latest, job.tip_radius_mm)
+    points = grid.n_points
+    refined: dict[str, Any] | None = None
+    if job.refine is not None:
+        surf, plan = refined_surface(grid, job.refine, latest, job.tip_radius_mm)
+        points, refined = len(plan.all_points), report_part(grid, job.refine, plan)
+    else:
+        surf = build_surface(grid, latest, job.tip_radius_mm)
     counts = {s: int(np.sum(surf.status == s)) for s in ("ok", "missing", "failed")}
     report = {
         "kind": "aracmm-scan-report",
@@ -689,8 +741,10 @@ def write_results(job: ScanJob, run: ScanRun) -> ScanResult:
             "approach": int(np.sum(surf.method == 0)),
         },
     }
+    if refined is not None:
+        report["refine"] = refined
     written = write_outputs(surf, job.stl, ascii_stl=job.ascii_stl, report=report)
-    return ScanResult(grid.n_points, counts, len(surf.faces), run.arm_time_s, written, report)
+    return ScanResult(points, counts, len(surf.faces), run.arm_time_s, written, report)
 
 
 # -------------------------------------------------------------------------------- dry run

@@ -524,6 +524,8 @@ def _csv_bytes(surf: ScanSurface) -> bytes:
     out = ["row,col,status,x,y,z,centre_x,centre_y,centre_z,nx,ny,nz,normal_method"]
     for i in range(rows):
         for k in range(cols):
+            if surf.status[i, k] == "skipped":  # a refined scan's lattice point not measured
+                continue
             p, c, n = surf.points[i, k], surf.centres[i, k], surf.normals[i, k]
             vals = [*p, *c, *n]
             cells = ["" if not math.isfinite(v) else f"{v:.6f}" for v in vals]

@@ -1,0 +1,542 @@
+"""Adaptive refinement of a grid scan (``aracmm scan ... --refine TOL [--budget N]``).
+
+The scan starts from the grid, then adds points where the surface between the measured points
+departs from the triangles by more than ``TOL`` mm, level by level, until nothing departs that
+much, the budget of added points is spent, or :data:`LEVELS` halvings of the pitch are done.
+
+The lattice. A refined scan lives on the grid's pitch divided by ``2**LEVELS``: the grid's
+points are the lattice points whose indices are multiples of ``s = 2**LEVELS``. A cell of
+size ``2 t`` (lattice units) is split by measuring its centre and the midpoints of its four
+edges (those not measured already), making four cells of size ``t``. The journal records
+lattice indices (its header's grid is the lattice, with the refinement's settings beside it),
+so a crash loses nothing and ``--resume`` works as for a grid.
+
+Which cells are split. For each measured corner of a cell, a least-squares quadric of the
+ball centres' surface around it (the smallest window of the measured neighbourhood that holds
+three rows and three columns) gives its second derivatives; the chord of a quadric of Hessian
+``H`` along a vector ``d`` (mm) departs from it by ``|d^T H d| / 8`` at its middle. A cell's
+error is the largest of these over its measured corners for its two edge directions and its
+diagonal; cells above ``TOL`` are split, the largest error first, while the budget lasts (a
+cell whose new points do not fit is left as it is). Every decision is a function of the
+records of the levels before, so a resumed scan plans exactly what the uninterrupted one did.
+
+The surface. Normals as the grid's (:mod:`aracmm.surface`), with the neighbourhood the
+smallest window around the point that holds three rows and three columns of measured points
+(on an unrefined grid: its 3 x 3 block, the grid's own rule). The triangles: every leaf cell's
+measured corners and the measured points on its edges (added by finer neighbours), in order
+around it, cut into triangles ear by ear (a convex polygon: no triangle overlaps another, and
+no measured point is left out or lies inside a triangle); a leaf without points on its edges
+gets the grid's two triangles. Oriented away from the part.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from aracmm.errors import AracmmError
+from aracmm.machine import Machine
+from aracmm.planning import ScanGrid, next_approach_height
+from aracmm.procedures.scan_files import Journal, PointRecord, ScanError, ScanSurface
+from aracmm.surface import NORMAL_APPROACH, NORMAL_PLANE, NORMAL_QUADRIC, compensate
+
+F64 = NDArray[np.float64]
+Point = tuple[int, int]
+Cell = tuple[int, int, int]  # (row, col, size) in lattice units: the corner with the least indices
+
+#: Halvings of the grid's pitch the refinement may make.
+LEVELS = 2
+
+
+@dataclass(frozen=True)
+class RefineSettings:
+    """``tol_mm``: the largest departure of the surface from its triangles that is left as it
+    is (mm); ``budget``: at most this many points added to the grid's; ``levels``: halvings of
+    the pitch; ``rows`` x ``cols``: the grid the scan starts from."""
+
+    tol_mm: float
+    budget: int
+    rows: int
+    cols: int
+    levels: int = LEVELS
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.tol_mm) and self.tol_mm > 0):
+            raise ScanError(f"--refine must be a positive tolerance in mm, got {self.tol_mm:g}")
+        if not 0 <= self.budget <= 1_000_000:
+            raise ScanError(f"--budget must be between 0 and 1000000 points, got {self.budget}")
+        if not 1 <= self.levels <= 4:
+            raise ScanError(f"the refinement's levels must be 1 to 4, got {self.levels}")
+
+    @property
+    def step(self) -> int:
+        """The grid's pitch in lattice units."""
+        return 2**self.levels
+
+    def to_params(self) -> dict[str, Any]:
+        return {
+            "tol_mm": self.tol_mm,
+            "budget": self.budget,
+            "rows": self.rows,
+            "cols": self.cols,
+            "levels": self.levels,
+        }
+
+    @classmethod
+    def from_params(cls, d: dict[str, Any]) -> RefineSettings:
+        return cls(
+            float(d["tol_mm"]), int(d["budget"]), int(d["rows"]), int(d["cols"]), int(d["levels"])
+        )
+
+
+def lattice(grid: ScanGrid, levels: int = LEVELS) -> ScanGrid:
+    """The refinement's lattice over ``grid``: the same corner and directions, the pitch
+    divided by ``2**levels``."""
+    s = 2**levels
+    return replace(
+        grid,
+        rows=(grid.rows - 1) * s + 1,
+        cols=(grid.cols - 1) * s + 1,
+        pitch_row=grid.pitch_row / s,
+        pitch_col=grid.pitch_col / s,
+    )
+
+
+def level_of(point: Point, step: int) -> int:
+    """0 for a grid point, ``l`` for a point added at level ``l``."""
+    i, k = point
+    t, level = step, 0
+    while i % t or k % t:
+        t //= 2
+        level += 1
+    return level
+
+
+def refine_settings(
+    settings: Any, tol_mm: float | None, budget: int | None
+) -> tuple[Any, RefineSettings | None]:
+    """A new scan's settings on the lattice and its refinement (``budget`` default: the grid's
+    count of points), or the settings as they are without ``tol_mm``."""
+    if tol_mm is None:
+        if budget is not None:
+            raise ScanError("--budget needs --refine TOL")
+        return settings, None
+    g = settings.grid
+    if g.rows < 2 or g.cols < 2:
+        raise ScanError("--refine needs a grid of at least 2 x 2 points")
+    ref = RefineSettings(tol_mm, g.n_points if budget is None else budget, g.rows, g.cols)
+    return replace(settings, grid=lattice(g, ref.levels)), ref
+
+
+def refine_from_params(path: Any, d: Any, lat: ScanGrid) -> RefineSettings | None:
+    """A journal header's refinement (None: a grid scan), checked against its lattice."""
+    if d is None:
+        return None
+    try:
+        ref = RefineSettings.from_params(d)
+        s = ref.step
+        grid = replace(
+            lat,
+            rows=ref.rows,
+            cols=ref.cols,
+            pitch_row=lat.pitch_row * s,
+            pitch_col=lat.pitch_col * s,
+        )
+        ok = lattice(grid, ref.levels) == lat
+    except (KeyError, TypeError, ValueError, AracmmError) as exc:
+        raise ScanError(f"{path}: line 1 (the header) is damaged: refine {exc}") from None
+    if not ok:
+        raise ScanError(f"{path}: line 1 (the header) is damaged: the refinement's grid")
+    return ref
+
+
+def planned_count(grid: ScanGrid, refine: RefineSettings | None, latest: dict[Point, Any]) -> int:
+    """The points a scan measures: the grid's, or a refined scan's planned so far."""
+    if refine is None:
+        return grid.n_points
+    return len(full_plan(grid, refine, latest).all_points)
+
+
+def is_complete(grid: ScanGrid, refine: RefineSettings | None, latest: dict[Point, Any]) -> bool:
+    """Every point in the journal, ok or missing (a refined scan: no level left to plan)."""
+    done = {p for p, r in latest.items() if r.status in ("ok", "missing")}
+    if refine is None:
+        return len(done) == grid.n_points
+    plan = full_plan(grid, refine, latest)
+    last = len(plan.points) == refine.levels + 1 or not plan.points[-1]
+    return set(plan.all_points) <= done and last
+
+
+def report_part(grid: ScanGrid, refine: RefineSettings, plan: Plan) -> dict[str, Any]:
+    """The report's ``refine`` entry."""
+    return {
+        **refine.to_params(),
+        "lattice_pitch_mm": [grid.pitch_row, grid.pitch_col],
+        "added_per_level": [len(p) for p in plan.points[1:]],
+        "cells_split_per_level": [len(c) for c in plan.split[1:]],
+    }
+
+
+# -------------------------------------------------------------------------------- local fits
+
+
+def _axes(grid: ScanGrid) -> F64:
+    r = np.asarray(grid.row_dir, dtype=float)
+    r = r / np.linalg.norm(r)
+    up = -grid.approach_unit
+    return np.stack([r, np.cross(up, r), up])
+
+
+def _fit(centres: F64, valid: NDArray[np.bool_], p: Point, w: int, axes: F64) -> tuple[int, F64]:
+    """The fit of the measured points within ``w`` lattice units of ``p`` (both indices):
+    (method, coefficients) with method 2 (quadric ``a + b u + c v + d u^2 + e u v + f v^2``),
+    1 (plane ``a + b u + c v``) or -1 (too few rows and columns for either)."""
+    i, k = p
+    rows, cols = valid.shape
+    i0, i1, k0, k1 = max(0, i - w), min(rows, i + w + 1), max(0, k - w), min(cols, k + w + 1)
+    ok = valid[i0:i1, k0:k1]
+    ii, kk = np.nonzero(ok)
+    blk = centres[i0:i1, k0:k1][ok]
+    local = (blk - centres[i, k]) @ axes.T
+    u, v, h = local[:, 0], local[:, 1], local[:, 2]
+    n_rows, n_cols = len(set(ii.tolist())), len(set(kk.tolist()))
+    if n_rows >= 3 and n_cols >= 3 and len(blk) >= 6:
+        a = np.column_stack([np.ones_like(u), u, v, u * u, u * v, v * v])
+        return NORMAL_QUADRIC, np.linalg.lstsq(a, h, rcond=None)[0]
+    if n_rows >= 2 and n_cols >= 2 and len(blk) >= 3:
+        a = np.column_stack([np.ones_like(u), u, v])
+        return NORMAL_PLANE, np.linalg.lstsq(a, h, rcond=None)[0]
+    return -1, np.zeros(0)
+
+
+def _smallest_quadric(
+    centres: F64, valid: NDArray[np.bool_], p: Point, w_min: int, w_max: int, axes: F64
+) -> tuple[int, F64]:
+    """The fit over the smallest window (``w_min``, doubling up to ``w_max``) that holds a
+    quadric; else the plane (or nothing) of the largest."""
+    w = w_min
+    while True:
+        method, coef = _fit(centres, valid, p, w, axes)
+        if method == NORMAL_QUADRIC or w >= w_max:
+            return method, coef
+        w = min(2 * w, w_max)
+
+
+# -------------------------------------------------------------------------------- the plan
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The points of each level in measuring order (level 0: the grid) and the cells split at
+    each level (level ``l`` splits cells of size ``step / 2**l``... into four)."""
+
+    points: list[list[Point]]
+    split: list[list[Cell]]
+
+    @property
+    def all_points(self) -> list[Point]:
+        return [p for level in self.points for p in level]
+
+
+def _serpentine(points: set[Point], t: int) -> list[Point]:
+    """``points`` column by column of the level's spacing ``t``, every other column reversed."""
+    return sorted(points, key=lambda p: (p[1], p[0] if (p[1] // t) % 2 == 0 else -p[0]))
+
+
+def _cell_error(
+    cell: Cell, centres: F64, valid: NDArray[np.bool_], grid: ScanGrid, step: int, axes: F64
+) -> float:
+    """The largest departure (mm) of a quadric fitted around one of the cell's measured
+    corners from the chords of the cell's edges and diagonal (see the module docstring)."""
+    i, k, size = cell
+    du, dv = size * grid.pitch_row, size * grid.pitch_col
+    worst = 0.0
+    for p in ((i, k), (i + size, k), (i, k + size), (i + size, k + size)):
+        if not valid[p]:
+            continue
+        method, c = _smallest_quadric(centres, valid, p, size, step, axes)
+        if method != NORMAL_QUADRIC:
+            continue
+        d, e, f = c[3], c[4], c[5]
+        for x, y in ((du, 0.0), (0.0, dv), (du, dv), (du, -dv)):
+            worst = max(worst, abs(d * x * x + e * x * y + f * y * y) / 4.0)
+    return worst
+
+
+def plan_level(
+    grid: ScanGrid,
+    refine: RefineSettings,
+    latest: dict[Point, PointRecord],
+    plan: Plan,
+) -> tuple[list[Point], list[Cell]]:
+    """The points and split cells of the next level, from the records of the levels so far
+    (every point of ``plan`` measured)."""
+    level = len(plan.points)
+    step = refine.step
+    if level == 0:
+        pts = {(i, k) for i in range(0, grid.rows, step) for k in range(0, grid.cols, step)}
+        return _serpentine(pts, step), []
+    size = step >> (level - 1)
+    t = size // 2
+    if level == 1:
+        cells = [
+            (i, k, size)
+            for i in range(0, grid.rows - 1, size)
+            for k in range(0, grid.cols - 1, size)
+        ]
+    else:
+        cells = [
+            (i + a, k + b, size)
+            for i, k, _ in plan.split[level - 1]
+            for a in (0, size)
+            for b in (0, size)
+        ]
+    # only the levels before count: the plan must not change once finer points are measured
+    before = {p: r for p, r in latest.items() if level_of(p, step) < level}
+    centres, valid = _centres(grid, before)
+    axes = _axes(grid)
+    planned = set(plan.all_points)
+    remaining = refine.budget - (len(planned) - len(plan.points[0]))
+    scored = []
+    for c in cells:
+        i, k, _ = c
+        corners = [(i, k), (i + size, k), (i, k + size), (i + size, k + size)]
+        if sum(bool(valid[p]) for p in corners) < 3:
+            continue
+        err = _cell_error(c, centres, valid, grid, step, axes)
+        if err > refine.tol_mm:
+            scored.append((-err, i, k, c))
+    scored.sort()
+    new: set[Point] = set()
+    split: list[Cell] = []
+    for _, _, _, c in scored:
+        i, k, _ = c
+        mids = {(i + t, k), (i, k + t), (i + t, k + t), (i + 2 * t, k + t), (i + t, k + 2 * t)}
+        add = mids - planned - new
+        if len(add) > remaining:
+            continue
+        remaining -= len(add)
+        new |= add
+        split.append(c)
+    return _serpentine(new, t), sorted(split)
+
+
+def _centres(grid: ScanGrid, latest: dict[Point, PointRecord]) -> tuple[F64, NDArray[np.bool_]]:
+    centres = np.full((grid.rows, grid.cols, 3), np.nan)
+    for (i, k), r in latest.items():
+        if r.status == "ok" and r.centre is not None:
+            centres[i, k] = r.centre
+    return centres, np.all(np.isfinite(centres), axis=2)
+
+
+def full_plan(grid: ScanGrid, refine: RefineSettings, latest: dict[Point, PointRecord]) -> Plan:
+    """Every level's points and splits as far as the records reach: a level is planned only
+    once every point of the levels before it is measured (ok or missing)."""
+    plan = Plan([], [])
+    done = {p for p, r in latest.items() if r.status in ("ok", "missing")}
+    for _ in range(refine.levels + 1):
+        if not set(plan.all_points) <= done:
+            break
+        pts, split = plan_level(grid, refine, latest, plan)
+        plan = Plan([*plan.points, pts], [*plan.split, split])
+        if not pts:
+            break
+    return plan
+
+
+# -------------------------------------------------------------------------------- executor
+
+
+def run_refine(
+    machine: Machine,
+    settings: Any,
+    refine: RefineSettings,
+    journal: Journal,
+    tip_radius: float,
+    progress: Callable[[Any], None] | None = None,
+) -> dict[Point, PointRecord]:
+    """Measure the grid, then each level's added points (every point in the journal before
+    the next motion), skipping what the journal holds; the latest record per point.
+    ``progress`` gets a :class:`~aracmm.procedures.scan.ScanProgress` of the points planned
+    so far. Travel as
+    the grid scan's (:func:`~aracmm.procedures.scan.run_scan`), with each approach's start
+    height from the neighbours on the level's spacing, and hops longer than the grid's pitch
+    made at the corner's height. Ctrl-C stops the arm, retracts and raises ``ScanStopped``."""
+    from aracmm.procedures import scan as S
+
+    grid: ScanGrid = settings.grid
+    a = grid.approach_unit
+    starts, ends = grid.starts(), grid.ends()
+    latest = journal.latest()
+    done = {p for p, r in latest.items() if r.status in ("ok", "missing")}
+    heights = np.full((grid.rows, grid.cols), np.nan)
+    for p, r in latest.items():
+        if r.status == "ok" and r.centre is not None:
+            heights[p] = float(np.asarray(r.centre) @ (-a))
+    hop_limit = 1.01 * math.hypot(grid.pitch_row, grid.pitch_col) * refine.step
+    t0, m0 = time.monotonic(), machine.elapsed_s()
+    plan = Plan([], [])
+    try:
+        for level in range(refine.levels + 1):
+            pts, split = plan_level(grid, refine, latest, plan)
+            plan = Plan([*plan.points, pts], [*plan.split, split])
+            t = refine.step >> level
+            sub = replace(grid, rows=(grid.rows - 1) // t + 1, cols=(grid.cols - 1) // t + 1)
+            view = heights[::t, ::t]
+            total = len(plan.all_points)
+            before: Point | None = None
+            for p in pts:
+                if p in done:
+                    before = p
+                    continue
+                prev = None if before is None else (before[0] // t, before[1] // t)
+                h = next_approach_height(
+                    sub, view, (p[0] // t, p[1] // t), prev, settings.retract, tip_radius
+                )
+                start = S._at_height(grid, starts[p], h)
+                rec = S.measure_at(
+                    machine, settings, journal, p, start, ends[p], (len(done), total),
+                    hop_limit=None if level == 0 else hop_limit,
+                )  # fmt: skip
+                latest[p] = rec
+                if rec.status == "ok" and rec.centre is not None:
+                    heights[p] = float(np.asarray(rec.centre) @ (-a))
+                done.add(p)
+                before = p
+                if progress is not None:
+                    progress(
+                        S.ScanProgress(
+                            len(done), total, machine.elapsed_s() - m0, time.monotonic() - t0
+                        )
+                    )
+                if rec.status == "missing" and settings.stop_on_miss:
+                    raise S.ScanStopped(
+                        f"no contact at lattice point row {p[0]} col {p[1]} within --max-travel;"
+                        f" stopped (--stop-on-miss). {len(done)} points are in {journal.path}"
+                    )
+            if not pts:
+                break
+        here = machine.position()
+        machine.move(S._at_height(grid, here, grid.corner_height), settings.travel_speed)
+    except KeyboardInterrupt:
+        from aracmm.signals import deferred_interrupts
+
+        with deferred_interrupts("stopping and retracting the probe"):
+            problem = ""
+            try:
+                machine.stop()
+                machine.recover()
+                S._retract(machine, grid, grid.corner_height, settings.travel_speed)
+            except AracmmError as exc:
+                problem = f" (the arm could not retract: {exc}; clear it with aracmm clear)"
+        raise S.ScanStopped(
+            f"interrupted{problem}; {len(done)} points are in {journal.path}: "
+            f"resume with aracmm scan --resume {journal.path}"
+        ) from None
+    return latest
+
+
+# -------------------------------------------------------------------------------- surface
+
+
+def _polygon(cell: Cell, valid: NDArray[np.bool_]) -> list[Point]:
+    """The measured lattice points on the cell's boundary, counter-clockwise in (row, col)."""
+    i, k, n = cell
+    walk = (
+        [(i + d, k) for d in range(n)]
+        + [(i + n, k + d) for d in range(n)]
+        + [(i + n - d, k + n) for d in range(n)]
+        + [(i, k + n - d) for d in range(n)]
+    )
+    return [p for p in walk if valid[p]]
+
+
+def _ears(poly: list[Point]) -> list[tuple[Point, Point, Point]]:
+    """A convex polygon (counter-clockwise, collinear points allowed) cut into triangles of
+    positive area, ear by ear."""
+    out = []
+    poly = list(poly)
+    while len(poly) >= 3:
+        n = len(poly)
+        for j in range(n):
+            p0, p1, p2 = poly[j - 1], poly[j], poly[(j + 1) % n]
+            if (p1[0] - p0[0]) * (p2[1] - p0[1]) - (p1[1] - p0[1]) * (p2[0] - p0[0]) > 0:
+                out.append((p0, p1, p2))
+                del poly[j]
+                break
+        else:
+            break  # what is left is collinear
+    return out
+
+
+def leaf_cells(grid: ScanGrid, refine: RefineSettings, plan: Plan) -> list[Cell]:
+    """The cells of the plan that were not split, in (size, row, col) order."""
+    s = refine.step
+    cells = {(i, k, s) for i in range(0, grid.rows - 1, s) for k in range(0, grid.cols - 1, s)}
+    for level in plan.split:
+        for i, k, n in level:
+            cells.discard((i, k, n))
+            h = n // 2
+            cells |= {(i + a, k + b, h) for a in (0, h) for b in (0, h)}
+    return sorted(cells, key=lambda c: (-c[2], c[1], c[0]))
+
+
+def refined_faces(
+    grid: ScanGrid, refine: RefineSettings, plan: Plan, valid: NDArray[np.bool_]
+) -> NDArray[np.int64]:
+    """``(F, 3)`` vertex indices into the flattened lattice (index ``i * cols + k``): see the
+    module docstring."""
+    r = np.asarray(grid.row_dir, dtype=float)
+    c = np.asarray(grid.col_dir, dtype=float)
+    flip = float(np.cross(r, c) @ (-grid.approach_unit)) < 0.0
+    cols = grid.cols
+    faces: list[tuple[int, int, int]] = []
+    for cell in leaf_cells(grid, refine, plan):
+        i, k, n = cell
+        poly = _polygon(cell, valid)
+        corners = [(i, k), (i + n, k), (i + n, k + n), (i, k + n)]
+        if poly == corners:  # the grid's two triangles (see aracmm.surface.grid_faces)
+            q, qr, qrc, qc = (i + n, k + n), (i, k + n), (i, k), (i + n, k)
+            tris = [(q, qr, qrc), (q, qrc, qc)]  # counter-clockwise in (row, col), as _ears'
+        else:
+            tris = _ears(poly)
+        for a, b, d in tris:
+            if flip:
+                b, d = d, b
+            faces.append((a[0] * cols + a[1], b[0] * cols + b[1], d[0] * cols + d[1]))
+    return np.array(faces, dtype=np.int64).reshape(-1, 3)
+
+
+def refined_surface(
+    grid: ScanGrid, refine: RefineSettings, latest: dict[Point, PointRecord], tip_radius: float
+) -> tuple[ScanSurface, Plan]:
+    """The refined scan as arrays over the lattice (NaN where not measured; status "skipped"
+    for lattice points the plan did not measure, "pending" for planned points not measured
+    yet) and its plan."""
+    plan = full_plan(grid, refine, latest)
+    centres, valid = _centres(grid, latest)
+    status = np.full((grid.rows, grid.cols), "skipped", dtype="<U8")
+    for p in plan.all_points:
+        status[p] = "pending"
+    for p, rec in latest.items():
+        status[p] = rec.status
+    axes = _axes(grid)
+    up = axes[2]
+    normals = np.full(centres.shape, np.nan)
+    method = np.full((grid.rows, grid.cols), -1, dtype=np.int8)
+    for p in zip(*np.nonzero(valid), strict=True):
+        m, coef = _smallest_quadric(centres, valid, p, 1, refine.step, axes)
+        if m < 0:
+            normals[p], method[p] = up, NORMAL_APPROACH
+            continue
+        n = np.array([-coef[1], -coef[2], 1.0]) @ axes
+        normals[p], method[p] = n / np.linalg.norm(n), m
+    points = compensate(centres, normals, tip_radius)
+    faces = refined_faces(grid, refine, plan, np.all(np.isfinite(points), axis=2))
+    return ScanSurface(centres, normals, points, method, faces, status), plan
