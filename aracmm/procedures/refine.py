@@ -48,10 +48,14 @@ from aracmm.surface import NORMAL_APPROACH, NORMAL_PLANE, NORMAL_QUADRIC, compen
 
 F64 = NDArray[np.float64]
 Point = tuple[int, int]
-Cell = tuple[int, int, int]  # (row, col, size) in lattice units: the corner with the least indices
+#: (row, col, rows, cols) in lattice units: the corner with the least indices and the extent
+Cell = tuple[int, int, int, int]
 
-#: Halvings of the grid's pitch the refinement may make.
+#: Halvings of the grid's pitch the refinement may make (in each direction).
 LEVELS = 2
+#: At most this many rounds: the grid, then each round's splits (a cell is halved along the
+#: rows, the columns or both in a round).
+ROUNDS = 2 * LEVELS + 1
 
 
 @dataclass(frozen=True)
@@ -108,16 +112,6 @@ def lattice(grid: ScanGrid, levels: int = LEVELS) -> ScanGrid:
     )
 
 
-def level_of(point: Point, step: int) -> int:
-    """0 for a grid point, ``l`` for a point added at level ``l``."""
-    i, k = point
-    t, level = step, 0
-    while i % t or k % t:
-        t //= 2
-        level += 1
-    return level
-
-
 def refine_settings(
     settings: Any, tol_mm: float | None, budget: int | None
 ) -> tuple[Any, RefineSettings | None]:
@@ -169,7 +163,7 @@ def is_complete(grid: ScanGrid, refine: RefineSettings | None, latest: dict[Poin
     if refine is None:
         return len(done) == grid.n_points
     plan = full_plan(grid, refine, latest)
-    last = len(plan.points) == refine.levels + 1 or not plan.points[-1]
+    last = len(plan.points) == ROUNDS or not plan.points[-1]
     return set(plan.all_points) <= done and last
 
 
@@ -178,8 +172,8 @@ def report_part(grid: ScanGrid, refine: RefineSettings, plan: Plan) -> dict[str,
     return {
         **refine.to_params(),
         "lattice_pitch_mm": [grid.pitch_row, grid.pitch_col],
-        "added_per_level": [len(p) for p in plan.points[1:]],
-        "cells_split_per_level": [len(c) for c in plan.split[1:]],
+        "added_per_round": [len(p) for p in plan.points[1:]],
+        "cells_split_per_round": [len(c) for c in plan.split[1:]],
     }
 
 
@@ -193,13 +187,16 @@ def _axes(grid: ScanGrid) -> F64:
     return np.stack([r, np.cross(up, r), up])
 
 
-def _fit(centres: F64, valid: NDArray[np.bool_], p: Point, w: int, axes: F64) -> tuple[int, F64]:
-    """The fit of the measured points within ``w`` lattice units of ``p`` (both indices):
-    (method, coefficients) with method 2 (quadric ``a + b u + c v + d u^2 + e u v + f v^2``),
-    1 (plane ``a + b u + c v``) or -1 (too few rows and columns for either)."""
+def _fit(
+    centres: F64, valid: NDArray[np.bool_], p: Point, wi: int, wk: int, axes: F64
+) -> tuple[int, F64, int, int]:
+    """The fit of the measured points within ``wi`` rows and ``wk`` columns (lattice units)
+    of ``p``: (method, coefficients, distinct rows, distinct columns) with method 2 (quadric
+    ``a + b u + c v + d u^2 + e u v + f v^2``), 1 (plane ``a + b u + c v``) or -1 (too few rows
+    and columns for either)."""
     i, k = p
     rows, cols = valid.shape
-    i0, i1, k0, k1 = max(0, i - w), min(rows, i + w + 1), max(0, k - w), min(cols, k + w + 1)
+    i0, i1, k0, k1 = max(0, i - wi), min(rows, i + wi + 1), max(0, k - wk), min(cols, k + wk + 1)
     ok = valid[i0:i1, k0:k1]
     ii, kk = np.nonzero(ok)
     blk = centres[i0:i1, k0:k1][ok]
@@ -208,24 +205,30 @@ def _fit(centres: F64, valid: NDArray[np.bool_], p: Point, w: int, axes: F64) ->
     n_rows, n_cols = len(set(ii.tolist())), len(set(kk.tolist()))
     if n_rows >= 3 and n_cols >= 3 and len(blk) >= 6:
         a = np.column_stack([np.ones_like(u), u, v, u * u, u * v, v * v])
-        return NORMAL_QUADRIC, np.linalg.lstsq(a, h, rcond=None)[0]
+        return NORMAL_QUADRIC, np.linalg.lstsq(a, h, rcond=None)[0], n_rows, n_cols
     if n_rows >= 2 and n_cols >= 2 and len(blk) >= 3:
         a = np.column_stack([np.ones_like(u), u, v])
-        return NORMAL_PLANE, np.linalg.lstsq(a, h, rcond=None)[0]
-    return -1, np.zeros(0)
+        return NORMAL_PLANE, np.linalg.lstsq(a, h, rcond=None)[0], n_rows, n_cols
+    return -1, np.zeros(0), n_rows, n_cols
 
 
 def _smallest_quadric(
     centres: F64, valid: NDArray[np.bool_], p: Point, w_min: int, w_max: int, axes: F64
 ) -> tuple[int, F64]:
-    """The fit over the smallest window (``w_min``, doubling up to ``w_max``) that holds a
-    quadric; else the plane (or nothing) of the largest."""
-    w = w_min
+    """The fit over the smallest window that holds a quadric: from ``w_min`` lattice units
+    each way, the rows' and the columns' reach doubled (each while it has fewer than three)
+    up to ``w_max``; else the plane (or nothing) of the largest window."""
+    wi = wk = w_min
     while True:
-        method, coef = _fit(centres, valid, p, w, axes)
-        if method == NORMAL_QUADRIC or w >= w_max:
+        method, coef, n_rows, n_cols = _fit(centres, valid, p, wi, wk, axes)
+        if method == NORMAL_QUADRIC or (wi >= w_max and wk >= w_max):
             return method, coef
-        w = min(2 * w, w_max)
+        grow_i = (n_rows < 3 or n_cols >= 3) and wi < w_max
+        grow_k = (n_cols < 3 or n_rows >= 3) and wk < w_max
+        if not (grow_i or grow_k):  # what lacks cannot grow: widen the other way
+            grow_i, grow_k = wi < w_max, wk < w_max
+        wi = min(2 * wi, w_max) if grow_i else wi
+        wk = min(2 * wk, w_max) if grow_k else wk
 
 
 # -------------------------------------------------------------------------------- the plan
@@ -233,40 +236,75 @@ def _smallest_quadric(
 
 @dataclass(frozen=True)
 class Plan:
-    """The points of each level in measuring order (level 0: the grid) and the cells split at
-    each level (level ``l`` splits cells of size ``step / 2**l``... into four)."""
+    """The points of each round in measuring order (round 0: the grid) and the cells split
+    in each round, with how (``(cell, along_rows, along_cols)``)."""
 
     points: list[list[Point]]
-    split: list[list[Cell]]
+    split: list[list[tuple[Cell, bool, bool]]]
 
     @property
     def all_points(self) -> list[Point]:
         return [p for level in self.points for p in level]
 
 
-def _serpentine(points: set[Point], t: int) -> list[Point]:
-    """``points`` column by column of the level's spacing ``t``, every other column reversed."""
-    return sorted(points, key=lambda p: (p[1], p[0] if (p[1] // t) % 2 == 0 else -p[0]))
+def _serpentine(points: set[Point]) -> list[Point]:
+    """``points`` column by column, every other column (of those present) reversed."""
+    cols = sorted({k for _, k in points})
+    parity = {k: n % 2 for n, k in enumerate(cols)}
+    return sorted(points, key=lambda p: (p[1], -p[0] if parity[p[1]] else p[0]))
 
 
-def _cell_error(
-    cell: Cell, centres: F64, valid: NDArray[np.bool_], grid: ScanGrid, step: int, axes: F64
-) -> float:
-    """The largest departure (mm) of a quadric fitted around one of the cell's measured
-    corners from the chords of the cell's edges and diagonal (see the module docstring)."""
-    i, k, size = cell
-    du, dv = size * grid.pitch_row, size * grid.pitch_col
-    worst = 0.0
-    for p in ((i, k), (i + size, k), (i, k + size), (i + size, k + size)):
-        if not valid[p]:
-            continue
-        method, c = _smallest_quadric(centres, valid, p, size, step, axes)
-        if method != NORMAL_QUADRIC:
-            continue
-        d, e, f = c[3], c[4], c[5]
-        for x, y in ((du, 0.0), (0.0, dv), (du, dv), (du, -dv)):
-            worst = max(worst, abs(d * x * x + e * x * y + f * y * y) / 4.0)
-    return worst
+def _chord(coef: F64, du: float, dv: float) -> float:
+    """The largest departure (mm) of the quadric ``coef`` from the chords of a ``du`` x ``dv``
+    mm cell: its two edge directions and both diagonals."""
+    d, e, f = coef[3], coef[4], coef[5]
+    return max(
+        abs(d * x * x + e * x * y + f * y * y) / 4.0
+        for x, y in ((du, 0.0), (0.0, dv), (du, dv), (du, -dv))
+    )
+
+
+def _decide(
+    cell: Cell, fits: list[F64], grid: ScanGrid, tol: float
+) -> tuple[float, bool, bool] | None:
+    """How to split a cell: (its error, along rows, along columns), the cheapest split whose
+    halves fall within ``tol`` by the fits (two new points before five), else both ways;
+    None to leave it."""
+    _, _, ni, nk = cell
+    du, dv = ni * grid.pitch_row, nk * grid.pitch_col
+    err = max((_chord(c, du, dv) for c in fits), default=0.0)
+    if err <= tol:
+        return None
+    options = [(True, False), (False, True)] if ni > 1 and nk > 1 else []
+    for along_i, along_k in options:
+        half = max(_chord(c, du / 2 if along_i else du, dv / 2 if along_k else dv) for c in fits)
+        if half <= tol:
+            return err, along_i, along_k
+    return err, ni > 1, nk > 1
+
+
+def _new_points(cell: Cell, along_i: bool, along_k: bool) -> set[Point]:
+    i, k, ni, nk = cell
+    hi, hk = ni // 2, nk // 2
+    if along_i and along_k:
+        return {(i + hi, k), (i, k + hk), (i + hi, k + hk), (i + ni, k + hk), (i + hi, k + nk)}
+    if along_i:
+        return {(i + hi, k), (i + hi, k + nk)}
+    return {(i, k + hk), (i + ni, k + hk)}
+
+
+def _children(cell: Cell, along_i: bool, along_k: bool) -> list[Cell]:
+    i, k, ni, nk = cell
+    si, sk = (ni // 2 if along_i else ni), (nk // 2 if along_k else nk)
+    return [(i + a, k + b, si, sk) for a in range(0, ni, si) for b in range(0, nk, sk)]
+
+
+def _grid_cells(grid: ScanGrid, step: int) -> list[Cell]:
+    return [
+        (i, k, step, step)
+        for i in range(0, grid.rows - 1, step)
+        for k in range(0, grid.cols - 1, step)
+    ]
 
 
 def plan_level(
@@ -274,57 +312,50 @@ def plan_level(
     refine: RefineSettings,
     latest: dict[Point, PointRecord],
     plan: Plan,
-) -> tuple[list[Point], list[Cell]]:
-    """The points and split cells of the next level, from the records of the levels so far
-    (every point of ``plan`` measured)."""
-    level = len(plan.points)
+) -> tuple[list[Point], list[tuple[Cell, bool, bool]]]:
+    """The points and split cells of the next round, from the records of the points planned
+    so far (every one of them measured): nothing measured later changes it."""
     step = refine.step
-    if level == 0:
+    if not plan.points:
         pts = {(i, k) for i in range(0, grid.rows, step) for k in range(0, grid.cols, step)}
-        return _serpentine(pts, step), []
-    size = step >> (level - 1)
-    t = size // 2
-    if level == 1:
-        cells = [
-            (i, k, size)
-            for i in range(0, grid.rows - 1, size)
-            for k in range(0, grid.cols - 1, size)
-        ]
-    else:
-        cells = [
-            (i + a, k + b, size)
-            for i, k, _ in plan.split[level - 1]
-            for a in (0, size)
-            for b in (0, size)
-        ]
-    # only the levels before count: the plan must not change once finer points are measured
-    before = {p: r for p, r in latest.items() if level_of(p, step) < level}
-    centres, valid = _centres(grid, before)
-    axes = _axes(grid)
+        return _serpentine(pts), []
+    cells = (
+        _grid_cells(grid, step)
+        if len(plan.points) == 1
+        else [ch for c, a, b in plan.split[-1] for ch in _children(c, a, b)]
+    )
     planned = set(plan.all_points)
+    centres, valid = _centres(grid, {p: r for p, r in latest.items() if p in planned})
+    axes = _axes(grid)
     remaining = refine.budget - (len(planned) - len(plan.points[0]))
+    fits: dict[Point, F64 | None] = {}
     scored = []
     for c in cells:
-        i, k, _ = c
-        corners = [(i, k), (i + size, k), (i, k + size), (i + size, k + size)]
+        i, k, ni, nk = c
+        if ni == 1 and nk == 1:
+            continue
+        corners = [(i, k), (i + ni, k), (i, k + nk), (i + ni, k + nk)]
         if sum(bool(valid[p]) for p in corners) < 3:
             continue
-        err = _cell_error(c, centres, valid, grid, step, axes)
-        if err > refine.tol_mm:
-            scored.append((-err, i, k, c))
+        for p in corners:
+            if p not in fits and valid[p]:
+                m, coef = _smallest_quadric(centres, valid, p, min(ni, nk), step, axes)
+                fits[p] = coef if m == NORMAL_QUADRIC else None
+        got = [f for p in corners if (f := fits.get(p)) is not None]
+        how = _decide(c, got, grid, refine.tol_mm)
+        if how is not None:
+            scored.append((-how[0], i, k, c, how[1], how[2]))
     scored.sort()
     new: set[Point] = set()
-    split: list[Cell] = []
-    for _, _, _, c in scored:
-        i, k, _ = c
-        mids = {(i + t, k), (i, k + t), (i + t, k + t), (i + 2 * t, k + t), (i + t, k + 2 * t)}
-        add = mids - planned - new
+    split: list[tuple[Cell, bool, bool]] = []
+    for _, _, _, c, along_i, along_k in scored:
+        add = _new_points(c, along_i, along_k) - planned - new
         if len(add) > remaining:
             continue
         remaining -= len(add)
         new |= add
-        split.append(c)
-    return _serpentine(new, t), sorted(split)
+        split.append((c, along_i, along_k))
+    return _serpentine(new), sorted(split)
 
 
 def _centres(grid: ScanGrid, latest: dict[Point, PointRecord]) -> tuple[F64, NDArray[np.bool_]]:
@@ -340,7 +371,7 @@ def full_plan(grid: ScanGrid, refine: RefineSettings, latest: dict[Point, PointR
     once every point of the levels before it is measured (ok or missing)."""
     plan = Plan([], [])
     done = {p for p, r in latest.items() if r.status in ("ok", "missing")}
-    for _ in range(refine.levels + 1):
+    for _ in range(ROUNDS):
         if not set(plan.all_points) <= done:
             break
         pts, split = plan_level(grid, refine, latest, plan)
@@ -361,13 +392,14 @@ def run_refine(
     tip_radius: float,
     progress: Callable[[Any], None] | None = None,
 ) -> dict[Point, PointRecord]:
-    """Measure the grid, then each level's added points (every point in the journal before
+    """Measure the grid, then each round's added points (every point in the journal before
     the next motion), skipping what the journal holds; the latest record per point.
     ``progress`` gets a :class:`~aracmm.procedures.scan.ScanProgress` of the points planned
-    so far. Travel as
-    the grid scan's (:func:`~aracmm.procedures.scan.run_scan`), with each approach's start
-    height from the neighbours on the level's spacing, and hops longer than the grid's pitch
-    made at the corner's height. Ctrl-C stops the arm, retracts and raises ``ScanStopped``."""
+    so far. Travel as the grid scan's (:func:`~aracmm.procedures.scan.run_scan`), each
+    approach's start height from the measured neighbours on the point's own spacing
+    (:func:`_start_height`), and hops longer than a cell's diagonal of the grid made in
+    straight lines above what was measured near the way (:func:`_over`). Ctrl-C stops the
+    arm, retracts and raises ``ScanStopped``."""
     from aracmm.procedures import scan as S
 
     grid: ScanGrid = settings.grid
@@ -380,30 +412,27 @@ def run_refine(
         if r.status == "ok" and r.centre is not None:
             heights[p] = float(np.asarray(r.centre) @ (-a))
     hop_limit = 1.01 * math.hypot(grid.pitch_row, grid.pitch_col) * refine.step
+    clear = settings.retract.clearance
     t0, m0 = time.monotonic(), machine.elapsed_s()
     plan = Plan([], [])
     try:
-        for level in range(refine.levels + 1):
+        for level in range(ROUNDS):
             pts, split = plan_level(grid, refine, latest, plan)
             plan = Plan([*plan.points, pts], [*plan.split, split])
-            t = refine.step >> level
-            sub = replace(grid, rows=(grid.rows - 1) // t + 1, cols=(grid.cols - 1) // t + 1)
-            view = heights[::t, ::t]
             total = len(plan.all_points)
             before: Point | None = None
             for p in pts:
                 if p in done:
                     before = p
                     continue
-                prev = None if before is None else (before[0] // t, before[1] // t)
-                h = next_approach_height(
-                    sub, view, (p[0] // t, p[1] // t), prev, settings.retract, tip_radius
-                )
+                h = _start_height(grid, heights, p, before, refine.step, settings, tip_radius)
                 start = S._at_height(grid, starts[p], h)
+                over = None
+                if level:
+                    over = (hop_limit, _over(grid, heights, p, before, clear, refine.step))
                 rec = S.measure_at(
-                    machine, settings, journal, p, start, ends[p], (len(done), total),
-                    hop_limit=None if level == 0 else hop_limit,
-                )  # fmt: skip
+                    machine, settings, journal, p, start, ends[p], (len(done), total), over=over
+                )
                 latest[p] = rec
                 if rec.status == "ok" and rec.centre is not None:
                     heights[p] = float(np.asarray(rec.centre) @ (-a))
@@ -442,17 +471,67 @@ def run_refine(
     return latest
 
 
+def _over(
+    grid: ScanGrid, heights: F64, p: Point, before: Point | None, clear: float, step: int
+) -> float:
+    """The height (mm, ball centre, along -approach) to hop over at from ``before`` to ``p``:
+    ``clear`` above every height measured within a grid pitch of the way (in the plane; on a
+    part whose chords between measured points sag less than ``clear``, nothing in between is
+    higher); the corner's height with nothing measured there or no point before."""
+    ii, kk = np.nonzero(np.isfinite(heights))
+    if before is None or len(ii) == 0:
+        return grid.corner_height
+    xy = np.column_stack([ii * grid.pitch_row, kk * grid.pitch_col])
+    a = np.array([before[0] * grid.pitch_row, before[1] * grid.pitch_col])
+    b = np.array([p[0] * grid.pitch_row, p[1] * grid.pitch_col])
+    d = b - a
+    t = np.clip((xy - a) @ d / max(float(d @ d), 1e-12), 0.0, 1.0)
+    dist = np.linalg.norm(xy - (a + t[:, None] * d), axis=1)
+    near = dist <= step * max(grid.pitch_row, grid.pitch_col)
+    if not near.any():
+        return grid.corner_height
+    return min(grid.corner_height, float(heights[ii[near], kk[near]].max()) + clear)
+
+
+def _spacing(n: int, step: int) -> int:
+    """The largest power of two up to ``step`` that divides the lattice index ``n``."""
+    return step if n == 0 else min(step, n & -n)
+
+
+def _start_height(
+    grid: ScanGrid,
+    heights: F64,
+    p: Point,
+    before: Point | None,
+    step: int,
+    settings: Any,
+    tip_radius: float,
+) -> float:
+    """:func:`~aracmm.planning.next_approach_height` on the sub-lattice of the point's own
+    spacing (its neighbours there are the corners of the cell it splits, measured), with the
+    point before when that lies on the same sub-lattice."""
+    ti, tk = _spacing(p[0], step), _spacing(p[1], step)
+    sub = replace(grid, rows=(grid.rows - 1) // ti + 1, cols=(grid.cols - 1) // tk + 1)
+    prev = None
+    if before is not None and before[0] % ti == 0 and before[1] % tk == 0:
+        prev = (before[0] // ti, before[1] // tk)
+    view = heights[::ti, ::tk]
+    return next_approach_height(
+        sub, view, (p[0] // ti, p[1] // tk), prev, settings.retract, tip_radius
+    )
+
+
 # -------------------------------------------------------------------------------- surface
 
 
 def _polygon(cell: Cell, valid: NDArray[np.bool_]) -> list[Point]:
     """The measured lattice points on the cell's boundary, counter-clockwise in (row, col)."""
-    i, k, n = cell
+    i, k, ni, nk = cell
     walk = (
-        [(i + d, k) for d in range(n)]
-        + [(i + n, k + d) for d in range(n)]
-        + [(i + n - d, k + n) for d in range(n)]
-        + [(i, k + n - d) for d in range(n)]
+        [(i + d, k) for d in range(ni)]
+        + [(i + ni, k + d) for d in range(nk)]
+        + [(i + ni - d, k + nk) for d in range(ni)]
+        + [(i, k + nk - d) for d in range(nk)]
     )
     return [p for p in walk if valid[p]]
 
@@ -476,15 +555,14 @@ def _ears(poly: list[Point]) -> list[tuple[Point, Point, Point]]:
 
 
 def leaf_cells(grid: ScanGrid, refine: RefineSettings, plan: Plan) -> list[Cell]:
-    """The cells of the plan that were not split, in (size, row, col) order."""
-    s = refine.step
-    cells = {(i, k, s) for i in range(0, grid.rows - 1, s) for k in range(0, grid.cols - 1, s)}
+    """The cells of the plan that were not split, the grid's cells' order (column by column)
+    within each round's."""
+    cells = set(_grid_cells(grid, refine.step))
     for level in plan.split:
-        for i, k, n in level:
-            cells.discard((i, k, n))
-            h = n // 2
-            cells |= {(i + a, k + b, h) for a in (0, h) for b in (0, h)}
-    return sorted(cells, key=lambda c: (-c[2], c[1], c[0]))
+        for c, along_i, along_k in level:
+            cells.discard(c)
+            cells |= set(_children(c, along_i, along_k))
+    return sorted(cells, key=lambda c: (-c[2] * c[3], c[1], c[0]))
 
 
 def refined_faces(
@@ -498,12 +576,12 @@ def refined_faces(
     cols = grid.cols
     faces: list[tuple[int, int, int]] = []
     for cell in leaf_cells(grid, refine, plan):
-        i, k, n = cell
+        i, k, ni, nk = cell
         poly = _polygon(cell, valid)
-        corners = [(i, k), (i + n, k), (i + n, k + n), (i, k + n)]
-        if poly == corners:  # the grid's two triangles (see aracmm.surface.grid_faces)
-            q, qr, qrc, qc = (i + n, k + n), (i, k + n), (i, k), (i + n, k)
-            tris = [(q, qr, qrc), (q, qrc, qc)]  # counter-clockwise in (row, col), as _ears'
+        if poly == [(i, k), (i + ni, k), (i + ni, k + nk), (i, k + nk)]:
+            # the grid's two triangles (aracmm.surface.grid_faces), counter-clockwise as _ears'
+            q, qr, qrc, qc = (i + ni, k + nk), (i, k + nk), (i, k), (i + ni, k)
+            tris = [(q, qr, qrc), (q, qrc, qc)]
         else:
             tris = _ears(poly)
         for a, b, d in tris:

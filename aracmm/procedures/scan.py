@@ -160,20 +160,20 @@ def measure_at(
     end: F64,
     done_of: tuple[int, int],
     *,
-    hop_limit: float | None = None,
+    over: tuple[float, float] | None = None,
 ) -> PointRecord:
     """Travel to ``start`` (the approach start of grid point ``point``), search towards
     ``end``, measure the point and append its record to the journal (on disk before the next
     motion). A trigger during travel clears the alarm, rises to the corner's height and
     approaches from there. ``done_of``: (points done, total) for the message when the journal
-    cannot be written (the arm retracts, :class:`ScanStopped`). ``hop_limit`` (mm): a hop
-    longer than this goes over at the corner's height (see :func:`_travel`)."""
+    cannot be written (the arm retracts, :class:`ScanStopped`). ``over`` (mm): a hop longer
+    than ``over[0]`` goes over at the height ``over[1]`` at least (see :func:`_travel`)."""
     grid = settings.grid
     i, k = point
     top = grid.corner_height
     note = ""
     try:
-        _travel(machine, grid, start, settings.travel_speed, settings.retract.lift, hop_limit)
+        _travel(machine, grid, start, settings.travel_speed, settings.retract.lift, over)
     except ProbeUnexpected:
         machine.recover()
         note = "contact during travel; approached from the corner height"
@@ -287,7 +287,7 @@ def _travel(
     start: F64,
     speed: float,
     lift: float,
-    hop_limit: float | None = None,
+    over: tuple[float, float] | None = None,
 ) -> None:
     """From here to the next approach start, clear of the part.
 
@@ -295,17 +295,17 @@ def _travel(
     straight to the start when it is short (:data:`JOINT_HOP_MM`): both ends of the hop are at
     least the retract clearance above every surface measured around them and a grid pitch
     apart, and the hop climbs or descends monotonically between them. Longer travel goes up to
-    the higher of the two heights, across and down, in straight lines. With ``hop_limit``
-    (mm; the refinement's points, whose neighbours in the measuring order may be far apart),
-    travel farther than that goes over at the corner's height: nothing measured says that the
-    surface between the two points is lower.
+    the higher of the two heights, across and down, in straight lines. With ``over`` (the
+    refinement's points, whose neighbours in the measuring order may be far apart), travel
+    farther than ``over[0]`` mm goes that way too, at least at the height ``over[1]``: clear of
+    what was measured along the way.
     """
     here = machine.position()
     up = -grid.approach_unit
     h_here = float(here @ up)
     h_to = float(start @ up)
     hop = float(np.linalg.norm((start - here) - ((start - here) @ up) * up))
-    far = hop_limit is not None and hop > hop_limit
+    far = over is not None and hop > over[0]
     if hop <= JOINT_HOP_MM and not far:
         h_lift = min(h_here + lift, max(h_to, h_here))
         if h_lift > h_here + 1e-9:
@@ -313,7 +313,7 @@ def _travel(
         if np.linalg.norm(start - machine.position()) > 1e-9:
             machine.travel(start, speed)
         return
-    h_travel = max(h_here, h_to, grid.corner_height if far else h_to)
+    h_travel = max(h_here, h_to, over[1] if over is not None and far else h_to)
     if h_travel > h_here + 1e-9:
         machine.move(_at_height(grid, here, h_travel), speed)
     across = _at_height(grid, start, h_travel)
