@@ -267,20 +267,28 @@ def _chord(coef: F64, du: float, dv: float) -> float:
 def _decide(
     cell: Cell, fits: list[F64], grid: ScanGrid, tol: float
 ) -> tuple[float, bool, bool] | None:
-    """How to split a cell: (its error, along rows, along columns), the cheapest split whose
-    halves fall within ``tol`` by the fits (two new points before five), else both ways;
-    None to leave it."""
+    """How to split a cell: (its error, along rows, along columns), or None to leave it. A
+    direction is split when halving it alone takes a quarter or more off the error (the
+    surface bends that way); of two such, one alone when that brings the cell within ``tol``
+    (two new points instead of five); both when neither alone helps (a twist), and not at all
+    when the only way left would not help."""
     _, _, ni, nk = cell
     du, dv = ni * grid.pitch_row, nk * grid.pitch_col
     err = max((_chord(c, du, dv) for c in fits), default=0.0)
     if err <= tol:
         return None
-    options = [(True, False), (False, True)] if ni > 1 and nk > 1 else []
-    for along_i, along_k in options:
-        half = max(_chord(c, du / 2 if along_i else du, dv / 2 if along_k else dv) for c in fits)
-        if half <= tol:
-            return err, along_i, along_k
-    return err, ni > 1, nk > 1
+    half_i = max(_chord(c, du / 2, dv) for c in fits) if ni > 1 else err
+    half_k = max(_chord(c, du, dv / 2) for c in fits) if nk > 1 else err
+    helps_i, helps_k = half_i <= 0.75 * err, half_k <= 0.75 * err
+    if helps_i and helps_k:
+        if min(half_i, half_k) <= tol:
+            return (err, True, False) if half_i <= half_k else (err, False, True)
+        return err, True, True
+    if helps_i or helps_k:
+        return err, helps_i, helps_k
+    if ni > 1 and nk > 1:
+        return err, True, True
+    return None  # the way it could be split would not help
 
 
 def _new_points(cell: Cell, along_i: bool, along_k: bool) -> set[Point]:
