@@ -15,10 +15,17 @@ Runs in one process, on the simulator's ideal world:
   the tool limits can be faster. The same bound without the acceleration limit is printed too
   (``scan_sim_s_lower_bound_no_accel``), looser still.
 
+Then adaptive refinement (``--refine``): the same area from a grid of twice the pitch (10 x 13
+points, 12.67 x 12 mm), refined with ``--refine REFINE_TOL --budget REFINE_BUDGET``, against
+the default 20 x 25 scan: both placed on the wing's CAD model (``aracmm chamfer ...
+--init-transform=-250,75,0,0,0,0``, exact both ways) and timed on the arm;
+``refine_arm_time_ratio`` is the refined scan's arm time over the grid's (skipped with other
+``--rows``/``--cols``).
+
 Prints the arm times (simulated seconds), the ratios and the wall-clock time of the default
 scan, then one JSON line.
 
-    python benchmarks/bench_scan.py [--rows 20 --cols 25]
+    python benchmarks/bench_scan.py [--rows 20 --cols 25] [--refine-tol 0.15]
 """
 
 from __future__ import annotations
@@ -30,18 +37,64 @@ import time
 from pathlib import Path
 
 import numpy as np
+from click.testing import CliRunner
 
+from aracmm.cli import main_group
 from aracmm.config import load_model
 from aracmm.machine import ArmMachine, open_arm
 from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid
-from aracmm.procedures.scan import Journal, ScanSettings, journal_params, run_scan
+from aracmm.procedures.scan import (
+    Journal,
+    ScanSettings,
+    build_surface,
+    journal_params,
+    run_scan,
+    write_outputs,
+)
+
+PORT = "sim://?world=wing&errors=ideal"
+WING = Path(__file__).resolve().parent.parent / "examples" / "wing" / "naca6409.stl"
+PLACED = "--init-transform=-250,75,0,0,0,0"
+
+
+def cli(*args: str) -> dict:
+    """``aracmm ARGS --json`` in this process: its JSON output."""
+    r = CliRunner().invoke(main_group, [*args, "--json"])
+    assert r.exit_code == 0, r.output
+    return json.loads(r.stdout)
+
+
+def refine_vs_grid(latest: dict, t_grid: float, tol: float, budget: int) -> dict:
+    """The refined scan of the same area against the grid's points ``latest`` (arm ``t_grid``
+    s): both placed on the CAD model; arm times and Chamfer distances."""
+    model = load_model()
+    grid = ScanGrid((263.0, -72.0, 40.0), 20, 25, 6.0, 6.0, max_travel=40.0)
+    with tempfile.TemporaryDirectory() as d:
+        write_outputs(build_surface(grid, latest, model.probe.tip_radius_mm), Path(d) / "g.stl")
+        cd_grid = cli("chamfer", str(Path(d) / "g.stl"), str(WING), PLACED)["chamfer"]
+        out = cli(
+            "scan", "--corner", "263", "-72", "40", "--rows", "10", "--cols", "13",
+            "--pitch-row", repr(114 / 9), "--pitch-col", "12", "--max-travel", "40",
+            "--refine", repr(tol), "--budget", str(budget), "-o", str(Path(d) / "r.stl"),
+            "--port", PORT,
+        )  # fmt: skip
+        cd_ref = cli("chamfer", str(Path(d) / "r.stl"), str(WING), PLACED)["chamfer"]
+    return {
+        "refine_tol_mm": tol,
+        "refine_points": out["points"],
+        "refine_arm_s": out["arm_time_s"],
+        "refine_arm_time_ratio": round(out["arm_time_s"] / t_grid, 3),
+        "chamfer_grid_placed_mm": round(cd_grid, 5),
+        "chamfer_refine_placed_mm": round(cd_ref, 5),
+        "refine_chamfer_ratio": round(cd_ref / cd_grid, 4),
+    }
 
 
 def scan(settings: ScanSettings) -> tuple[float, float, dict]:
     model = load_model()
     with (
         tempfile.TemporaryDirectory() as d,
-        open_arm("sim://?world=wing&errors=ideal", model) as arm,
+        open_arm(PORT, model) as arm,
     ):
         arm.enable()
         arm.home()
@@ -57,6 +110,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", type=int, default=20)
     ap.add_argument("--cols", type=int, default=25)
+    ap.add_argument("--refine-tol", type=float, default=0.15, help="mm")
+    ap.add_argument("--refine-budget", type=int, default=250, help="points")
     args = ap.parse_args()
     model = load_model()
     grid = ScanGrid((263.0, -72.0, 40.0), args.rows, args.cols, 6.0, 6.0, max_travel=40.0)
@@ -88,6 +143,17 @@ def main() -> None:
         f" {t_lb:8.1f} s (no acceleration limit: {t_lb_loose:.1f} s)"
     )
     print(f"naive / default: {t_naive / t_def:.2f}x   default / lower bound: {t_def / t_lb:.2f}x")
+    refined: dict = {}
+    if (args.rows, args.cols) == (20, 25):
+        refined = refine_vs_grid(latest, t_def, args.refine_tol, args.refine_budget)
+        print(
+            f"refined (10 x 13 at 12.7 x 12 mm, --refine {args.refine_tol:g}, --budget"
+            f" {args.refine_budget}): {refined['refine_points']} points, arm"
+            f" {refined['refine_arm_s']:.1f} s ({refined['refine_arm_time_ratio']:.2f} of the"
+            f" grid's); placed Chamfer {refined['chamfer_refine_placed_mm']:.4f} mm against the"
+            f" grid's {refined['chamfer_grid_placed_mm']:.4f} mm"
+            f" ({refined['refine_chamfer_ratio']:.3f}x)"
+        )
     print(
         json.dumps(
             {
@@ -98,6 +164,7 @@ def main() -> None:
                 "wall_s_default": round(w_def, 2),
                 "wall_s_naive": round(w_naive, 2),
                 "points": len(pts),
+                **refined,
             }
         )
     )
