@@ -15,12 +15,12 @@ Runs in one process, on the simulator's ideal world:
   the tool limits can be faster. The same bound without the acceleration limit is printed too
   (``scan_sim_s_lower_bound_no_accel``), looser still.
 
-Then adaptive refinement (``--refine``): the same area from a grid of twice the pitch (10 x 13
-points, 12.67 x 12 mm), refined with ``--refine REFINE_TOL --budget REFINE_BUDGET``, against
-the default 20 x 25 scan: both placed on the wing's CAD model (``aracmm chamfer ...
---init-transform=-250,75,0,0,0,0``, exact both ways) and timed on the arm;
-``refine_arm_time_ratio`` is the refined scan's arm time over the grid's (skipped with other
-``--rows``/``--cols``).
+Then adaptive refinement (``--refine``): the same area from a grid of 20 x 7 points (6 mm along
+the chord, 24 mm along the span), refined with ``--refine REFINE_TOL --budget REFINE_BUDGET``,
+against the default 20 x 25 scan, and the 20 x 7 grid alone: each placed on the wing's CAD
+model (``aracmm chamfer ... --init-transform=-250,75,0,0,0,0``, exact both ways) and timed on
+the arm; ``refine_arm_time_ratio`` is the refined scan's arm time over the 20 x 25 grid's
+(skipped with other ``--rows``/``--cols``).
 
 Prints the arm times (simulated seconds), the ratios and the wall-clock time of the default
 scan, then one JSON line.
@@ -72,13 +72,14 @@ def refine_vs_grid(latest: dict, t_grid: float, tol: float, budget: int) -> dict
     with tempfile.TemporaryDirectory() as d:
         write_outputs(build_surface(grid, latest, model.probe.tip_radius_mm), Path(d) / "g.stl")
         cd_grid = cli("chamfer", str(Path(d) / "g.stl"), str(WING), PLACED)["chamfer"]
-        out = cli(
-            "scan", "--corner", "263", "-72", "40", "--rows", "10", "--cols", "13",
-            "--pitch-row", repr(114 / 9), "--pitch-col", "12", "--max-travel", "40",
-            "--refine", repr(tol), "--budget", str(budget), "-o", str(Path(d) / "r.stl"),
-            "--port", PORT,
-        )  # fmt: skip
+        start = [
+            "scan", "--corner", "263", "-72", "40", "--rows", "20", "--cols", "7",
+            "--pitch-row", "6", "--pitch-col", "24", "--max-travel", "40", "--port", PORT,
+        ]  # fmt: skip
+        out = cli(*start, "--refine", repr(tol), "--budget", str(budget), "-o", f"{d}/r.stl")
         cd_ref = cli("chamfer", str(Path(d) / "r.stl"), str(WING), PLACED)["chamfer"]
+        alone = cli(*start, "-o", f"{d}/s.stl")
+        cd_alone = cli("chamfer", str(Path(d) / "s.stl"), str(WING), PLACED)["chamfer"]
     return {
         "refine_tol_mm": tol,
         "refine_points": out["points"],
@@ -87,6 +88,8 @@ def refine_vs_grid(latest: dict, t_grid: float, tol: float, budget: int) -> dict
         "chamfer_grid_placed_mm": round(cd_grid, 5),
         "chamfer_refine_placed_mm": round(cd_ref, 5),
         "refine_chamfer_ratio": round(cd_ref / cd_grid, 4),
+        "start_grid_arm_s": alone["arm_time_s"],
+        "chamfer_start_grid_placed_mm": round(cd_alone, 5),
     }
 
 
@@ -110,8 +113,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", type=int, default=20)
     ap.add_argument("--cols", type=int, default=25)
-    ap.add_argument("--refine-tol", type=float, default=0.15, help="mm")
-    ap.add_argument("--refine-budget", type=int, default=250, help="points")
+    ap.add_argument("--refine-tol", type=float, default=0.03, help="mm")
+    ap.add_argument("--refine-budget", type=int, default=150, help="points")
     args = ap.parse_args()
     model = load_model()
     grid = ScanGrid((263.0, -72.0, 40.0), args.rows, args.cols, 6.0, 6.0, max_travel=40.0)
@@ -147,12 +150,14 @@ def main() -> None:
     if (args.rows, args.cols) == (20, 25):
         refined = refine_vs_grid(latest, t_def, args.refine_tol, args.refine_budget)
         print(
-            f"refined (10 x 13 at 12.7 x 12 mm, --refine {args.refine_tol:g}, --budget"
+            f"refined (20 x 7 at 6 x 24 mm, --refine {args.refine_tol:g}, --budget"
             f" {args.refine_budget}): {refined['refine_points']} points, arm"
             f" {refined['refine_arm_s']:.1f} s ({refined['refine_arm_time_ratio']:.2f} of the"
             f" grid's); placed Chamfer {refined['chamfer_refine_placed_mm']:.4f} mm against the"
             f" grid's {refined['chamfer_grid_placed_mm']:.4f} mm"
-            f" ({refined['refine_chamfer_ratio']:.3f}x)"
+            f" ({refined['refine_chamfer_ratio']:.3f}x); the 20 x 7 grid alone: arm"
+            f" {refined['start_grid_arm_s']:.1f} s,"
+            f" {refined['chamfer_start_grid_placed_mm']:.4f} mm"
         )
     print(
         json.dumps(

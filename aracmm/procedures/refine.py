@@ -462,20 +462,7 @@ def run_refine(
         here = machine.position()
         machine.move(S._at_height(grid, here, grid.corner_height), settings.travel_speed)
     except KeyboardInterrupt:
-        from aracmm.signals import deferred_interrupts
-
-        with deferred_interrupts("stopping and retracting the probe"):
-            problem = ""
-            try:
-                machine.stop()
-                machine.recover()
-                S._retract(machine, grid, grid.corner_height, settings.travel_speed)
-            except AracmmError as exc:
-                problem = f" (the arm could not retract: {exc}; clear it with aracmm clear)"
-        raise S.ScanStopped(
-            f"interrupted{problem}; {len(done)} points are in {journal.path}: "
-            f"resume with aracmm scan --resume {journal.path}"
-        ) from None
+        raise S.stopped(machine, settings, f"{len(done)} points", journal) from None
     return latest
 
 

@@ -162,12 +162,11 @@ def measure_at(
     *,
     over: tuple[float, float] | None = None,
 ) -> PointRecord:
-    """Travel to ``start`` (the approach start of grid point ``point``), search towards
-    ``end``, measure the point and append its record to the journal (on disk before the next
-    motion). A trigger during travel clears the alarm, rises to the corner's height and
-    approaches from there. ``done_of``: (points done, total) for the message when the journal
-    cannot be written (the arm retracts, :class:`ScanStopped`). ``over`` (mm): a hop longer
-    than ``over[0]`` goes over at the height ``over[1]`` at least (see :func:`_travel`)."""
+    """Travel to ``start`` (grid point ``point``'s approach start; ``over``: see
+    :func:`_travel`), search towards ``end``, measure, append the record to the journal (on
+    disk before the next motion). A trigger during travel clears the alarm, rises to the
+    corner's height and approaches from there. ``done_of`` (points done, total): for the
+    message when the journal cannot be written (the arm retracts, :class:`ScanStopped`)."""
     grid = settings.grid
     i, k = point
     top = grid.corner_height
@@ -258,20 +257,26 @@ def run_scan(
         here = machine.position()
         machine.move(_at_height(grid, here, top), settings.travel_speed)
     except KeyboardInterrupt:
-        # a second Ctrl-C (or SIGTERM) while stopping waits for the retract
-        with deferred_interrupts("stopping and retracting the probe"):
-            problem = ""
-            try:
-                machine.stop()
-                machine.recover()
-                _retract(machine, grid, top, settings.travel_speed)
-            except AracmmError as exc:
-                problem = f" (the arm could not retract: {exc}; clear it with aracmm clear)"
-        raise ScanStopped(
-            f"interrupted{problem}; {len(done)} of {total} points are in {journal.path}: "
-            f"resume with aracmm scan --resume {journal.path}"
-        ) from None
+        raise stopped(machine, settings, f"{len(done)} of {total} points", journal) from None
     return latest
+
+
+def stopped(machine: Machine, settings: ScanSettings, saved: str, journal: Journal) -> ScanStopped:
+    """After Ctrl-C: stop the arm, clear it and retract (a second Ctrl-C or SIGTERM meanwhile
+    waits for the retract); the error that says what is saved and how to resume."""
+    grid = settings.grid
+    with deferred_interrupts("stopping and retracting the probe"):
+        problem = ""
+        try:
+            machine.stop()
+            machine.recover()
+            _retract(machine, grid, grid.corner_height, settings.travel_speed)
+        except AracmmError as exc:
+            problem = f" (the arm could not retract: {exc}; clear it with aracmm clear)"
+    return ScanStopped(
+        f"interrupted{problem}; {saved} are in {journal.path}: "
+        f"resume with aracmm scan --resume {journal.path}"
+    )
 
 
 def _retract(machine: Machine, grid: ScanGrid, top: float, speed: float) -> None:
@@ -295,10 +300,8 @@ def _travel(
     straight to the start when it is short (:data:`JOINT_HOP_MM`): both ends of the hop are at
     least the retract clearance above every surface measured around them and a grid pitch
     apart, and the hop climbs or descends monotonically between them. Longer travel goes up to
-    the higher of the two heights, across and down, in straight lines. With ``over`` (the
-    refinement's points, whose neighbours in the measuring order may be far apart), travel
-    farther than ``over[0]`` mm goes that way too, at least at the height ``over[1]``: clear of
-    what was measured along the way.
+    the higher of the two heights, across and down, in straight lines; so does travel farther
+    than ``over[0]`` mm, at the height ``over[1]`` at least (the refinement's far hops).
     """
     here = machine.position()
     up = -grid.approach_unit
