@@ -1,24 +1,25 @@
 """Adaptive refinement of a grid scan (``aracmm scan ... --refine TOL [--budget N]``).
 
 The scan starts from the grid, then adds points where the surface between the measured points
-departs from the triangles by more than ``TOL`` mm, level by level, until nothing departs that
-much, the budget of added points is spent, or :data:`LEVELS` halvings of the pitch are done.
+departs from the triangles by more than ``TOL`` mm, round by round, until nothing departs that
+much, the budget of added points is spent, or the pitch is halved :data:`LEVELS` times each way.
 
-The lattice. A refined scan lives on the grid's pitch divided by ``2**LEVELS``: the grid's
-points are the lattice points whose indices are multiples of ``s = 2**LEVELS``. A cell of
-size ``2 t`` (lattice units) is split by measuring its centre and the midpoints of its four
-edges (those not measured already), making four cells of size ``t``. The journal records
-lattice indices (its header's grid is the lattice, with the refinement's settings beside it),
-so a crash loses nothing and ``--resume`` works as for a grid.
+The lattice. A refined scan lives on the grid's pitch divided by ``s = 2**LEVELS``: the grid's
+points are the lattice points whose indices are multiples of ``s``. A cell (a rectangle of the
+lattice) is split along the rows (the midpoints of its two edges along them: two new points),
+along the columns (two), or both (its centre and four midpoints), those not measured already.
+The journal records lattice indices (its header's grid is the lattice, with the refinement's
+settings beside it), so a crash loses nothing and ``--resume`` works as for a grid.
 
 Which cells are split. For each measured corner of a cell, a least-squares quadric of the
 ball centres' surface around it (the smallest window of the measured neighbourhood that holds
 three rows and three columns) gives its second derivatives; the chord of a quadric of Hessian
 ``H`` along a vector ``d`` (mm) departs from it by ``|d^T H d| / 8`` at its middle. A cell's
-error is the largest of these over its measured corners for its two edge directions and its
-diagonal; cells above ``TOL`` are split, the largest error first, while the budget lasts (a
-cell whose new points do not fit is left as it is). Every decision is a function of the
-records of the levels before, so a resumed scan plans exactly what the uninterrupted one did.
+error is the largest of these over its measured corners for its two edge directions and both
+diagonals; cells above ``TOL`` are split (:func:`_decide` says which way), the largest error
+first, while the budget lasts (a cell whose new points do not fit is left as it is). A round
+is a function of the records of the points planned in the rounds before it only, so a resumed
+scan plans what the uninterrupted one did from the same records.
 
 The surface. Normals as the grid's (:mod:`aracmm.surface`), with the neighbourhood the
 smallest window around the point that holds three rows and three columns of measured points
