@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -83,11 +84,14 @@ def scan_digest(
         "scan", "--corner", *map(str, corner), "--rows", str(rows), "--cols", str(cols),
         "--pitch", "6", "--max-travel", "40", "-o", "s.stl", "--port", port,
     ]  # fmt: skip
-    runner = CliRunner()
-    with runner.isolated_filesystem(temp_dir=folder):
-        r = runner.invoke(main_group, args)
+    cwd = Path.cwd()
+    os.chdir(folder)  # relative output names, as the journal and the report record them
+    try:
+        r = CliRunner().invoke(main_group, args)
         assert r.exit_code == 0, r.output
-        return outputs_digest(Path.cwd(), "s")
+        return outputs_digest(folder, "s")
+    finally:
+        os.chdir(cwd)
 
 
 @pytest.mark.parametrize("key", list(RECORDED), ids=["wing", "sphere"])
