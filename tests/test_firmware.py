@@ -393,7 +393,8 @@ def test_worked_example_config_hash(link: Link) -> None:
         (6320, 6320, 2401, 960, 96, 500, 7952, 1),
     ]
     cfg = P.BoardConfig(
-        tuple(P.JointConfig(*r[:7], flags=P.JointFlags(r[7])) for r in rows), P.GlobalConfig()
+        tuple(P.JointConfig(*r[:7], flags=P.JointFlags(r[7])) for r in rows),
+        P.GlobalConfig(P.GlobalFlags(0), 3, 0, 20, 0, 0),
     )
     assert cfg.hash() == 0x56D734DC
     link.hello()
@@ -423,7 +424,8 @@ def _joint_bytes(**kw: int) -> bytes:
         (6, struct.pack("<BBHB16x", 0, 0, 0, 20), 2),
         (6, struct.pack("<BBHB16x", 0, 51, 0, 20), 2),
         (6, struct.pack("<BBHB15xB", 0, 3, 0, 20, 1), 21),
-        (6, struct.pack("<BBHBB15x", 0, 3, 0, 20, 1), 6),
+        (6, struct.pack("<BBHBBHB12x", 0, 3, 0, 20, 30, 100, 1), 9),
+        (6, struct.pack("<BBHB16x", 0x08, 3, 0, 20), 1),  # the build is enable-active-low
     ],
 )
 def test_config_validation(link: Link, part: int, data: bytes, detail: int) -> None:
@@ -680,7 +682,7 @@ def test_probe_unexpected(board: SimavrBoard, link: Link) -> None:
     link.ready()
     start = board.steps()
     board.probe_at(2, start[1] - 111)
-    send_segments(link, 0, [([0, -400, 0, 0, 0, 0], 40_000, 0)])
+    send_segments(link, 0, [([0, -200, 0, 0, 0, 0], 60_000, 0)])  # below home_fast_rate
     ev = link.event(P.ProbeEvent)
     assert ev.result == Code.PROBE_UNEXPECTED and ev.segment_index == 0
     fired = board.probe_at_result()

@@ -68,7 +68,7 @@ EXAMPLE_CONFIG = P.BoardConfig(
         P.JointConfig(4560, 0, 2463, 985, 99, 500, 6016, 0),
         P.JointConfig(6320, 6320, 2401, 960, 96, 500, 7952, P.JointFlags.HOME_TO_MAX),
     ),
-    P.GlobalConfig(P.GlobalFlags(0), 3, 0, 20),
+    P.GlobalConfig(P.GlobalFlags(0), 3, 0, 20, 0, 0),
 )
 LATCHED = (512, 492, 7427, 500, 500, 5820)
 
@@ -224,7 +224,7 @@ def test_doc_config_table_and_hash() -> None:
     )
     assert len(rows) == 6
     joints = tuple(P.JointConfig(*(int(v) for v in r[1:])) for r in rows)
-    cfg = P.BoardConfig(joints, P.GlobalConfig(P.GlobalFlags(0), 3, 0, 20))
+    cfg = P.BoardConfig(joints, P.GlobalConfig(P.GlobalFlags(0), 3, 0, 20, 0, 0))
     assert cfg == EXAMPLE_CONFIG
     assert cfg.hash() == 0x56D734DC
     assert "hash **0x56D734DC**" in DOC_TEXT

@@ -51,7 +51,7 @@ class ProtocolMismatchError(LinkError):
 # board codes
 
 _JOINT_DETAIL = {Code.LIMIT_HIT}
-_SEGMENT_DETAIL = {Code.TOO_FAST, Code.SOFT_LIMIT}
+_SEGMENT_DETAIL = {Code.TOO_FAST, Code.SOFT_LIMIT, Code.LIMIT_ACTIVE}
 _HOMING_PHASES = {
     1: "moving off the switch",
     2: "fast approach",
@@ -237,6 +237,12 @@ class ClearRefusedError(CommandError):
     code = Code.CLEAR_REFUSED
 
 
+class LimitActiveError(CommandError):
+    """A segment moves a joint toward its limit switch while that switch is active."""
+
+    code = Code.LIMIT_ACTIVE
+
+
 # halts
 class StoppedError(HaltError):
     """Motion was stopped by the out-of-band STOP byte."""
@@ -320,6 +326,7 @@ ERROR_CLASSES: dict[Code, type[BoardError]] = {
         SoftLimitError,
         TooFastError,
         ClearRefusedError,
+        LimitActiveError,
         StoppedError,
         ProbeContactHalt,
         DisabledWhileMovingError,

@@ -3,9 +3,12 @@
 // (Decoder, classify_seq, validate_segments, validate_config_part, bresenham_offsets).
 //
 // Interrupts (highest priority first):
-//   INT4          probe edge: latches the six step counters, masks the step timer, halts
+//   INT4          probe edge (both edges): latches the six step counters and pauses the step
+//                 timer; the contact is committed only if the input stays active for
+//                 probe_confirm_us (TIMER1_COMPB), otherwise discarded and the motion resumes
 //   TIMER2_COMPA  1 kHz: uptime, limit/E-stop/probe sampling and debouncing, watchdog
 //   TIMER1_COMPA  step generation (Timer1 free-running at 2 MHz, output compare scheduling)
+//   TIMER1_COMPB  the end of a probe confirmation window
 //   USART0_RX     receive ring; the STOP byte 0x18 halts here and is never stored
 //   USART0_UDRE   transmit ring
 // (TIMER0_OVF of the Arduino core also runs; its millis() is not used.)
@@ -15,6 +18,7 @@
 #include <avr/eeprom.h>
 #include <avr/interrupt.h>
 #include <avr/io.h>
+#include <avr/wdt.h>
 #include <string.h>
 #include <util/atomic.h>
 #include <util/crc16.h>
@@ -33,13 +37,49 @@
 #define LATE_REARM_COUNTS 4
 
 // ------------------------------------------------------------------------------------------
-// reset cause: MCUSR copied before anything else runs (.init3), then cleared
+// boot: the driver enable pin at its disabled level by the very first instructions (.init0,
+// before the C runtime sets up anything), then MCUSR copied and the watchdog stopped (.init3).
 
+extern "C" void fw_safe_pins(void) __attribute__((naked, used, section(".init0")));
+extern "C" void fw_safe_pins(void) {
+#if ENABLE_ACTIVE_HIGH
+  asm volatile("cbi %0, %1" ::"I"(_SFR_IO_ADDR(ENABLE_PORT)), "I"(ENABLE_BIT));
+#else
+  asm volatile("sbi %0, %1" ::"I"(_SFR_IO_ADDR(ENABLE_PORT)), "I"(ENABLE_BIT));
+#endif
+  asm volatile("sbi %0, %1" ::"I"(_SFR_IO_ADDR(ENABLE_DDR)), "I"(ENABLE_BIT));
+}
+
+// The reset cause. The Mega's stk500v2 bootloader clears MCUSR (and jumps straight to the
+// firmware after a watchdog reset), so the bits are reconstructed: MCUSR itself if it is not
+// zero (no bootloader, or one that keeps it); else a watchdog reset if the firmware's own
+// watchdog interrupt marked it just before the reset; else power-on if the .noinit magic is
+// not there (RAM content is lost without power); else an external reset (DTR, the button).
+#define NOINIT_MAGIC 0xA55Au
+#define WDT_MARK 0x5Au
 uint8_t mcusr_mirror __attribute__((section(".noinit")));
+uint16_t noinit_magic __attribute__((section(".noinit")));
+volatile uint8_t wdt_mark __attribute__((section(".noinit")));
 extern "C" void fw_get_mcusr(void) __attribute__((naked, used, section(".init3")));
 extern "C" void fw_get_mcusr(void) {
   mcusr_mirror = MCUSR;
   MCUSR = 0;
+  wdt_disable();
+}
+
+static uint8_t reset_cause_get(void) {
+  uint8_t c = mcusr_mirror & 0x1F;
+  if (!c) {
+    if (noinit_magic != NOINIT_MAGIC)
+      c = _BV(PORF);
+    else if (wdt_mark == WDT_MARK)
+      c = _BV(WDRF);
+    else
+      c = _BV(EXTRF);
+  }
+  noinit_magic = NOINIT_MAGIC;
+  wdt_mark = 0;
+  return c;
 }
 
 // ------------------------------------------------------------------------------------------
@@ -54,6 +94,7 @@ struct Seg {
   uint8_t movemask;       // bit j: joint j moves
   uint8_t dirlevel;       // direction pin levels for the moving joints
   uint8_t flags;          // PROBE, CHAIN
+  uint8_t toward;         // bit j: joint j moves toward its limit (home) switch
 };
 
 static Seg queue[QUEUE_SIZE];
@@ -92,13 +133,32 @@ static uint16_t cur_acc[N_JOINTS];
 static uint16_t cur_n, cur_ticks, cur_r, cur_racc;
 static uint32_t cur_q;
 static volatile uint8_t cur_flags;
+static volatile uint8_t cur_toward;  // the active segment's joints moving toward their switch
 
 // halt request (ISRs and main), completed by the main loop (finish_halt)
 static volatile uint8_t halt_flag, halt_req_code, halt_req_detail;
 static volatile uint16_t halt_req_index;
+static volatile uint8_t halt_req_seg;  // the halt stopped segment motion (steps may be lost)
+static uint8_t refs_lost;              // joints whose reference the last halt cleared
 static uint8_t halt_code, halt_detail;
 static uint16_t halt_index;
 static uint8_t event_pending;  // T_PROBE / T_ALARM event to send after the current reply
+
+// probe confirmation (INT4 edge -> TIMER1_COMPB)
+static volatile uint8_t probe_pend;       // an edge latched, waiting for the confirmation
+static volatile uint8_t probe_pend_code;  // the code it commits
+static volatile uint16_t probe_pend_index;
+static volatile uint16_t probe_discards;  // edges discarded (glitches), saturating
+static volatile uint16_t cfg_confirm_counts = 60;  // Timer1 counts (0.5 us); 0 = no filter
+
+// decelerating stops (STOP byte, WATCHDOG): requested by an ISR, run by the main loop
+static volatile uint8_t decel_req;         // code of a requested decelerating stop
+static volatile uint8_t decel_on;          // a decelerating stop is running
+static volatile uint16_t dscale = 256;     // step interval scale (Q8) while decelerating
+static volatile uint16_t decel_ms;         // ms since the request (1 kHz ISR)
+static uint16_t decel_t_ms;                // ramp length and stop time (main)
+static uint16_t decel_stop_ms;
+static uint16_t cfg_stop_ms = 100;         // ramp time from max_rate to 0; 0 = abrupt stops
 
 // probe record
 static uint8_t probe_result, probe_count;
@@ -118,6 +178,7 @@ static uint32_t cfg_travel[N_JOINTS];
 static uint8_t cfg_jflags[N_JOINTS];
 static uint8_t cfg_dir_invert;    // mask of INVERT_DIR joints
 static uint8_t cfg_limit_invert;  // mask of LIMIT_ACTIVE_LOW joints
+static uint8_t cfg_home_max;      // mask of HOME_TO_MAX joints (switch at the positive end)
 static volatile uint8_t cfg_gflags;
 static volatile uint8_t cfg_debounce = 3;
 static volatile uint16_t cfg_watchdog_ms;
@@ -247,7 +308,7 @@ static void read_pos(int32_t *out) {
 }
 
 static void drivers_set(uint8_t on) {
-  uint8_t high = (cfg_gflags & GF_ENABLE_ACTIVE_HIGH) ? on : !on;
+  uint8_t high = ENABLE_ACTIVE_HIGH ? on : !on;
   if (high)
     ENABLE_PORT |= _BV(ENABLE_BIT);
   else
@@ -263,13 +324,27 @@ static inline __attribute__((always_inline)) void isr_halt(uint8_t code, uint8_t
     if (halt_flag) return;
     if (state == S_HALTED) return;
   }
-  TIMSK1 &= ~_BV(OCIE1A);
+  halt_req_seg = stepping && mode == MODE_SEG;
+  TIMSK1 &= ~(_BV(OCIE1A) | _BV(OCIE1B));
   stepping = 0;
+  probe_pend = 0;
   STEP_PORT &= ~STEP_MASK;
   halt_req_code = code;
   halt_req_detail = detail;
   halt_req_index = done;
   halt_flag = 1;
+}
+
+// A stop that is not an emergency (the STOP byte, WATCHDOG): while segments run, the main loop
+// decelerates first (decel_poll); otherwise (homing at its start/stop rates, IDLE) at once.
+static inline __attribute__((always_inline)) void isr_stop(uint8_t code) {
+  if (halt_flag || state == S_HALTED || decel_req) return;
+  if (cfg_stop_ms && mode == MODE_SEG && stepping) {
+    decel_ms = 0;
+    decel_req = code;
+    return;
+  }
+  isr_halt(code, 0);
 }
 
 static inline __attribute__((always_inline)) void latch_now(void) {
@@ -329,6 +404,7 @@ static inline __attribute__((always_inline)) uint32_t seg_load(const Seg *s) {
   cur_r = s->r;
   cur_racc = 0;
   cur_flags = s->flags;
+  cur_toward = s->toward;
   uint16_t half = n >> 1;
   for (uint8_t j = 0; j < N_JOINTS; j++) {
     cur_ad[j] = s->ad[j];
@@ -350,7 +426,7 @@ static inline __attribute__((always_inline)) uint32_t seg_end(void) {
   done = done + 1;
   if (!nx) {
     if (fl & SEG_CHAIN) {
-      isr_halt(C_QUEUE_UNDERRUN, 0);
+      isr_halt(decel_req ? decel_req : C_QUEUE_UNDERRUN, 0);
       return 0;
     }
     stop_timer();
@@ -396,7 +472,10 @@ static inline __attribute__((always_inline)) void seg_tick(void) {
     iv = next_interval();
   else
     iv = seg_end();
-  if (iv) schedule(iv);
+  if (!iv) return;
+  uint16_t sc = dscale;
+  if (sc != 256 && iv < 0x10000UL) iv = ((uint32_t)(uint16_t)iv * sc) >> 8;  // a stop's ramp
+  schedule(iv);
 }
 
 static inline __attribute__((always_inline)) void home_tick(void) {
@@ -476,8 +555,32 @@ static void seg_kick(void) {
 // ------------------------------------------------------------------------------------------
 // the probe (section 9): external interrupt INT4
 
+// A latched edge that did not last: forget it, resume the paused step timer.
+static inline __attribute__((always_inline)) void probe_discard(void) {
+  probe_pend = 0;
+  TIMSK1 &= ~_BV(OCIE1B);
+  probe_discards = sat_inc(probe_discards);
+  DIAG_PORT &= ~_BV(DIAG_LATCH_BIT);
+  if (stepping && !halt_flag) TIMSK1 |= _BV(OCIE1A);  // a tick due meanwhile fires at once
+}
+
+static inline __attribute__((always_inline)) void probe_commit(void) {
+  uint16_t idx = probe_pend_index;
+  uint8_t had = halt_flag;
+  probe_pend = 0;
+  isr_halt(probe_pend_code, 0);
+  if (!had && halt_flag) halt_req_index = idx;  // the segment of the edge
+}
+
+// Any change of the probe input. An active edge while stepping latches the counts and pauses
+// the step timer (no pulse after the latch); the contact is committed when the input is still
+// active probe_confirm_us later (TIMER1_COMPB), and discarded if it goes inactive first.
 ISR(INT4_vect) {
-  if (!stepping) return;  // edges while IDLE or HALTED are ignored
+  if (!probe_active()) {
+    if (probe_pend) probe_discard();
+    return;
+  }
+  if (!stepping || probe_pend) return;  // edges while IDLE or HALTED are ignored
   uint8_t code;
   if (mode == MODE_SEG && (cur_flags & SEG_PROBE))
     code = C_PROBE_CONTACT;
@@ -488,16 +591,32 @@ ISR(INT4_vect) {
   TIMSK1 &= ~_BV(OCIE1A);  // no pulse after the latch
   latch_now();
   DIAG_PORT |= _BV(DIAG_LATCH_BIT);
-  isr_halt(code, 0);
+  probe_pend_code = code;
+  probe_pend_index = done;
+  probe_pend = 1;
+  uint16_t c = cfg_confirm_counts;
+  if (!c) {
+    probe_commit();
+    return;
+  }
+  OCR1B = TCNT1 + c;
+  TIFR1 = _BV(OCF1B);
+  TIMSK1 |= _BV(OCIE1B);
+}
+
+ISR(TIMER1_COMPB_vect) {
+  TIMSK1 &= ~_BV(OCIE1B);
+  if (!probe_pend) return;
+  if (probe_active())
+    probe_commit();
+  else
+    probe_discard();
 }
 
 static void probe_edge_config(void) {
-  // INT4: rising edge if the probe is active high, falling edge if active low
+  // INT4 on any logical change (ISC4 = 01): the active edge latches, the inactive one discards
   EIMSK &= ~_BV(INT4);
-  if (cfg_gflags & GF_PROBE_ACTIVE_LOW)
-    EICRB = (EICRB & ~(_BV(ISC41) | _BV(ISC40))) | _BV(ISC41);
-  else
-    EICRB |= _BV(ISC41) | _BV(ISC40);
+  EICRB = (EICRB & ~(_BV(ISC41) | _BV(ISC40))) | _BV(ISC40);
   EIFR = _BV(INTF4);
   EIMSK |= _BV(INT4);
 }
@@ -530,12 +649,14 @@ ISR(TIMER2_COMPA_vect) {
     }
   }
   lim_db = db;
-  if (became_active) {
-    if (state == S_RUNNING) {
-      uint8_t j = 0;
-      while (!(became_active & (1 << j))) j++;
-      isr_halt(C_LIMIT_HIT, j);
-    } else if (mode == MODE_HOME) {
+  // while RUNNING: a switch that becomes active, or an active one the segment moves toward
+  uint8_t hit = state == S_RUNNING ? (uint8_t)(became_active | (db & cur_toward)) : 0;
+  if (hit) {
+    uint8_t j = 0;
+    while (!(hit & (1 << j))) j++;
+    isr_halt(C_LIMIT_HIT, j);
+  } else if (became_active) {
+    if (mode == MODE_HOME) {
       uint8_t stop = became_active & hstop_active;
       for (uint8_t j = 0; j < N_JOINTS; j++)
         if (stop & (1 << j)) hrate[j] = 0;
@@ -563,8 +684,15 @@ ISR(TIMER2_COMPA_vect) {
   }
   if (cfg_watchdog_ms && (state == S_RUNNING || state == S_HOMING) &&
       (uptime_ms - last_frame_ms) >= cfg_watchdog_ms)
-    isr_halt(C_WATCHDOG, 0);
+    isr_stop(C_WATCHDOG);
+  if (decel_req) {  // a decelerating stop that overruns its ramp (main loop stuck) ends now
+    if (++decel_ms > cfg_stop_ms + 50u || !decel_ms) isr_halt(decel_req, 0);
+  }
 }
+
+// The hardware watchdog's first timeout (interrupt-and-reset mode): mark the reset to come, so
+// that the next boot reports WDRF (the bootloader clears MCUSR).
+ISR(WDT_vect) { wdt_mark = WDT_MARK; }
 
 // ------------------------------------------------------------------------------------------
 // USART0
@@ -576,8 +704,8 @@ ISR(USART0_RX_vect) {
     rx_overflows = sat_inc(rx_overflows);
     rx_overflow_flag = 1;
   }
-  if (b == B_STOP) {  // out of band (11.3): halt at once, never stored, never counted
-    if (state != S_HALTED) isr_halt(C_STOPPED, 0);
+  if (b == B_STOP) {  // out of band (11.3): stop, never stored, never counted
+    if (state != S_HALTED) isr_stop(C_STOPPED);
     return;
   }
   uint16_t h = rx_head;
@@ -720,13 +848,19 @@ static void send_halt_event(void) {
 
 // Complete a requested halt: flush, record, event (sent by the main loop after any reply).
 static void finish_halt(void) {
-  uint8_t code, detail;
-  uint16_t index;
+  uint8_t code, detail, seg;
+  uint16_t index, sc;
   uint8_t was_halted = state == S_HALTED;  // only an E-stop halts a HALTED board again
   ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
     code = halt_req_code;
     detail = halt_req_detail;
     index = halt_req_index;
+    seg = halt_req_seg;
+    sc = dscale;
+    halt_req_seg = 0;
+    decel_req = 0;
+    decel_on = 0;
+    dscale = 256;
     halt_flag = 0;
     stop_timer();
     mode = MODE_NONE;
@@ -744,6 +878,17 @@ static void finish_halt(void) {
   if (code == C_ESTOP || code == C_DISABLED_WHILE_MOVING) {
     drivers_set(0);
     referenced = 0;
+  }
+  // An abrupt stop while a joint stepped faster than its home_fast_rate (the rate homing starts
+  // and stops at without a ramp) may have lost steps: that joint's reference is cleared.
+  refs_lost = 0;
+  if (seg) {
+    float per = (float)cur_q * cur_n + cur_r;  // segment time in counts (the 2 MHz timer)
+    float k = (float)TIMER_HZ * 256.0f / (per * (float)sc);
+    for (uint8_t j = 0; j < N_JOINTS; j++)
+      if ((float)cur_ad[j] * k > (float)cfg_fast[j]) refs_lost |= (uint8_t)(1 << j);
+    refs_lost &= referenced;
+    referenced &= ~refs_lost;
   }
   if (code >= C_PROBE_CONTACT && code <= C_PROBE_UNEXPECTED) {
     probe_result = code;
@@ -778,8 +923,10 @@ static uint16_t validate_config_part(uint8_t part, const uint8_t *d) {
   if (part >= N_CONFIG_PARTS) return (C_BAD_ARGUMENT << 8) | 0;
   if (part == N_JOINTS) {
     if (d[0] & GF_RESERVED) return (C_BAD_ARGUMENT << 8) | 1;
+    // the enable polarity is a build setting (pins.h): the flag must agree with it
+    if (!(d[0] & GF_ENABLE_ACTIVE_HIGH) != !ENABLE_ACTIVE_HIGH) return (C_BAD_ARGUMENT << 8) | 1;
     if (d[1] < 1 || d[1] > 50) return (C_BAD_ARGUMENT << 8) | 2;
-    for (uint8_t k = 5; k < CONFIG_PART_SIZE; k++)
+    for (uint8_t k = 8; k < CONFIG_PART_SIZE; k++)
       if (d[k]) return (C_BAD_ARGUMENT << 8) | (uint8_t)(1 + k);
     return 0;
   }
@@ -804,6 +951,8 @@ static void apply_part(uint8_t part) {
       cfg_debounce = d[1];
       cfg_watchdog_ms = rd16(d + 2);
       cfg_rearm_ms = d[4];
+      cfg_confirm_counts = 2u * d[5];
+      cfg_stop_ms = rd16(d + 6);
     }
     drivers_set(enabled);  // the enable pin's polarity may have changed (motors are off)
     probe_edge_config();
@@ -822,6 +971,10 @@ static void apply_part(uint8_t part) {
     cfg_dir_invert |= m;
   else
     cfg_dir_invert &= ~m;
+  if (d[20] & JF_HOME_TO_MAX)
+    cfg_home_max |= m;
+  else
+    cfg_home_max &= ~m;
   ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
     if (d[20] & JF_LIMIT_ACTIVE_LOW)
       cfg_limit_invert |= m;
@@ -1137,7 +1290,7 @@ static uint16_t cmd_segments(const uint8_t *p, uint8_t len) {
   uint8_t n = (len - 2) / 15;
   if (!configured) return RES(C_NOT_CONFIGURED, 0);
   uint8_t st = state;
-  if (st == S_HALTED || halt_flag) return RES(C_HALTED, 0);
+  if (st == S_HALTED || halt_flag || decel_req) return RES(C_HALTED, 0);  // stopping: refused
   if (st == S_HOMING) return RES(C_BAD_STATE, st);
   if (!enabled) return RES(C_MOTORS_DISABLED, 0);
   if (referenced != 0x3F) return RES(C_NOT_HOMED, ~referenced & 0x3F);
@@ -1160,6 +1313,12 @@ static uint16_t cmd_segments(const uint8_t *p, uint8_t len) {
     for (uint8_t j = 0; j < N_JOINTS; j++) {
       int32_t e = pl[j] + (int16_t)rd16(rec + 2 * j);
       if (e < 0 || e > cfg_max_steps[j]) return RES(C_SOFT_LIMIT, (k << 4) | j);
+    }
+    uint8_t act = lim_db;
+    for (uint8_t j = 0; j < N_JOINTS; j++) {  // toward an active limit switch
+      int16_t d = (int16_t)rd16(rec + 2 * j);
+      uint8_t m = (uint8_t)(1 << j);
+      if ((act & m) && d && ((d > 0) == !!(cfg_home_max & m))) return RES(C_LIMIT_ACTIVE, (k << 4) | j);
     }
     for (uint8_t j = 0; j < N_JOINTS; j++) pl[j] += (int16_t)rd16(rec + 2 * j);
   }
@@ -1190,6 +1349,7 @@ static uint16_t cmd_segments(const uint8_t *p, uint8_t len) {
     s->movemask = mv;
     s->dirlevel = lvl;
     s->flags = rec[14];
+    s->toward = mv & (uint8_t)(neg ^ cfg_home_max);
   }
   memcpy(planned, pl, sizeof pl);
   ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { next_index = first + n; }
@@ -1347,7 +1507,7 @@ static void parse_byte(uint8_t b) {
 
 void fw_setup(void) {
   cli();
-  reset_cause = mcusr_mirror & 0x1F;
+  reset_cause = reset_cause_get();
   // outputs
   STEP_PORT &= ~STEP_MASK;
   STEP_DDR |= STEP_MASK;
@@ -1384,6 +1544,10 @@ void fw_setup(void) {
   // boot id: EEPROM counter
   boot_id = eeprom_read_word((const uint16_t *)0) + 1;
   eeprom_update_word((uint16_t *)0, boot_id);
+  // the hardware watchdog: 250 ms, interrupt then reset (the main loop feeds it every pass)
+  wdt_reset();
+  WDTCSR = _BV(WDCE) | _BV(WDE);
+  WDTCSR = _BV(WDIE) | _BV(WDE) | _BV(WDP2);
   sei();
   put_status(ob);
   ob[8] = PROTOCOL_VERSION;
@@ -1392,8 +1556,58 @@ void fw_setup(void) {
   send_event(T_BOOT, 12);
 }
 
+// A requested decelerating stop (isr_stop): the step intervals are stretched by dscale so that
+// every joint slows down linearly, reaching 0 after stop_ms x (its rate / its max_rate) at the
+// latest; the halt completes as soon as each joint is at or below its home_fast_rate (a rate it
+// can stop from at once), or when the queue runs out.
+static void decel_poll(void) {
+  uint8_t code = decel_req;
+  if (!code || halt_flag) return;
+  if (state != S_RUNNING) {  // the queue ran out (a planned stop): nothing left to slow down
+    main_halt(code, 0);
+    return;
+  }
+  uint16_t t;
+  ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { t = decel_ms; }
+  if (!decel_on) {
+    uint16_t ad[N_JOINTS];
+    float per;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+      memcpy(ad, cur_ad, sizeof ad);
+      per = ((float)cur_q * cur_n + cur_r) / (float)TIMER_HZ;  // seconds
+    }
+    float tr = 0.0f, fstop = 1.0f;
+    for (uint8_t j = 0; j < N_JOINTS; j++) {
+      if (!ad[j]) continue;
+      float v = (float)ad[j] / per;
+      float r = v / (float)cfg_max_rate[j];
+      if (r > tr) tr = r;
+      float f = (float)cfg_fast[j] / v;
+      if (f < fstop) fstop = f;
+    }
+    if (fstop >= 1.0f) {  // slow enough already
+      main_halt(code, 0);
+      return;
+    }
+    decel_t_ms = (uint16_t)((float)cfg_stop_ms * tr) + 1;
+    decel_stop_ms = (uint16_t)((float)decel_t_ms * (1.0f - fstop));
+    decel_on = 1;
+  }
+  if (t >= decel_stop_ms) {
+    main_halt(code, 0);
+    return;
+  }
+  uint32_t sc = (256UL * decel_t_ms) / (uint16_t)(decel_t_ms - t);
+  ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { dscale = sc > 0xFFFF ? 0xFFFF : (uint16_t)sc; }
+}
+
 void fw_loop(void) {
   for (;;) {
+    wdt_reset();
+    if (wdt_mark) {  // the watchdog interrupt fired but the loop recovered: re-arm it
+      wdt_mark = 0;
+      WDTCSR |= _BV(WDIE);
+    }
     // bytes from the receive ring, at most one frame's worth per pass
     for (uint8_t k = 0; k < 80; k++) {
       uint16_t h;
@@ -1413,6 +1627,7 @@ void fw_loop(void) {
       ran_empty = 0;
       send_progress();
     }
+    if (decel_req) decel_poll();
     if (ms_tick) {
       ms_tick = 0;
       home_poll();

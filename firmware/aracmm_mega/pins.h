@@ -20,11 +20,17 @@
 #define DIR_DDR DDRC
 #define DIR_MASK 0x3F
 
-// Driver enable (all six drivers share it): D38 = PD7. Level per the global ENABLE_ACTIVE_HIGH
-// flag (default: low = enabled, as DM542/TB6600 ENA- and A4988 /EN expect).
+// Driver enable (all six drivers share it, through a buffer: docs/firmware.md): D38 = PD7.
+// Polarity is a build setting, ENABLE_ACTIVE_HIGH (0: low = enabled, as DM542/TB6600 ENA- and
+// A4988 /EN expect; build with -DENABLE_ACTIVE_HIGH=1 for drivers enabled by a high level). The
+// pin is driven to the disabled level by the first instructions of the firmware (.init0), and
+// CONFIG's ENABLE_ACTIVE_HIGH flag must match the build (else BAD_ARGUMENT).
 #define ENABLE_PORT PORTD
 #define ENABLE_DDR DDRD
 #define ENABLE_BIT 7
+#ifndef ENABLE_ACTIVE_HIGH
+#define ENABLE_ACTIVE_HIGH 0
+#endif
 
 // Limit switches: PINL bits 0..5 = D49 (J1), D48 (J2), D47 (J3), D46 (J4), D45 (J5), D44 (J6).
 // Internal pull-ups on; polarity per joint (LIMIT_ACTIVE_LOW flag; AR3 default active high).
@@ -41,8 +47,9 @@
 #define PROBE_BIT 4
 #define PROBE_INT 4
 
-// E-stop input: D39 = PG2. Internal pull-up on; used only if ESTOP_PRESENT is configured;
-// polarity per ESTOP_ACTIVE_LOW.
+// E-stop input: D39 = PG2. Internal pull-up on; monitored if ESTOP_PRESENT is configured (the
+// host's default); polarity per ESTOP_ACTIVE_LOW (default active high: a normally-closed
+// contact to GND, so a pressed button or a broken wire reads active).
 #define ESTOP_PIN PING
 #define ESTOP_PORT PORTG
 #define ESTOP_DDR DDRG

@@ -40,7 +40,7 @@ class GlobalFlags(IntFlag):
     PROBE_ACTIVE_LOW = 0x01  #: the probe reads triggered when its pin is low
     ESTOP_PRESENT = 0x02  #: an E-stop input is wired and monitored
     ESTOP_ACTIVE_LOW = 0x04  #: the E-stop reads active when its pin is low
-    ENABLE_ACTIVE_HIGH = 0x08  #: drive the drivers' enable pin high to enable (else low)
+    ENABLE_ACTIVE_HIGH = 0x08  #: the drivers are enabled by a high level (must match the build)
 
 
 #: the reserved bits of the joint and global flags (must be 0)
@@ -58,7 +58,7 @@ _NO_JOINT_FLAGS = JointFlags(0)
 _NO_GLOBAL_FLAGS = GlobalFlags(0)
 
 _JOINT_STRUCT = struct.Struct("<iiHHHHIB")
-_GLOBAL_STRUCT = struct.Struct("<BBHB16x")
+_GLOBAL_STRUCT = struct.Struct("<BBHBBH13x")
 assert _JOINT_STRUCT.size == CONFIG_PART_SIZE == _GLOBAL_STRUCT.size
 
 
@@ -119,21 +119,32 @@ class JointConfig:
         return bool(self.flags & JointFlags.HOME_TO_MAX)
 
 
+#: the default global flags: an E-stop input is wired (active high: a normally-closed contact)
+DEFAULT_GLOBAL_FLAGS = GlobalFlags.ESTOP_PRESENT
+
+
 @dataclass(frozen=True)
 class GlobalConfig:
-    """The global configuration part (21 bytes; bytes 5..20 are reserved and must be 0).
+    """The global configuration part (21 bytes; bytes 8..20 are reserved and must be 0).
 
+    ``flags``: by default ESTOP_PRESENT (docs/firmware.md has the E-stop wiring).
     ``limit_debounce_ms``: a limit switch changes state after this many consecutive 1 ms
-    samples agree (1..50). ``watchdog_ms``: halt with WATCHDOG if the arm is moving and no
-    valid frame arrived for this long (0: off). ``probe_rearm_ms``: a probe edge during a
-    non-probing move is an alarm only if the probe had been released for at least this long
-    (kinematic probes chatter while they reseat after a contact).
+    samples agree (1..50). ``watchdog_ms``: stop (WATCHDOG) if the arm is moving and no valid
+    frame arrived for this long (0: off; default 1000 ms, which the host's keep-alive PINGs
+    every quarter of it never leave). ``probe_rearm_ms``: a probe edge during a non-probing move
+    is an alarm only if the probe had been released for at least this long (kinematic probes
+    chatter while they reseat after a contact). ``probe_confirm_us``: a probe edge counts only
+    if the input is still active this long after it (0: no filter; default 30 us).
+    ``stop_ramp_ms``: a STOP or WATCHDOG stop decelerates, from a joint's ``max_rate`` to rest
+    in this time at most (0: abrupt stops).
     """
 
-    flags: GlobalFlags = _NO_GLOBAL_FLAGS
+    flags: GlobalFlags = DEFAULT_GLOBAL_FLAGS
     limit_debounce_ms: int = 3
-    watchdog_ms: int = 0
+    watchdog_ms: int = 1000
     probe_rearm_ms: int = 20
+    probe_confirm_us: int = 30
+    stop_ramp_ms: int = 100
 
     def __post_init__(self) -> None:
         for name, hi in (
@@ -141,6 +152,8 @@ class GlobalConfig:
             ("limit_debounce_ms", 0xFF),
             ("watchdog_ms", 0xFFFF),
             ("probe_rearm_ms", 0xFF),
+            ("probe_confirm_us", 0xFF),
+            ("stop_ramp_ms", 0xFFFF),
         ):
             v = int(getattr(self, name))
             if not 0 <= v <= hi:
@@ -150,13 +163,18 @@ class GlobalConfig:
 
     def to_bytes(self) -> bytes:
         return _GLOBAL_STRUCT.pack(
-            int(self.flags), self.limit_debounce_ms, self.watchdog_ms, self.probe_rearm_ms
+            int(self.flags),
+            self.limit_debounce_ms,
+            self.watchdog_ms,
+            self.probe_rearm_ms,
+            self.probe_confirm_us,
+            self.stop_ramp_ms,
         )
 
     @classmethod
     def from_bytes(cls, data: bytes) -> GlobalConfig:
-        if len(data) != CONFIG_PART_SIZE or any(data[5:]):
-            raise ValueError("global part: need 21 bytes with bytes 5..20 zero")
+        if len(data) != CONFIG_PART_SIZE or any(data[8:]):
+            raise ValueError("global part: need 21 bytes with bytes 8..20 zero")
         return cls(*_GLOBAL_STRUCT.unpack(data))
 
 
@@ -275,21 +293,27 @@ def config_hash(config: BoardConfig | bytes) -> int:
     return crc32(blob)
 
 
-def validate_config_part(part: int, data: bytes, max_step_rate: int) -> tuple[Code, int]:
+def validate_config_part(
+    part: int, data: bytes, max_step_rate: int, enable_active_high: bool = False
+) -> tuple[Code, int]:
     """The board's check of a CONFIG command: ``(code, detail)``, ``(OK, 0)`` if accepted.
 
     ``detail`` is the payload offset of the first offending byte (``part`` is payload byte 0,
-    the part data starts at offset 1). ``max_step_rate`` is the firmware's limit (steps/s).
+    the part data starts at offset 1). ``max_step_rate`` is the firmware's limit (steps/s);
+    ``enable_active_high`` is its build setting of the enable polarity, which the global
+    ENABLE_ACTIVE_HIGH flag must match.
     """
     if not 0 <= part < N_CONFIG_PARTS:
         return Code.BAD_ARGUMENT, 0
     if part == GLOBAL_PART:
-        flags, debounce, _watchdog, _rearm = _GLOBAL_STRUCT.unpack(data)
+        flags, debounce, _watchdog, _rearm, _confirm, _ramp = _GLOBAL_STRUCT.unpack(data)
         if flags & GLOBAL_RESERVED:
+            return Code.BAD_ARGUMENT, 1
+        if bool(flags & GlobalFlags.ENABLE_ACTIVE_HIGH) != enable_active_high:
             return Code.BAD_ARGUMENT, 1
         if not 1 <= debounce <= 50:
             return Code.BAD_ARGUMENT, 2
-        for k in range(5, CONFIG_PART_SIZE):
+        for k in range(8, CONFIG_PART_SIZE):
             if data[k]:
                 return Code.BAD_ARGUMENT, 1 + k
         return Code.OK, 0

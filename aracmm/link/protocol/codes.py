@@ -46,6 +46,7 @@ class Code(IntEnum):
     SOFT_LIMIT = 0x1D
     TOO_FAST = 0x1E
     CLEAR_REFUSED = 0x1F
+    LIMIT_ACTIVE = 0x20
     # halts (HALTED state, no fault)
     STOPPED = 0x40
     PROBE_CONTACT = 0x41
@@ -144,6 +145,11 @@ CODE_INFO: dict[Code, tuple[CodeKind, str]] = {
     Code.CLEAR_REFUSED: (
         CodeKind.COMMAND,
         "the halt cannot be cleared while its cause persists (E-stop still pressed)",
+    ),
+    Code.LIMIT_ACTIVE: (
+        CodeKind.COMMAND,
+        "a segment would move a joint toward its limit switch, which is active (on the switch"
+        " or stuck?); nothing was queued",
     ),
     Code.STOPPED: (CodeKind.HALT, "motion stopped by the STOP byte"),
     Code.PROBE_CONTACT: (CodeKind.HALT, "the probe touched; motion stopped and counts latched"),
