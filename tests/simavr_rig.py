@@ -29,7 +29,9 @@ from types import TracebackType
 
 ROOT = Path(__file__).resolve().parent.parent
 FIRMWARE_DIR = ROOT / "firmware"
-ELF = FIRMWARE_DIR / "build-mega" / "aracmm_mega.elf"
+#: the firmware image; $ARACMM_FIRMWARE_ELF runs the tests against another build (e.g. an
+#: older firmware, to see which conformance tests it fails)
+ELF = Path(os.environ.get("ARACMM_FIRMWARE_ELF") or FIRMWARE_DIR / "build-mega" / "aracmm_mega.elf")
 RIG = FIRMWARE_DIR / "rig" / "rig"
 SIM_HZ = 16_000_000
 
@@ -296,3 +298,28 @@ class SimavrBoard:
 
     def enable_pin(self) -> int:
         return self._ints("enable?", "enable")[0]
+
+    def enable_high_cycle(self) -> int:
+        """The first AVR cycle at which the enable pin read high (0: never)."""
+        return self._ints("enable_high?", "enable_high")[0]
+
+    def at(self, joint: int, count: int, cmd: str) -> None:
+        """Run the control command ``cmd`` (no reply) at the step edge where joint ``joint``'s
+        pin count becomes ``count`` (e.g. ``"probe_glitch 16"``, ``"limit_glitch J2 80"``)."""
+        self.command(f"at J{joint} {count} {cmd}")
+
+    def probe_glitch(self, cycles: int) -> None:
+        """A noise pulse: the probe pin is high for ``cycles`` AVR cycles."""
+        self.command(f"probe_glitch {cycles}")
+
+    def estop_glitch(self, cycles: int) -> None:
+        """A noise pulse: the E-stop pin is high for ``cycles`` AVR cycles."""
+        self.command(f"estop_glitch {cycles}")
+
+    def last_intervals(self) -> list[int]:
+        """Per joint, the AVR cycles between its last two step pulses (its final step rate)."""
+        return self._ints("last_iv?", "last_iv")
+
+    def min_sp(self) -> int:
+        """The lowest stack pointer seen since the start (the stack's high-water mark)."""
+        return self._ints("sp?", "sp")[0]

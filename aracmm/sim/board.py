@@ -31,7 +31,8 @@ the board first needs it, and checked against the world:
   only a new touch after the stylus was free for ``probe_rearm_ms`` counts (section 9.1 rule 4);
 - limit switches: a switch sits at each joint's homing end (active at and beyond step 0 for a
   ``min`` switch, ``max_steps`` for a ``max`` one, in the true joint position); its becoming
-  active while RUNNING is LIMIT_HIT, ``limit_debounce_ms`` after the step that pressed it.
+  active while RUNNING is LIMIT_HIT, ``limit_debounce_ms`` after the step that pressed it; a
+  segment toward an active switch is refused (LIMIT_ACTIVE);
 
 After a probe contact, the steps the arm cannot absorb within the probe's overtravel are lost
 (:meth:`TrueArm.overshoot_lost_steps`) and stay lost: the board's counters no longer match the
@@ -619,7 +620,7 @@ class SimBoard(SegmentExecution):
             return Code.QUEUE_FULL, free
         rec = msg.array
         code, detail, after = P.validate_segments(
-            rec, self.planned, self.max_steps_cfg, self.max_rate_cfg
+            rec, self.planned, self.max_steps_cfg, self.max_rate_cfg, self.limits_mask(), self.home_max
         )
         if code is not Code.OK:
             return code, detail

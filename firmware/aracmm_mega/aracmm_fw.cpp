@@ -1590,7 +1590,10 @@ static void decel_poll(void) {
       return;
     }
     decel_t_ms = (uint16_t)((float)cfg_stop_ms * tr) + 1;
-    decel_stop_ms = (uint16_t)((float)decel_t_ms * (1.0f - fstop));
+    // the halt comes at the first ms past the time the slowest-to-stop joint is at 90 % of its
+    // home_fast_rate (the scale in force until then is the previous ms's: a margin)
+    decel_stop_ms = (uint16_t)((float)decel_t_ms * (1.0f - 0.9f * fstop)) + 1;
+    if (decel_stop_ms >= decel_t_ms) decel_stop_ms = decel_t_ms - 1;
     decel_on = 1;
   }
   if (t >= decel_stop_ms) {

@@ -64,6 +64,21 @@ static int vs_mode[NJ];
 static int64_t vs_at[NJ];
 
 static int go; /* the simulation has been started */
+static int quiet; /* a triggered command (no reply line) */
+
+/* "at J COUNT CMD": run the control command CMD (silently) at the step edge where joint J's
+ * pin count becomes COUNT */
+#define N_AT 32
+static struct {
+  int used, joint;
+  int64_t count;
+  char cmd[64];
+} at_tab[N_AT];
+static uint64_t last_iv[NJ];  /* the last interval between two step edges of each joint */
+static uint64_t prev_rise[NJ];
+static uint16_t min_sp = 0xFFFF;
+static uint64_t enable_high_cycle; /* first cycle with the enable pin high (0: never) */
+static int command(char *line);
 static uint64_t latch_cycle;  /* latch LED rising edge */
 static uint64_t probe_edge_cycle;
 static uint64_t isr_count, isr_high_cycles, isr_rise, isr_max;
@@ -108,6 +123,42 @@ static void eval_switch(int j) {
   else if (vs_mode[j] > 0) set_limit(j, count[j] >= vs_at[j]);
 }
 
+static avr_cycle_count_t probe_glitch_end(avr_t *a, avr_cycle_count_t when, void *param) {
+  (void)a;
+  (void)when;
+  (void)param;
+  set_probe(0);
+  return 0;
+}
+
+static void set_estop(int v) {
+  if (v != estop_level) {
+    estop_level = v;
+    set_external('G', 1 << 2, (uint8_t)(v << 2));
+    avr_raise_irq(estop_irq, v);
+  }
+}
+
+static avr_cycle_count_t estop_glitch_end(avr_t *a, avr_cycle_count_t when, void *param) {
+  (void)a;
+  (void)when;
+  (void)param;
+  set_estop(0);
+  return 0;
+}
+
+static avr_cycle_count_t at_fire(avr_t *a, avr_cycle_count_t when, void *param) {
+  (void)a;
+  (void)when;
+  int k = (int)(intptr_t)param;
+  char buf[64];
+  memcpy(buf, at_tab[k].cmd, sizeof buf);
+  quiet = 1;
+  command(buf);
+  quiet = 0;
+  return 0;
+}
+
 static avr_cycle_count_t glitch_end(avr_t *a, avr_cycle_count_t when, void *param) {
   (void)a;
   (void)when;
@@ -141,6 +192,13 @@ static void step_cb(struct avr_irq_t *irq, uint32_t value, void *param) {
       dir_changed[j] = 0;
     }
     count[j] += dir_level[j] ? 1 : -1;
+    if (prev_rise[j]) last_iv[j] = c - prev_rise[j];
+    prev_rise[j] = c;
+    for (int k = 0; k < N_AT; k++)
+      if (at_tab[k].used && at_tab[k].joint == j && at_tab[k].count == count[j]) {
+        at_tab[k].used = 0;
+        avr_cycle_timer_register(avr, 1, at_fire, (void *)(intptr_t)k);
+      }
     if (!total_steps) first_step_cycle = c;
     last_step_cycle = c;
     total_steps++;
@@ -196,6 +254,7 @@ static void enable_cb(struct avr_irq_t *irq, uint32_t value, void *param) {
   (void)irq;
   (void)param;
   enable_level = value ? 1 : 0;
+  if (enable_level && !enable_high_cycle) enable_high_cycle = avr->cycle ? avr->cycle : 1;
 }
 
 static double wall_now(void) {
@@ -209,6 +268,7 @@ static uint64_t cycle_start;
 
 static void reply(const char *fmt, ...) __attribute__((format(printf, 1, 2)));
 static void reply(const char *fmt, ...) {
+  if (quiet) return;
   va_list ap;
   va_start(ap, fmt);
   vfprintf(stdout, fmt, ap);
@@ -262,13 +322,40 @@ static int command(char *line) {
                              (void *)(intptr_t)j);
     reply("ok");
   } else if (!strcmp(a, "estop") && n >= 2) {
-    int v = atoi(b) ? 1 : 0;
-    if (v != estop_level) {
-      estop_level = v;
-      set_external('G', 1 << 2, (uint8_t)(v << 2));
-      avr_raise_irq(estop_irq, v);
-    }
+    set_estop(atoi(b) ? 1 : 0);
     reply("ok");
+  } else if (!strcmp(a, "probe_glitch") && n >= 2) {
+    /* a noise pulse: the probe pin goes high for CYCLES AVR cycles, then low again */
+    set_probe(1);
+    avr_cycle_timer_register(avr, (avr_cycle_count_t)strtoull(b, NULL, 10), probe_glitch_end,
+                             NULL);
+    reply("ok");
+  } else if (!strcmp(a, "estop_glitch") && n >= 2) {
+    set_estop(1);
+    avr_cycle_timer_register(avr, (avr_cycle_count_t)strtoull(b, NULL, 10), estop_glitch_end,
+                             NULL);
+    reply("ok");
+  } else if (!strcmp(a, "at") && n >= 3) {
+    /* at J COUNT CMD...: the rest of the line is the command */
+    int j = parse_joint(b);
+    const char *rest = strstr(line, c);
+    rest = rest ? rest + strlen(c) : NULL;
+    while (rest && *rest == ' ') rest++;
+    int k = 0;
+    while (k < N_AT && at_tab[k].used) k++;
+    if (j < 0 || !rest || !*rest || k == N_AT) return reply("err at"), 0;
+    at_tab[k].joint = j;
+    at_tab[k].count = strtoll(c, NULL, 10);
+    snprintf(at_tab[k].cmd, sizeof at_tab[k].cmd, "%s", rest);
+    at_tab[k].used = 1;
+    reply("ok");
+  } else if (!strcmp(a, "last_iv?")) {
+    reply("last_iv %" PRIu64 " %" PRIu64 " %" PRIu64 " %" PRIu64 " %" PRIu64 " %" PRIu64,
+          last_iv[0], last_iv[1], last_iv[2], last_iv[3], last_iv[4], last_iv[5]);
+  } else if (!strcmp(a, "sp?")) {
+    reply("sp %u", (unsigned)min_sp);
+  } else if (!strcmp(a, "enable_high?")) {
+    reply("enable_high %" PRIu64, enable_high_cycle);
   } else if (!strcmp(a, "probe_at") && n >= 3) {
     int j = parse_joint(b);
     if (j < 0) return reply("err joint"), 0;
@@ -451,6 +538,8 @@ int main(int argc, char **argv) {
   for (;;) {
     for (int i = 0; i < 4000; i++) {
       st = avr_run(avr);
+      uint16_t sp = (uint16_t)(avr->data[0x5D] | (avr->data[0x5E] << 8));
+      if (sp < min_sp && sp > 0x200) min_sp = sp;
       if (st == cpu_Done || st == cpu_Crashed) break;
     }
     if (st == cpu_Done || st == cpu_Crashed) {

@@ -130,8 +130,8 @@ class GlobalConfig:
     ``flags``: by default ESTOP_PRESENT (docs/firmware.md has the E-stop wiring).
     ``limit_debounce_ms``: a limit switch changes state after this many consecutive 1 ms
     samples agree (1..50). ``watchdog_ms``: stop (WATCHDOG) if the arm is moving and no valid
-    frame arrived for this long (0: off; default 1000 ms, which the host's keep-alive PINGs
-    every quarter of it never leave). ``probe_rearm_ms``: a probe edge during a non-probing move
+    frame arrived for this long (0: off, the default: the simulator's clock runs in lockstep
+    with the host, not with the wall clock the keep-alive PINGs follow, docs/protocol.md 11.5). ``probe_rearm_ms``: a probe edge during a non-probing move
     is an alarm only if the probe had been released for at least this long (kinematic probes
     chatter while they reseat after a contact). ``probe_confirm_us``: a probe edge counts only
     if the input is still active this long after it (0: no filter; default 30 us).
@@ -141,7 +141,7 @@ class GlobalConfig:
 
     flags: GlobalFlags = DEFAULT_GLOBAL_FLAGS
     limit_debounce_ms: int = 3
-    watchdog_ms: int = 1000
+    watchdog_ms: int = 0
     probe_rearm_ms: int = 20
     probe_confirm_us: int = 30
     stop_ramp_ms: int = 100

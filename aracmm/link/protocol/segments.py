@@ -232,6 +232,8 @@ def validate_segments(
     planned: ArrayLike,
     max_steps: ArrayLike,
     max_rate: ArrayLike,
+    active_limits: int = 0,
+    home_to_max: ArrayLike = (False,) * 6,
 ) -> tuple[Code, int, NDArray[np.int64]]:
     """The board's per-segment checks of a SEGMENTS command (after the state checks).
 
@@ -239,12 +241,16 @@ def validate_segments(
     queue (steps); ``max_steps``, ``max_rate`` per joint from the configuration. Checks segment
     by segment, in order: reserved flags or zero duration (BAD_ARGUMENT), a joint's rate
     ``|d| * 1e6 > max_rate * duration_us`` (TOO_FAST), an end position outside
-    ``0..max_steps`` (SOFT_LIMIT). Returns ``(code, detail, planned_after)`` with
+    ``0..max_steps`` (SOFT_LIMIT), a joint moving toward its limit switch while the switch is
+    active (LIMIT_ACTIVE; ``active_limits`` the mask of active switches, ``home_to_max`` per
+    joint: the switch is at the positive end). Returns ``(code, detail, planned_after)`` with
     ``detail = (k << 4) | j`` (segment k of the frame, joint j, j = 15 for a non-joint field).
     """
     pos = np.asarray(planned, dtype=np.int64).copy()
     mx = np.asarray(max_steps, dtype=np.int64)
     rate = np.asarray(max_rate, dtype=np.int64)
+    active = np.array([(active_limits >> j) & 1 for j in range(len(pos))], dtype=bool)
+    to_max = np.asarray(home_to_max, dtype=bool)
     for k, rec in enumerate(records):
         dur = int(rec["duration_us"])
         if int(rec["flags"]) & SEG_RESERVED or dur == 0:
@@ -257,5 +263,8 @@ def validate_segments(
         out = (end < 0) | (end > mx)
         if out.any():
             return Code.SOFT_LIMIT, (k << 4) | int(np.argmax(out)), pos
+        toward = active & (d != 0) & ((d > 0) == to_max)
+        if toward.any():
+            return Code.LIMIT_ACTIVE, (k << 4) | int(np.argmax(toward)), pos
         pos = end
     return Code.OK, 0, pos
