@@ -227,6 +227,8 @@ def main() -> None:
                 "segments_per_s": round(seg_s, 1),
                 "isr_cycles_per_step": round(isr["isr_cycles_per_step"], 1),
                 "probe_latch_cycles": max(latch),
+                # the longest step interrupt (busy pin + entry/exit), six joints at 20 kHz
+                "max_isr_us": round(isr["isr_max_busy"] / 16, 1),
             }
         )
     )

@@ -20,7 +20,16 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 from simavr_rig import SimavrBoard, require_tools
-from test_firmware import HANG_S, MID, Link, make_config, moved, send_segments, wait_moving, wait_sim
+from test_firmware import (
+    HANG_S,
+    MID,
+    Link,
+    make_config,
+    moved,
+    send_segments,
+    wait_moving,
+    wait_sim,
+)
 
 from aracmm.link import protocol as P
 from aracmm.link.protocol import Code, SegFlags, State, StatusFlags
@@ -144,6 +153,7 @@ def test_no_motion_toward_an_active_switch(board: SimavrBoard, link: Link) -> No
     board.set_limit(2, True)  # J2 homes to min: its switch is at the negative end
     board.set_limit(3, True)  # J3 homes to max: at the positive end
     wait_sim(board, 0.01)
+
     def seg(first: int, *rows: list[int]) -> P.Message:
         return P.pack_segments(first, np.array(rows), np.array([20_000] * len(rows)), 0)[0]
 

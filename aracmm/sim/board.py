@@ -620,7 +620,12 @@ class SimBoard(SegmentExecution):
             return Code.QUEUE_FULL, free
         rec = msg.array
         code, detail, after = P.validate_segments(
-            rec, self.planned, self.max_steps_cfg, self.max_rate_cfg, self.limits_mask(), self.home_max
+            rec,
+            self.planned,
+            self.max_steps_cfg,
+            self.max_rate_cfg,
+            self.limits_mask(),
+            self.home_max,
         )
         if code is not Code.OK:
             return code, detail

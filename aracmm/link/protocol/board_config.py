@@ -131,7 +131,8 @@ class GlobalConfig:
     ``limit_debounce_ms``: a limit switch changes state after this many consecutive 1 ms
     samples agree (1..50). ``watchdog_ms``: stop (WATCHDOG) if the arm is moving and no valid
     frame arrived for this long (0: off, the default: the simulator's clock runs in lockstep
-    with the host, not with the wall clock the keep-alive PINGs follow, docs/protocol.md 11.5). ``probe_rearm_ms``: a probe edge during a non-probing move
+    with the host, not with the wall clock the keep-alive PINGs follow, docs/protocol.md 11.5).
+    ``probe_rearm_ms``: a probe edge during a non-probing move
     is an alarm only if the probe had been released for at least this long (kinematic probes
     chatter while they reseat after a contact). ``probe_confirm_us``: a probe edge counts only
     if the input is still active this long after it (0: no filter; default 30 us).
