@@ -144,6 +144,52 @@ def bench_isr() -> dict[str, float]:
     }
 
 
+#: the 2560's interrupt vectors the firmware uses (rig irq? numbers)
+VECTORS = {
+    5: "INT4",
+    12: "WDT",
+    13: "TIMER2_COMPA",
+    17: "TIMER1_COMPA",
+    18: "TIMER1_COMPB",
+    23: "TIMER0_OVF",
+    25: "USART0_RX",
+    26: "USART0_UDRE",
+}
+#: a received byte may wait this long in the USART before the next one is lost (2 characters
+#: at 115200 baud: the receive buffer and the shift register)
+RX_BUDGET_US = 174.0
+
+
+def bench_interrupts() -> dict[str, object]:
+    """Six joints at 20 kHz each (the cap) for 2 s of 50 ms segments while the host keeps the
+    link busy (PINGs back to back): every interrupt's longest run (entry to RETI) and longest
+    latency (flag raised to entry), from simavr's interrupt IRQs."""
+    with SimavrBoard() as board:
+        lk = Link(board.port)
+        lk.event(P.Boot, timeout=5)
+        lk.ready()
+        board.irq_reset()
+        n = 40
+        row = [1000, -1000, 1000, -1000, 1000, -1000]
+        steps = np.array([row if k % 2 == 0 else [-v for v in row] for k in range(n)])
+        fl = np.full(n, int(SegFlags.CHAIN))
+        fl[-1] = 0
+        lk.stream(steps, np.full(n, 50_000), fl)
+        k = 0
+        while lk.status().status.state == State.RUNNING:
+            lk.request(P.Ping(k & 0xFFFFFFFF))
+            k += 1
+        irq = board.irq_stats()
+        lk.close()
+    per = {VECTORS.get(v, str(v)): (c, run / 16, lat / 16) for v, (c, run, lat) in irq.items()}
+    return {
+        "per_vector": per,
+        "max_isr_us": max(run for _, run, _ in per.values()),
+        "max_rx_latency_us": per.get("USART0_RX", (0, 0.0, 0.0))[2],
+        "pings": k,
+    }
+
+
 def bench_probe_latch() -> list[int]:
     out = []
     with SimavrBoard() as board:
@@ -201,6 +247,7 @@ def main() -> None:
         time.sleep(1.0)
         free_speed = board.speed()
     isr = bench_isr()
+    ints = bench_interrupts()
     latch = bench_probe_latch()
     max_rate, rows = bench_step_rate()
     seg_s, rt_speed = bench_link()
@@ -220,6 +267,13 @@ def main() -> None:
     )
     print(f"probe edge to latch: {latch} cycles (max {max(latch)} = {max(latch) / 16:.1f} us)")
     print(f"link: {seg_s:.0f} segments/s at 115200 baud (4 per frame)")
+    print(f"interrupts, six joints at 20 kHz and {ints['pings']} PINGs (count, max run, max latency):")
+    for name, (c, run, lat) in ints["per_vector"].items():  # type: ignore[attr-defined]
+        print(f"  {name:13s} {c:8d}  {run:6.1f} us  {lat:6.1f} us")
+    print(
+        f"max_isr_us {ints['max_isr_us']:.1f}; max_rx_latency_us {ints['max_rx_latency_us']:.1f}"
+        f" of the {RX_BUDGET_US:.0f} us a received byte may wait"
+    )
     print(
         json.dumps(
             {
@@ -227,8 +281,10 @@ def main() -> None:
                 "segments_per_s": round(seg_s, 1),
                 "isr_cycles_per_step": round(isr["isr_cycles_per_step"], 1),
                 "probe_latch_cycles": max(latch),
-                # the longest step interrupt (busy pin + entry/exit), six joints at 20 kHz
-                "max_isr_us": round(isr["isr_max_busy"] / 16, 1),
+                # the longest interrupt, and the longest wait of a received byte for its
+                # interrupt, six joints at 20 kHz with the link busy (bench_interrupts)
+                "max_isr_us": round(float(ints["max_isr_us"]), 1),  # type: ignore[arg-type]
+                "max_rx_latency_us": round(float(ints["max_rx_latency_us"]), 1),  # type: ignore[arg-type]
             }
         )
     )

@@ -320,6 +320,20 @@ class SimavrBoard:
         """Per joint, the AVR cycles between its last two step pulses (its final step rate)."""
         return self._ints("last_iv?", "last_iv")
 
+    def irq_stats(self) -> dict[int, tuple[int, int, int]]:
+        """Per interrupt vector that ran: ``(count, longest run, longest latency)`` in cycles
+        (run: entry to RETI; latency: the flag raised to the entry). Vectors of the 2560:
+        5 INT4, 12 WDT, 13 TIMER2_COMPA, 17 TIMER1_COMPA, 18 TIMER1_COMPB, 23 TIMER0_OVF,
+        25 USART0_RX, 26 USART0_UDRE."""
+        out: dict[int, tuple[int, int, int]] = {}
+        for item in self.command("irq?", "irq").split()[1:]:
+            v, n, run, lat = (int(x) for x in item.split(":"))
+            out[v] = (n, run, lat)
+        return out
+
+    def irq_reset(self) -> None:
+        self.command("irq_reset")
+
     def min_sp(self) -> int:
         """The lowest stack pointer seen since the start (the stack's high-water mark)."""
         return self._ints("sp?", "sp")[0]

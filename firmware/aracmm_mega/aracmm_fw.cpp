@@ -94,8 +94,7 @@ struct Seg {
   uint8_t movemask;       // bit j: joint j moves
   uint8_t dirlevel;       // direction pin levels for the moving joints
   uint8_t flags;          // PROBE, CHAIN
-  uint8_t toward;         // bit j: joint j moves toward its limit (home) switch
-};
+};  // 24 bytes: a slot's address is a shift
 
 static Seg queue[QUEUE_SIZE];
 static volatile uint16_t next_index;  // index the next queued segment must carry (main writes)
@@ -105,14 +104,17 @@ static volatile uint16_t done;        // segments retired = index of the active 
 // shared state
 
 static volatile uint8_t state = S_IDLE;
-// Absolute step counters, split so the step ISR only increments 16-bit counts: the position
-// of joint j is pos_base[j] + cnt[j] (or - cnt[j] if bit j of cnt_neg is set). The counts
-// are folded into the base when a segment starts or a homing joint changes direction.
+// Absolute step counters, split so the step ISR only counts in 16 bits: the position of joint
+// j is pos_base[j] + cnt[j]; cnt_neg bit j is the direction joint j steps in (set: -1 per
+// step). The main loop folds a count into its base once it exceeds FOLD_AT (every ms; at the
+// 65,000 steps/s bench cap a count needs 0.5 s to reach the 16-bit limit, and the hardware
+// watchdog resets a main loop stuck that long), so a segment start never has to.
+#define FOLD_AT 4096
 static int32_t pos_base[N_JOINTS];
-static uint16_t cnt[N_JOINTS];
+static int16_t cnt[N_JOINTS];
 static uint8_t cnt_neg;
-static uint16_t latched_cnt[N_JOINTS];  // cnt at a probe latch (pos_base is frozen then)
-static uint8_t latched_neg;
+static int16_t latched_cnt[N_JOINTS];  // cnt and pos_base at a probe latch
+static int32_t latched_base[N_JOINTS];
 static int32_t planned[N_JOINTS];           // position at the end of the queue (main)
 static int32_t stop_pos[N_JOINTS];          // position at the last non-probe halt
 static volatile uint8_t referenced;         // joint mask
@@ -155,6 +157,7 @@ static volatile uint16_t cfg_confirm_counts = 60;  // Timer1 counts (0.5 us); 0 
 static volatile uint8_t decel_req;         // code of a requested decelerating stop
 static volatile uint8_t decel_on;          // a decelerating stop is running
 static volatile uint16_t dscale = 256;     // step interval scale (Q8) while decelerating
+static volatile uint32_t dextra;           // = (dscale - 256) / 256 x the segment's tick (counts)
 static volatile uint16_t decel_ms;         // ms since the request (1 kHz ISR)
 static uint16_t decel_t_ms;                // ramp length and stop time (main)
 static uint16_t decel_stop_ms;
@@ -190,6 +193,7 @@ static volatile uint32_t uptime_ms;
 static volatile uint8_t ms_tick;      // set every ms for the main loop
 static volatile uint8_t lim_db;       // debounced active limit inputs
 static uint8_t lim_cnt[N_JOINTS];
+static uint8_t lim_counting;  // joints whose lim_cnt is not 0
 static int32_t lim_first_pos[N_JOINTS];
 static volatile int32_t lim_conf_pos[N_JOINTS];  // position at the first confirming sample
 static volatile uint8_t probe_quiet_ms;          // ms the probe input has been inactive
@@ -288,7 +292,7 @@ static uint8_t queue_free(void) {
 }
 // position of joint j (interrupts off, or in an ISR)
 static inline __attribute__((always_inline)) int32_t pos_get(uint8_t j) {
-  return (cnt_neg & (1 << j)) ? pos_base[j] - cnt[j] : pos_base[j] + cnt[j];
+  return pos_base[j] + cnt[j];
 }
 // fold the count of joint j into its base (interrupts off, or in an ISR)
 static inline __attribute__((always_inline)) void pos_fold(uint8_t j) {
@@ -348,8 +352,8 @@ static inline __attribute__((always_inline)) void isr_stop(uint8_t code) {
 }
 
 static inline __attribute__((always_inline)) void latch_now(void) {
-  for (uint8_t j = 0; j < N_JOINTS; j++) latched_cnt[j] = cnt[j];
-  latched_neg = cnt_neg;
+  for (uint8_t j = 0; j < N_JOINTS; j++) latched_cnt[j] = cnt[j];  // the instant that counts
+  memcpy(latched_base, pos_base, sizeof pos_base);
 }
 
 static inline __attribute__((always_inline)) void stop_timer(void) {
@@ -387,6 +391,11 @@ static inline __attribute__((always_inline)) uint32_t next_interval(void) {
   return iv;
 }
 
+// Unrolled per joint (constant indices and masks: no variable shifts, direct addresses).
+#define LOADJ(j)         \
+  cur_ad[j] = s->ad[j]; \
+  cur_acc[j] = half;
+
 // Make segment s current. Returns its first tick interval, or 0 if it halted instead.
 static inline __attribute__((always_inline)) uint32_t seg_load(const Seg *s) {
   if ((s->flags & SEG_PROBE) && probe_active()) {
@@ -395,7 +404,6 @@ static inline __attribute__((always_inline)) uint32_t seg_load(const Seg *s) {
     return 0;
   }
   DIR_PORT = (DIR_PORT & ~s->movemask) | s->dirlevel;
-  for (uint8_t j = 0; j < N_JOINTS; j++) pos_fold(j);
   cnt_neg = s->dirneg;
   uint16_t n = s->n;
   cur_n = n;
@@ -404,12 +412,9 @@ static inline __attribute__((always_inline)) uint32_t seg_load(const Seg *s) {
   cur_r = s->r;
   cur_racc = 0;
   cur_flags = s->flags;
-  cur_toward = s->toward;
+  cur_toward = s->movemask & (uint8_t)(s->dirneg ^ cfg_home_max);
   uint16_t half = n >> 1;
-  for (uint8_t j = 0; j < N_JOINTS; j++) {
-    cur_ad[j] = s->ad[j];
-    cur_acc[j] = half;
-  }
+  LOADJ(0) LOADJ(1) LOADJ(2) LOADJ(3) LOADJ(4) LOADJ(5)
   return next_interval();
 }
 
@@ -454,8 +459,9 @@ static inline __attribute__((always_inline)) void pulse_end(uint16_t t0) {
     }                                   \
     cur_acc[j] = a;                     \
   }
-#define POS(j) \
-  if (bits & (1 << j)) cnt[j]++;
+#define POS(j)                    \
+  if (up & (1 << j)) cnt[j]++;     \
+  else if (dn & (1 << j)) cnt[j]--;
 
 static inline __attribute__((always_inline)) void seg_tick(void) {
   uint8_t bits = 0;
@@ -464,6 +470,7 @@ static inline __attribute__((always_inline)) void seg_tick(void) {
   if (bits) {
     STEP_PORT |= bits;
     uint16_t t0 = TCNT1;
+    uint8_t dn = bits & cnt_neg, up = bits & ~cnt_neg;
     POS(0) POS(1) POS(2) POS(3) POS(4) POS(5)
     pulse_end(t0);
   }
@@ -473,9 +480,7 @@ static inline __attribute__((always_inline)) void seg_tick(void) {
   else
     iv = seg_end();
   if (!iv) return;
-  uint16_t sc = dscale;
-  if (sc != 256 && iv < 0x10000UL) iv = ((uint32_t)(uint16_t)iv * sc) >> 8;  // a stop's ramp
-  schedule(iv);
+  schedule(iv + dextra);  // dextra: a decelerating stop's stretch (0 otherwise)
 }
 
 static inline __attribute__((always_inline)) void home_tick(void) {
@@ -501,7 +506,7 @@ static inline __attribute__((always_inline)) void home_tick(void) {
     for (uint8_t j = 0; j < N_JOINTS; j++) {
       uint8_t m = (uint8_t)(1 << j);
       if (bits & m) {
-        if (++cnt[j] == 0x8000) pos_fold(j);  // keep the 16-bit count small
+        cnt[j] += (cnt_neg & m) ? -1 : 1;
         hmoved[j]++;
         if (--hleft[j] == 0) hrate[j] = 0;
       }
@@ -629,26 +634,32 @@ ISR(TIMER2_COMPA_vect) {
   ms_tick = 1;
   uint8_t raw = (LIMIT_PIN ^ cfg_limit_invert) & LIMIT_MASK;
   uint8_t db = lim_db, became_active = 0, became_inactive = 0;
-  uint8_t deb = cfg_debounce;
-  for (uint8_t j = 0; j < N_JOINTS; j++) {
-    uint8_t m = (uint8_t)(1 << j);
-    if ((raw ^ db) & m) {
-      if (lim_cnt[j] == 0) lim_first_pos[j] = pos_get(j);
-      if (++lim_cnt[j] >= deb) {
-        lim_cnt[j] = 0;
-        db ^= m;
-        if (db & m) {
-          became_active |= m;
-          lim_conf_pos[j] = lim_first_pos[j];
+  uint8_t diff = raw ^ db;
+  if (diff | lim_counting) {  // most milliseconds: no switch changing, nothing to do
+    uint8_t deb = cfg_debounce, counting = 0, m = 1;
+    for (uint8_t j = 0; j < N_JOINTS; j++, m <<= 1) {
+      if (diff & m) {
+        if (lim_cnt[j] == 0)
+          lim_first_pos[j] = pos_base[j] + cnt[j];
+        if (++lim_cnt[j] >= deb) {
+          lim_cnt[j] = 0;
+          db ^= m;
+          if (db & m) {
+            became_active |= m;
+            lim_conf_pos[j] = lim_first_pos[j];
+          } else {
+            became_inactive |= m;
+          }
         } else {
-          became_inactive |= m;
+          counting |= m;
         }
+      } else {
+        lim_cnt[j] = 0;
       }
-    } else {
-      lim_cnt[j] = 0;
     }
+    lim_counting = counting;
+    lim_db = db;
   }
-  lim_db = db;
   // while RUNNING: a switch that becomes active, or an active one the segment moves toward
   uint8_t hit = state == S_RUNNING ? (uint8_t)(became_active | (db & cur_toward)) : 0;
   if (hit) {
@@ -861,6 +872,7 @@ static void finish_halt(void) {
     decel_req = 0;
     decel_on = 0;
     dscale = 256;
+    dextra = 0;
     halt_flag = 0;
     stop_timer();
     mode = MODE_NONE;
@@ -894,9 +906,8 @@ static void finish_halt(void) {
     probe_result = code;
     probe_count++;
     probe_index = index;
-    for (uint8_t j = 0; j < N_JOINTS; j++)  // pos_base has not changed since the latch
-      probe_steps[j] = (latched_neg & (1 << j)) ? pos_base[j] - latched_cnt[j]
-                                                : pos_base[j] + latched_cnt[j];
+    for (uint8_t j = 0; j < N_JOINTS; j++)  // the counts and base at the latch
+      probe_steps[j] = latched_base[j] + latched_cnt[j];
     event_pending = T_PROBE;
   } else {
     read_pos(stop_pos);
@@ -1349,7 +1360,6 @@ static uint16_t cmd_segments(const uint8_t *p, uint8_t len) {
     s->movemask = mv;
     s->dirlevel = lvl;
     s->flags = rec[14];
-    s->toward = mv & (uint8_t)(neg ^ cfg_home_max);
   }
   memcpy(planned, pl, sizeof pl);
   ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { next_index = first + n; }
@@ -1601,7 +1611,14 @@ static void decel_poll(void) {
     return;
   }
   uint32_t sc = (256UL * decel_t_ms) / (uint16_t)(decel_t_ms - t);
-  ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { dscale = sc > 0xFFFF ? 0xFFFF : (uint16_t)sc; }
+  if (sc > 0xFFFF) sc = 0xFFFF;
+  uint32_t q;
+  ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { q = cur_q; }
+  uint32_t ex = q < 0x10000UL ? (q * (sc - 256)) >> 8 : 0;  // the stretch of one tick
+  ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+    dscale = (uint16_t)sc;
+    dextra = ex;
+  }
 }
 
 void fw_loop(void) {
@@ -1633,6 +1650,11 @@ void fw_loop(void) {
     if (decel_req) decel_poll();
     if (ms_tick) {
       ms_tick = 0;
+      for (uint8_t j = 0; j < N_JOINTS; j++) {  // keep the 16-bit counts small (FOLD_AT)
+        int16_t c;
+        ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { c = cnt[j]; }
+        if (c > FOLD_AT || c < -FOLD_AT) ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { pos_fold(j); }
+      }
       home_poll();
       if (state == S_RUNNING && get_done() != last_sent_done && tx_used < TX_RING - 32 &&
           (uint32_t)(uptime() - last_tx_ms) >= 10)

@@ -31,6 +31,7 @@
 #include <simavr/sim_avr.h>
 #include <simavr/sim_cycle_timers.h>
 #include <simavr/sim_elf.h>
+#include <simavr/sim_interrupts.h>
 #include <simavr/sim_irq.h>
 #include <simavr/parts/uart_pty.h>
 
@@ -79,6 +80,39 @@ static uint64_t prev_rise[NJ];
 static uint16_t min_sp = 0xFFFF;
 static uint64_t enable_high_cycle; /* first cycle with the enable pin high (0: never) */
 static int command(char *line);
+
+/* Interrupt statistics per vector (simavr's pending/running IRQs): how often it ran, its
+ * longest run (entry to RETI) and its longest latency (raised to entry), in cycles. */
+#define N_VEC 57
+static struct {
+  uint64_t n, max_run, max_lat, t_pend, t_run;
+  int pend;
+} vs[N_VEC];
+static void vec_pending_cb(struct avr_irq_t *irq, uint32_t value, void *param) {
+  (void)irq;
+  int v = (int)(intptr_t)param;
+  if (value && !vs[v].pend) {
+    vs[v].pend = 1;
+    vs[v].t_pend = avr->cycle;
+  }
+}
+static void vec_running_cb(struct avr_irq_t *irq, uint32_t value, void *param) {
+  (void)irq;
+  int v = (int)(intptr_t)param;
+  if (value) {
+    vs[v].t_run = avr->cycle;
+    if (vs[v].pend) {
+      uint64_t l = avr->cycle - vs[v].t_pend;
+      if (l > vs[v].max_lat) vs[v].max_lat = l;
+      vs[v].pend = 0;
+    }
+  } else if (vs[v].t_run) {
+    uint64_t r = avr->cycle - vs[v].t_run;
+    vs[v].n++;
+    if (r > vs[v].max_run) vs[v].max_run = r;
+    vs[v].t_run = 0;
+  }
+}
 static uint64_t latch_cycle;  /* latch LED rising edge */
 static uint64_t probe_edge_cycle;
 static uint64_t isr_count, isr_high_cycles, isr_rise, isr_max;
@@ -349,6 +383,18 @@ static int command(char *line) {
     snprintf(at_tab[k].cmd, sizeof at_tab[k].cmd, "%s", rest);
     at_tab[k].used = 1;
     reply("ok");
+  } else if (!strcmp(a, "irq?")) {
+    /* one line: "irq" then, per vector that ran, V:COUNT:MAX_RUN:MAX_LATENCY */
+    char out[4096];
+    size_t k = (size_t)snprintf(out, sizeof out, "irq");
+    for (int v = 1; v < N_VEC && k < sizeof out - 64; v++)
+      if (vs[v].n)
+        k += (size_t)snprintf(out + k, sizeof out - k, " %d:%" PRIu64 ":%" PRIu64 ":%" PRIu64, v,
+                              vs[v].n, vs[v].max_run, vs[v].max_lat);
+    reply("%s", out);
+  } else if (!strcmp(a, "irq_reset")) {
+    for (int v = 0; v < N_VEC; v++) vs[v].n = vs[v].max_run = vs[v].max_lat = 0;
+    reply("ok");
   } else if (!strcmp(a, "last_iv?")) {
     reply("last_iv %" PRIu64 " %" PRIu64 " %" PRIu64 " %" PRIu64 " %" PRIu64 " %" PRIu64,
           last_iv[0], last_iv[1], last_iv[2], last_iv[3], last_iv[4], last_iv[5]);
@@ -484,6 +530,12 @@ int main(int argc, char **argv) {
   avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 7), latch_cb, NULL);
   avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 6), isr_cb, NULL);
   avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 7), enable_cb, NULL);
+  for (int v = 1; v < N_VEC; v++) {
+    avr_irq_t *vi = avr_get_interrupt_irq(avr, (uint8_t)v);
+    if (!vi) continue;
+    avr_irq_register_notify(vi + AVR_INT_IRQ_PENDING, vec_pending_cb, (void *)(intptr_t)v);
+    avr_irq_register_notify(vi + AVR_INT_IRQ_RUNNING, vec_running_cb, (void *)(intptr_t)v);
+  }
   probe_irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('E'), 4);
   estop_irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('G'), 2);
 
