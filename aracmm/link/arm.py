@@ -66,6 +66,8 @@ F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
 BOOT_WAIT_S = 2.5
+#: STOP bytes per stop (the board ignores a STOP while one is in progress or HALTED)
+STOP_REPEAT = 3
 #: with no board frame for this long while waiting for motion, ask for the status
 POLL_S = 0.25
 _READ_TIMEOUT_S = 0.01
@@ -442,9 +444,12 @@ class Arm:
         self.transact(P.Clear(), "clear")
 
     def stop(self, wait: bool = True) -> None:
-        """Send the out-of-band STOP byte: all motion stops at once. With ``wait``, wait until
-        the board reports HALTED."""
-        self.transport.send_stop()
+        """Send the out-of-band STOP byte (:data:`STOP_REPEAT` times: a byte lost on the line
+        cannot be resent, repeats are ignored by the board): motion stops (decelerating while
+        segments run, docs/protocol.md 11.1). With ``wait``, wait until the board reports
+        HALTED."""
+        for _ in range(STOP_REPEAT):
+            self.transport.send_stop()
         if wait:
             deadline = time.monotonic() + 2.0
             while time.monotonic() < deadline:

@@ -483,34 +483,37 @@ static inline __attribute__((always_inline)) void seg_tick(void) {
   schedule(iv + dextra);  // dextra: a decelerating stop's stretch (0 otherwise)
 }
 
+// One homing joint's DDA tick and its step (unrolled: constant masks, direct addresses).
+#define HACC(j)                                \
+  {                                            \
+    uint16_t r = hrate[j];                     \
+    if (r) {                                   \
+      if (harm & (1 << j)) {                   \
+        harm &= (uint8_t)~(1 << j);            \
+      } else {                                 \
+        uint16_t a = hacc[j] + r;              \
+        if (a >= HOME_TICK_HZ) {               \
+          a -= HOME_TICK_HZ;                   \
+          bits |= (1 << j);                    \
+        }                                      \
+        hacc[j] = a;                           \
+      }                                        \
+    }                                          \
+  }
+#define HSTEP(j)                                   \
+  if (bits & (1 << j)) {                           \
+    cnt[j] += (cnt_neg & (1 << j)) ? -1 : 1;       \
+    hmoved[j]++;                                   \
+    if (--hleft[j] == 0) hrate[j] = 0;             \
+  }
+
 static inline __attribute__((always_inline)) void home_tick(void) {
   uint8_t bits = 0;
-  for (uint8_t j = 0; j < N_JOINTS; j++) {
-    uint16_t r = hrate[j];
-    if (!r) continue;
-    uint8_t m = (uint8_t)(1 << j);
-    if (harm & m) {
-      harm &= ~m;
-      continue;
-    }
-    uint16_t a = hacc[j] + r;
-    if (a >= HOME_TICK_HZ) {
-      a -= HOME_TICK_HZ;
-      bits |= m;
-    }
-    hacc[j] = a;
-  }
+  HACC(0) HACC(1) HACC(2) HACC(3) HACC(4) HACC(5)
   if (bits) {
     STEP_PORT |= bits;
     uint16_t t0 = TCNT1;
-    for (uint8_t j = 0; j < N_JOINTS; j++) {
-      uint8_t m = (uint8_t)(1 << j);
-      if (bits & m) {
-        cnt[j] += (cnt_neg & m) ? -1 : 1;
-        hmoved[j]++;
-        if (--hleft[j] == 0) hrate[j] = 0;
-      }
-    }
+    HSTEP(0) HSTEP(1) HSTEP(2) HSTEP(3) HSTEP(4) HSTEP(5)
     pulse_end(t0);
   }
   schedule(HOME_TICK_COUNTS);
