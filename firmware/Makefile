@@ -26,7 +26,11 @@ CPPFLAGS += -I$(CURDIR)/aracmm_mega $(FW_DEFS)
 
 include $(ARDMK_DIR)/Arduino.mk
 
-.PHONY: fwsize rig
+.PHONY: fwsize rig rxstall
+# the receive-stall test build (tests/test_firmware_rx_overflow.py): build-rxstall/
+rxstall:
+	$(MAKE) OBJDIR=$(CURDIR)/build-rxstall FW_DEFS=-DRIG_RX_STALL
+
 fwsize: $(TARGET_ELF)
 	avr-size --format=avr --mcu=atmega2560 $(TARGET_ELF)
 

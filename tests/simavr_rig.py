@@ -82,6 +82,21 @@ def build(quiet: bool = True) -> Path:
     return ELF
 
 
+def build_rx_stall() -> Path:
+    """The test build whose main loop stops reading the receive ring while the rig's
+    ``rx_stall`` is on (``make -C firmware rxstall``). Returns its ELF."""
+    _build_once()
+    r = subprocess.run(
+        ["make", "-C", str(FIRMWARE_DIR), "rxstall"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    if r.returncode != 0:
+        raise RuntimeError(f"make rxstall failed:\n{r.stderr[-4000:]}")
+    return FIRMWARE_DIR / "build-rxstall" / "aracmm_mega.elf"
+
+
 _built: Path | None = None
 
 
@@ -330,6 +345,11 @@ class SimavrBoard:
             v, n, run, lat = (int(x) for x in item.split(":"))
             out[v] = (n, run, lat)
         return out
+
+    def rx_stall(self, on: bool) -> None:
+        """Stall the firmware's reads of its receive ring (only a RIG_RX_STALL build, see
+        :func:`build_rx_stall`, honours it)."""
+        self.command(f"rx_stall {int(bool(on))}")
 
     def irq_reset(self) -> None:
         self.command("irq_reset")

@@ -1632,7 +1632,13 @@ void fw_loop(void) {
       WDTCSR |= _BV(WDIE);
     }
     // bytes from the receive ring, at most one frame's worth per pass
+#ifdef RIG_RX_STALL
+    // test builds only (firmware/Makefile rxstall): the simavr rig's rx_stall holds PF0 high
+    // to stall these reads, so that the receive ring overflows for real
+    for (uint8_t k = 0; k < ((PINF & 1) ? 0 : 80); k++) {
+#else
     for (uint8_t k = 0; k < 80; k++) {
+#endif
       uint16_t h;
       ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { h = rx_head; }
       uint16_t t = rx_tail;

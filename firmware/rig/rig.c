@@ -383,6 +383,11 @@ static int command(char *line) {
     snprintf(at_tab[k].cmd, sizeof at_tab[k].cmd, "%s", rest);
     at_tab[k].used = 1;
     reply("ok");
+  } else if (!strcmp(a, "rx_stall") && n >= 2) {
+    /* PF0 high: a firmware built with RIG_RX_STALL stops reading its receive ring */
+    set_external('F', 1, atoi(b) ? 1 : 0);
+    avr_raise_irq(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('F'), 0), atoi(b) ? 1 : 0);
+    reply("ok");
   } else if (!strcmp(a, "irq?")) {
     /* one line: "irq" then, per vector that ran, V:COUNT:MAX_RUN:MAX_LATENCY */
     char out[4096];
