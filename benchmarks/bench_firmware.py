@@ -158,6 +158,8 @@ VECTORS = {
 #: a received byte may wait this long in the USART before the next one is lost (2 characters
 #: at 115200 baud: the receive buffer and the shift register)
 RX_BUDGET_US = 174.0
+#: vectors whose flag is raised while masked: their "latency" is not one
+MASKED_FLAGS = {"TIMER1_COMPA", "TIMER1_COMPB", "USART0_UDRE"}
 
 
 def bench_interrupts() -> dict[str, object]:
@@ -267,9 +269,12 @@ def main() -> None:
     )
     print(f"probe edge to latch: {latch} cycles (max {max(latch)} = {max(latch) / 16:.1f} us)")
     print(f"link: {seg_s:.0f} segments/s at 115200 baud (4 per frame)")
-    print(f"interrupts, six joints at 20 kHz and {ints['pings']} PINGs (count, max run, max latency):")
+    print(f"interrupts, six joints at 20 kHz, {ints['pings']} PINGs (count, max run, max latency):")
     for name, (c, run, lat) in ints["per_vector"].items():  # type: ignore[attr-defined]
-        print(f"  {name:13s} {c:8d}  {run:6.1f} us  {lat:6.1f} us")
+        # a flag raised while its interrupt is masked (the step timer between motions, UDRE
+        # with nothing to send) is no latency
+        late = "     -" if name in MASKED_FLAGS else f"{lat:6.1f}"
+        print(f"  {name:13s} {c:8d}  {run:6.1f} us  {late} us")
     print(
         f"max_isr_us {ints['max_isr_us']:.1f}; max_rx_latency_us {ints['max_rx_latency_us']:.1f}"
         f" of the {RX_BUDGET_US:.0f} us a received byte may wait"

@@ -33,6 +33,10 @@ FIRMWARE_DIR = ROOT / "firmware"
 #: older firmware, to see which conformance tests it fails)
 ELF = Path(os.environ.get("ARACMM_FIRMWARE_ELF") or FIRMWARE_DIR / "build-mega" / "aracmm_mega.elf")
 RIG = FIRMWARE_DIR / "rig" / "rig"
+#: the Arduino Mega 2560's stk500v2 bootloader as Debian's arduino-core-avr ships it
+STK500V2_HEX = Path(
+    "/usr/share/arduino/hardware/arduino/avr/bootloaders/stk500v2/stk500boot_v2_mega2560.hex"
+)
 SIM_HZ = 16_000_000
 
 _REQUIRED = {
@@ -121,6 +125,10 @@ class SimavrBoard:
     the host CPU allows, several times real time here); use it for host code whose timeouts
     assume real time. ``elf`` overrides the firmware image.
 
+    ``bootloader`` (an Intel HEX file, e.g. :data:`STK500V2_HEX`) puts the Mega's bootloader in
+    the boot section and starts there, as a real Mega after a reset; ``app=False`` leaves the
+    application flash erased (to flash it through the bootloader).
+
     ``home_switches=True`` installs a virtual limit switch on every joint at pin count 0 (the
     rig's start), active beyond it toward the joint's home end: ``count <= 0`` for joints that
     home to min, ``count >= 0`` for those in ``home_to_max`` (AR3: J3 and J6). A HOME then
@@ -136,12 +144,16 @@ class SimavrBoard:
         build_first: bool = True,
         home_switches: bool = False,
         home_to_max: tuple[bool, ...] = (False, False, True, False, False, True),
+        bootloader: Path | None = None,
+        app: bool = True,
     ) -> None:
         self.realtime = realtime
         self.home_switches = home_switches
         self.home_to_max = home_to_max
         self.elf = elf if elf is not None else ELF
         self.build_first = build_first
+        self.bootloader = bootloader
+        self.app = app
         self.port = ""
         self._proc: subprocess.Popen[str] | None = None
         self._buf = ""
@@ -162,9 +174,11 @@ class SimavrBoard:
     def start(self) -> None:
         if self.build_first:
             _build_once()
-        args = [str(RIG), str(self.elf)]
+        args = [str(RIG), str(self.elf) if self.app else "-"]
         if self.realtime:
             args.append("--realtime")
+        if self.bootloader is not None:
+            args += ["--bootloader", str(self.bootloader)]
         self._proc = subprocess.Popen(
             args,
             stdin=subprocess.PIPE,

@@ -742,7 +742,8 @@ ISR(USART0_UDRE_vect) {
 }
 
 static void tx_put(uint8_t b) {
-  while (tx_used == 0xFF) {
+  while (tx_used == 0xFF) {  // at most 22 ms on a real UART (simavr's may pause for its pty)
+    wdt_reset();
   }
   ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
     tx_buf[tx_head++] = b;
@@ -1553,6 +1554,9 @@ void fw_setup(void) {
   UBRR0L = 16;
   UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
   UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
+  // drop what the bootloader left unread (avrdude's last bytes); this read of UCSR0A is also
+  // what lets simavr's USART ask its pty for input again after the bootloader
+  while (UCSR0A & _BV(RXC0)) (void)UDR0;
   probe_edge_config();
   // boot id: EEPROM counter
   boot_id = eeprom_read_word((const uint16_t *)0) + 1;

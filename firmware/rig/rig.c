@@ -31,6 +31,7 @@
 #include <simavr/sim_avr.h>
 #include <simavr/sim_cycle_timers.h>
 #include <simavr/sim_elf.h>
+#include <simavr/sim_hex.h>
 #include <simavr/sim_interrupts.h>
 #include <simavr/sim_irq.h>
 #include <simavr/parts/uart_pty.h>
@@ -388,6 +389,11 @@ static int command(char *line) {
     set_external('F', 1, atoi(b) ? 1 : 0);
     avr_raise_irq(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('F'), 0), atoi(b) ? 1 : 0);
     reply("ok");
+  } else if (!strcmp(a, "peek") && n >= 2) {
+    /* a data-space byte (registers, I/O, RAM), for diagnostics */
+    unsigned long ad = strtoul(b, NULL, 0);
+    if (ad > avr->ramend) return reply("err address"), 0;
+    reply("peek %lu %u", ad, (unsigned)avr->data[ad]);
   } else if (!strcmp(a, "irq?")) {
     /* one line: "irq" then, per vector that ran, V:COUNT:MAX_RUN:MAX_LATENCY */
     char out[4096];
@@ -484,18 +490,22 @@ static int poll_stdin(void) {
 
 int main(int argc, char **argv) {
   if (argc < 2) {
-    fprintf(stderr, "usage: %s FIRMWARE.elf [--realtime] [--no-wait]\n", argv[0]);
+    fprintf(stderr, "usage: %s FIRMWARE.elf|- [--realtime] [--no-wait] [--bootloader HEX]\n",
+            argv[0]);
     return 2;
   }
   int realtime = 0, nowait = 0;
+  const char *boot_hex = NULL;
   for (int i = 2; i < argc; i++) {
     if (!strcmp(argv[i], "--realtime")) realtime = 1;
     if (!strcmp(argv[i], "--no-wait")) nowait = 1;
+    if (!strcmp(argv[i], "--bootloader") && i + 1 < argc) boot_hex = argv[++i];
   }
   signal(SIGPIPE, SIG_IGN);
   elf_firmware_t fw;
   memset(&fw, 0, sizeof fw);
-  if (elf_read_firmware(argv[1], &fw) != 0) {
+  int have_elf = strcmp(argv[1], "-") != 0; /* "-": no application, erased flash */
+  if (have_elf && elf_read_firmware(argv[1], &fw) != 0) {
     fprintf(stderr, "rig: cannot read %s\n", argv[1]);
     return 2;
   }
@@ -506,9 +516,33 @@ int main(int argc, char **argv) {
   }
   avr_init(avr);
   avr->frequency = (uint32_t)F_CPU;
-  avr_load_firmware(avr, &fw);
+  if (have_elf) avr_load_firmware(avr, &fw);
   avr->frequency = (uint32_t)F_CPU;
   avr->log = 0;
+  if (boot_hex) {
+    /* The Mega's stk500v2 bootloader in the boot section, started by the reset vector (the
+     * BOOTRST fuse): avrdude uploads through it (simavr's self-programming), then it starts
+     * the application, as on a real board after a DTR reset. */
+    ihex_chunk_p ch = NULL;
+    int nc = read_ihex_chunks(boot_hex, &ch);
+    if (nc <= 0) {
+      fprintf(stderr, "rig: cannot read %s\n", boot_hex);
+      return 2;
+    }
+    uint32_t lo = UINT32_MAX;
+    for (int i = 0; i < nc; i++) {
+      if (ch[i].baseaddr + ch[i].size > avr->flashend + 1) {
+        fprintf(stderr, "rig: %s does not fit the flash\n", boot_hex);
+        return 2;
+      }
+      memcpy(avr->flash + ch[i].baseaddr, ch[i].data, ch[i].size);
+      if (ch[i].baseaddr < lo) lo = ch[i].baseaddr;
+    }
+    free_ihex_chunks(ch);
+    avr->reset_pc = lo;
+    avr->pc = lo;
+    avr->codeend = avr->flashend;
+  }
 
   uint32_t flags = 0;
   avr_ioctl(avr, AVR_IOCTL_UART_GET_FLAGS('0'), &flags);
