@@ -10,13 +10,14 @@ from __future__ import annotations
 import shutil
 
 import pytest
+import serial
 from click.testing import CliRunner
 from simavr_rig import ELF, STK500V2_HEX, SimavrBoard, require_tools
 from test_firmware import HANG_S, Link
 
 from aracmm.cli import main_group
 from aracmm.link import protocol as P
-from aracmm.link.protocol import Code
+from aracmm.link.arm import Arm
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -44,14 +45,16 @@ def test_flash_through_the_bootloader_then_handshake() -> None:
         )
         assert r.exit_code == 0, r.output
         assert f"flashed {hexfile} to {board.port}" in r.output
-        link = Link(board.port)
+        # the host's own handshake (HELLO, resent until answered, then CONFIG): the bootloader
+        # starts the flashed firmware once avrdude has left programming mode
+        port = serial.Serial(board.port, 115200, timeout=0.01)
+        arm = Arm(port, reply_timeout_s=2.0)
         try:
-            hello = link.hello()  # the bootloader has started the flashed firmware by now
-            assert isinstance(hello, P.HelloReply) and hello.result == Code.OK
-            assert (hello.protocol_version, hello.n_joints, hello.queue_size) == (1, 6, 64)
-            assert link.status().status.state == P.State.IDLE
+            assert arm.info is not None and arm.info.n_joints == 6
+            st = arm.status()
+            assert st.state is P.State.IDLE and st.config_hash == arm.config.hash()
         finally:
-            link.close()
+            arm.close()
         assert board.steps() == [0] * 6
 
 

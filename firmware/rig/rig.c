@@ -2,7 +2,8 @@
  * exposes UART0 as a pseudo-terminal (simavr's uart_pty part), counts each joint's steps on its
  * step and direction pins and drives the probe, limit and E-stop inputs.
  *
- * Usage: rig FIRMWARE.elf [--realtime]
+ * Usage: rig FIRMWARE.elf|- [--realtime] [--no-wait] [--bootloader HEX]  ("-": erased application
+ * flash; --bootloader: the HEX in the boot section, started by the reset vector)
  *
  * Control channel: line-based text on stdin/stdout, one reply line per command (every reply line
  * starts with "ok", "err" or the queried name). See docs/firmware.md for the full list. The first
