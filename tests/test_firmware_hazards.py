@@ -26,6 +26,7 @@ from test_firmware import (
     Link,
     make_config,
     moved,
+    segs,
     send_segments,
     wait_moving,
     wait_sim,
@@ -249,7 +250,7 @@ def test_host_vanishes_mid_move(board: SimavrBoard, link: Link) -> None:
     board.isr_reset()
     back_and_forth = [([650, 0, 0, 0, 0, 0], 65_000, SegFlags.CHAIN)]
     back_and_forth.append(([-650, 0, 0, 0, 0, 0], 65_000, SegFlags.CHAIN))
-    link.stream(*_segs(back_and_forth * 31 + [([0] * 6, 1000, 0)]))
+    link.stream(*segs(back_and_forth * 31 + [([0] * 6, 1000, 0)]))
     link.close()
     wait_sim(board, 1.6)
     m = board.isr_stats()["steps"]
@@ -261,14 +262,6 @@ def test_host_vanishes_mid_move(board: SimavrBoard, link: Link) -> None:
     assert st.status.state == State.HALTED and st.status.halt_code == Code.WATCHDOG
     assert st.status.flags & StatusFlags.HOMED
     lk.close()
-
-
-def _segs(rows: list[tuple[list[int], int, int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    return (
-        np.array([r[0] for r in rows], dtype=np.int64),
-        np.array([r[1] for r in rows], dtype=np.int64),
-        np.array([r[2] for r in rows], dtype=np.int64),
-    )
 
 
 # --------------------------------------------------------------------------------------------
