@@ -234,12 +234,16 @@ def _directions(
         findings += D.run_direction_check(machine, model, _asker(answers, interactive))
     except AracmmError as exc:
         leave_clear(arm)
+        # a move toward a limit switch that reads active is refused: the switch check says why
+        limit = isinstance(exc, E.LimitActiveError)
         findings.append(
             D.Finding(
                 "directions",
-                "fail",
-                f"the check stopped: {exc}",
-                "fix what the message says, then run aracmm doctor again",
+                "info" if limit else "fail",
+                f"{'not run' if limit else 'the check stopped'}: {exc}",
+                "fix the limit switch failure first"
+                if limit
+                else "fix what the message says, then run aracmm doctor again",
             )
         )
     return declared
