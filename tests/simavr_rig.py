@@ -29,8 +29,14 @@ from types import TracebackType
 
 ROOT = Path(__file__).resolve().parent.parent
 FIRMWARE_DIR = ROOT / "firmware"
-ELF = FIRMWARE_DIR / "build-mega" / "aracmm_mega.elf"
+#: the firmware image; $ARACMM_FIRMWARE_ELF runs the tests against another build (e.g. an
+#: older firmware, to see which conformance tests it fails)
+ELF = Path(os.environ.get("ARACMM_FIRMWARE_ELF") or FIRMWARE_DIR / "build-mega" / "aracmm_mega.elf")
 RIG = FIRMWARE_DIR / "rig" / "rig"
+#: the Arduino Mega 2560's stk500v2 bootloader as Debian's arduino-core-avr ships it
+STK500V2_HEX = Path(
+    "/usr/share/arduino/hardware/arduino/avr/bootloaders/stk500v2/stk500boot_v2_mega2560.hex"
+)
 SIM_HZ = 16_000_000
 
 _REQUIRED = {
@@ -80,6 +86,21 @@ def build(quiet: bool = True) -> Path:
     return ELF
 
 
+def build_rx_stall() -> Path:
+    """The test build whose main loop stops reading the receive ring while the rig's
+    ``rx_stall`` is on (``make -C firmware rxstall``). Returns its ELF."""
+    _build_once()
+    r = subprocess.run(
+        ["make", "-C", str(FIRMWARE_DIR), "rxstall"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    if r.returncode != 0:
+        raise RuntimeError(f"make rxstall failed:\n{r.stderr[-4000:]}")
+    return FIRMWARE_DIR / "build-rxstall" / "aracmm_mega.elf"
+
+
 _built: Path | None = None
 
 
@@ -104,6 +125,10 @@ class SimavrBoard:
     the host CPU allows, several times real time here); use it for host code whose timeouts
     assume real time. ``elf`` overrides the firmware image.
 
+    ``bootloader`` (an Intel HEX file, e.g. :data:`STK500V2_HEX`) puts the Mega's bootloader in
+    the boot section and starts there, as a real Mega after a reset; ``app=False`` leaves the
+    application flash erased (to flash it through the bootloader).
+
     ``home_switches=True`` installs a virtual limit switch on every joint at pin count 0 (the
     rig's start), active beyond it toward the joint's home end: ``count <= 0`` for joints that
     home to min, ``count >= 0`` for those in ``home_to_max`` (AR3: J3 and J6). A HOME then
@@ -119,12 +144,16 @@ class SimavrBoard:
         build_first: bool = True,
         home_switches: bool = False,
         home_to_max: tuple[bool, ...] = (False, False, True, False, False, True),
+        bootloader: Path | None = None,
+        app: bool = True,
     ) -> None:
         self.realtime = realtime
         self.home_switches = home_switches
         self.home_to_max = home_to_max
         self.elf = elf if elf is not None else ELF
         self.build_first = build_first
+        self.bootloader = bootloader
+        self.app = app
         self.port = ""
         self._proc: subprocess.Popen[str] | None = None
         self._buf = ""
@@ -145,9 +174,11 @@ class SimavrBoard:
     def start(self) -> None:
         if self.build_first:
             _build_once()
-        args = [str(RIG), str(self.elf)]
+        args = [str(RIG), str(self.elf) if self.app else "-"]
         if self.realtime:
             args.append("--realtime")
+        if self.bootloader is not None:
+            args += ["--bootloader", str(self.bootloader)]
         self._proc = subprocess.Popen(
             args,
             stdin=subprocess.PIPE,
@@ -296,3 +327,47 @@ class SimavrBoard:
 
     def enable_pin(self) -> int:
         return self._ints("enable?", "enable")[0]
+
+    def enable_high_cycle(self) -> int:
+        """The first AVR cycle at which the enable pin read high (0: never)."""
+        return self._ints("enable_high?", "enable_high")[0]
+
+    def at(self, joint: int, count: int, cmd: str) -> None:
+        """Run the control command ``cmd`` (no reply) at the step edge where joint ``joint``'s
+        pin count becomes ``count`` (e.g. ``"probe_glitch 16"``, ``"limit_glitch J2 80"``)."""
+        self.command(f"at J{joint} {count} {cmd}")
+
+    def probe_glitch(self, cycles: int) -> None:
+        """A noise pulse: the probe pin is high for ``cycles`` AVR cycles."""
+        self.command(f"probe_glitch {cycles}")
+
+    def estop_glitch(self, cycles: int) -> None:
+        """A noise pulse: the E-stop pin is high for ``cycles`` AVR cycles."""
+        self.command(f"estop_glitch {cycles}")
+
+    def last_intervals(self) -> list[int]:
+        """Per joint, the AVR cycles between its last two step pulses (its final step rate)."""
+        return self._ints("last_iv?", "last_iv")
+
+    def irq_stats(self) -> dict[int, tuple[int, int, int]]:
+        """Per interrupt vector that ran: ``(count, longest run, longest latency)`` in cycles
+        (run: entry to RETI; latency: the flag raised to the entry). Vectors of the 2560:
+        5 INT4, 12 WDT, 13 TIMER2_COMPA, 17 TIMER1_COMPA, 18 TIMER1_COMPB, 23 TIMER0_OVF,
+        25 USART0_RX, 26 USART0_UDRE."""
+        out: dict[int, tuple[int, int, int]] = {}
+        for item in self.command("irq?", "irq").split()[1:]:
+            v, n, run, lat = (int(x) for x in item.split(":"))
+            out[v] = (n, run, lat)
+        return out
+
+    def rx_stall(self, on: bool) -> None:
+        """Stall the firmware's reads of its receive ring (only a RIG_RX_STALL build, see
+        :func:`build_rx_stall`, honours it)."""
+        self.command(f"rx_stall {int(bool(on))}")
+
+    def irq_reset(self) -> None:
+        self.command("irq_reset")
+
+    def min_sp(self) -> int:
+        """The lowest stack pointer seen since the start (the stack's high-water mark)."""
+        return self._ints("sp?", "sp")[0]

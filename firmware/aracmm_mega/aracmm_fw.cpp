@@ -3,9 +3,12 @@
 // (Decoder, classify_seq, validate_segments, validate_config_part, bresenham_offsets).
 //
 // Interrupts (highest priority first):
-//   INT4          probe edge: latches the six step counters, masks the step timer, halts
+//   INT4          probe edge (both edges): latches the six step counters and pauses the step
+//                 timer; the contact is committed only if the input stays active for
+//                 probe_confirm_us (TIMER1_COMPB), otherwise discarded and the motion resumes
 //   TIMER2_COMPA  1 kHz: uptime, limit/E-stop/probe sampling and debouncing, watchdog
 //   TIMER1_COMPA  step generation (Timer1 free-running at 2 MHz, output compare scheduling)
+//   TIMER1_COMPB  the end of a probe confirmation window
 //   USART0_RX     receive ring; the STOP byte 0x18 halts here and is never stored
 //   USART0_UDRE   transmit ring
 // (TIMER0_OVF of the Arduino core also runs; its millis() is not used.)
@@ -15,6 +18,7 @@
 #include <avr/eeprom.h>
 #include <avr/interrupt.h>
 #include <avr/io.h>
+#include <avr/wdt.h>
 #include <string.h>
 #include <util/atomic.h>
 #include <util/crc16.h>
@@ -33,13 +37,49 @@
 #define LATE_REARM_COUNTS 4
 
 // ------------------------------------------------------------------------------------------
-// reset cause: MCUSR copied before anything else runs (.init3), then cleared
+// boot: the driver enable pin at its disabled level by the very first instructions (.init0,
+// before the C runtime sets up anything), then MCUSR copied and the watchdog stopped (.init3).
 
+extern "C" void fw_safe_pins(void) __attribute__((naked, used, section(".init0")));
+extern "C" void fw_safe_pins(void) {
+#if ENABLE_ACTIVE_HIGH
+  asm volatile("cbi %0, %1" ::"I"(_SFR_IO_ADDR(ENABLE_PORT)), "I"(ENABLE_BIT));
+#else
+  asm volatile("sbi %0, %1" ::"I"(_SFR_IO_ADDR(ENABLE_PORT)), "I"(ENABLE_BIT));
+#endif
+  asm volatile("sbi %0, %1" ::"I"(_SFR_IO_ADDR(ENABLE_DDR)), "I"(ENABLE_BIT));
+}
+
+// The reset cause. The Mega's stk500v2 bootloader clears MCUSR (and jumps straight to the
+// firmware after a watchdog reset), so the bits are reconstructed: MCUSR itself if it is not
+// zero (no bootloader, or one that keeps it); else a watchdog reset if the firmware's own
+// watchdog interrupt marked it just before the reset; else power-on if the .noinit magic is
+// not there (RAM content is lost without power); else an external reset (DTR, the button).
+#define NOINIT_MAGIC 0xA55Au
+#define WDT_MARK 0x5Au
 uint8_t mcusr_mirror __attribute__((section(".noinit")));
+uint16_t noinit_magic __attribute__((section(".noinit")));
+volatile uint8_t wdt_mark __attribute__((section(".noinit")));
 extern "C" void fw_get_mcusr(void) __attribute__((naked, used, section(".init3")));
 extern "C" void fw_get_mcusr(void) {
   mcusr_mirror = MCUSR;
   MCUSR = 0;
+  wdt_disable();
+}
+
+static uint8_t reset_cause_get(void) {
+  uint8_t c = mcusr_mirror & 0x1F;
+  if (!c) {
+    if (noinit_magic != NOINIT_MAGIC)
+      c = _BV(PORF);
+    else if (wdt_mark == WDT_MARK)
+      c = _BV(WDRF);
+    else
+      c = _BV(EXTRF);
+  }
+  noinit_magic = NOINIT_MAGIC;
+  wdt_mark = 0;
+  return c;
 }
 
 // ------------------------------------------------------------------------------------------
@@ -54,7 +94,7 @@ struct Seg {
   uint8_t movemask;       // bit j: joint j moves
   uint8_t dirlevel;       // direction pin levels for the moving joints
   uint8_t flags;          // PROBE, CHAIN
-};
+};  // 24 bytes: a slot's address is a shift
 
 static Seg queue[QUEUE_SIZE];
 static volatile uint16_t next_index;  // index the next queued segment must carry (main writes)
@@ -64,14 +104,17 @@ static volatile uint16_t done;        // segments retired = index of the active 
 // shared state
 
 static volatile uint8_t state = S_IDLE;
-// Absolute step counters, split so the step ISR only increments 16-bit counts: the position
-// of joint j is pos_base[j] + cnt[j] (or - cnt[j] if bit j of cnt_neg is set). The counts
-// are folded into the base when a segment starts or a homing joint changes direction.
+// Absolute step counters, split so the step ISR only counts in 16 bits: the position of joint
+// j is pos_base[j] + cnt[j]; cnt_neg bit j is the direction joint j steps in (set: -1 per
+// step). The main loop folds a count into its base once it exceeds FOLD_AT (every ms; at the
+// 65,000 steps/s bench cap a count needs 0.5 s to reach the 16-bit limit, and the hardware
+// watchdog resets a main loop stuck that long), so a segment start never has to.
+#define FOLD_AT 4096
 static int32_t pos_base[N_JOINTS];
-static uint16_t cnt[N_JOINTS];
+static int16_t cnt[N_JOINTS];
 static uint8_t cnt_neg;
-static uint16_t latched_cnt[N_JOINTS];  // cnt at a probe latch (pos_base is frozen then)
-static uint8_t latched_neg;
+static int16_t latched_cnt[N_JOINTS];  // cnt and pos_base at a probe latch
+static int32_t latched_base[N_JOINTS];
 static int32_t planned[N_JOINTS];           // position at the end of the queue (main)
 static int32_t stop_pos[N_JOINTS];          // position at the last non-probe halt
 static volatile uint8_t referenced;         // joint mask
@@ -92,13 +135,33 @@ static uint16_t cur_acc[N_JOINTS];
 static uint16_t cur_n, cur_ticks, cur_r, cur_racc;
 static uint32_t cur_q;
 static volatile uint8_t cur_flags;
+static volatile uint8_t cur_toward;  // the active segment's joints moving toward their switch
 
 // halt request (ISRs and main), completed by the main loop (finish_halt)
 static volatile uint8_t halt_flag, halt_req_code, halt_req_detail;
 static volatile uint16_t halt_req_index;
+static volatile uint8_t halt_req_seg;  // the halt stopped segment motion (steps may be lost)
+static uint8_t refs_lost;              // joints whose reference the last halt cleared
 static uint8_t halt_code, halt_detail;
 static uint16_t halt_index;
 static uint8_t event_pending;  // T_PROBE / T_ALARM event to send after the current reply
+
+// probe confirmation (INT4 edge -> TIMER1_COMPB)
+static volatile uint8_t probe_pend;       // an edge latched, waiting for the confirmation
+static volatile uint8_t probe_pend_code;  // the code it commits
+static volatile uint16_t probe_pend_index;
+static volatile uint16_t probe_discards;  // edges discarded (glitches), saturating
+static volatile uint16_t cfg_confirm_counts = 60;  // Timer1 counts (0.5 us); 0 = no filter
+
+// decelerating stops (STOP byte, WATCHDOG): requested by an ISR, run by the main loop
+static volatile uint8_t decel_req;         // code of a requested decelerating stop
+static volatile uint8_t decel_on;          // a decelerating stop is running
+static volatile uint16_t dscale = 256;     // step interval scale (Q8) while decelerating
+static volatile uint32_t dextra;           // = (dscale - 256) / 256 x the segment's tick (counts)
+static volatile uint16_t decel_ms;         // ms since the request (1 kHz ISR)
+static uint16_t decel_t_ms;                // ramp length and stop time (main)
+static uint16_t decel_stop_ms;
+static uint16_t cfg_stop_ms = 100;         // ramp time from max_rate to 0; 0 = abrupt stops
 
 // probe record
 static uint8_t probe_result, probe_count;
@@ -118,6 +181,7 @@ static uint32_t cfg_travel[N_JOINTS];
 static uint8_t cfg_jflags[N_JOINTS];
 static uint8_t cfg_dir_invert;    // mask of INVERT_DIR joints
 static uint8_t cfg_limit_invert;  // mask of LIMIT_ACTIVE_LOW joints
+static uint8_t cfg_home_max;      // mask of HOME_TO_MAX joints (switch at the positive end)
 static volatile uint8_t cfg_gflags;
 static volatile uint8_t cfg_debounce = 3;
 static volatile uint16_t cfg_watchdog_ms;
@@ -129,6 +193,7 @@ static volatile uint32_t uptime_ms;
 static volatile uint8_t ms_tick;      // set every ms for the main loop
 static volatile uint8_t lim_db;       // debounced active limit inputs
 static uint8_t lim_cnt[N_JOINTS];
+static uint8_t lim_counting;  // joints whose lim_cnt is not 0
 static int32_t lim_first_pos[N_JOINTS];
 static volatile int32_t lim_conf_pos[N_JOINTS];  // position at the first confirming sample
 static volatile uint8_t probe_quiet_ms;          // ms the probe input has been inactive
@@ -227,7 +292,7 @@ static uint8_t queue_free(void) {
 }
 // position of joint j (interrupts off, or in an ISR)
 static inline __attribute__((always_inline)) int32_t pos_get(uint8_t j) {
-  return (cnt_neg & (1 << j)) ? pos_base[j] - cnt[j] : pos_base[j] + cnt[j];
+  return pos_base[j] + cnt[j];
 }
 // fold the count of joint j into its base (interrupts off, or in an ISR)
 static inline __attribute__((always_inline)) void pos_fold(uint8_t j) {
@@ -247,7 +312,7 @@ static void read_pos(int32_t *out) {
 }
 
 static void drivers_set(uint8_t on) {
-  uint8_t high = (cfg_gflags & GF_ENABLE_ACTIVE_HIGH) ? on : !on;
+  uint8_t high = ENABLE_ACTIVE_HIGH ? on : !on;
   if (high)
     ENABLE_PORT |= _BV(ENABLE_BIT);
   else
@@ -263,8 +328,10 @@ static inline __attribute__((always_inline)) void isr_halt(uint8_t code, uint8_t
     if (halt_flag) return;
     if (state == S_HALTED) return;
   }
-  TIMSK1 &= ~_BV(OCIE1A);
+  halt_req_seg = stepping && mode == MODE_SEG;
+  TIMSK1 &= ~(_BV(OCIE1A) | _BV(OCIE1B));
   stepping = 0;
+  probe_pend = 0;
   STEP_PORT &= ~STEP_MASK;
   halt_req_code = code;
   halt_req_detail = detail;
@@ -272,9 +339,21 @@ static inline __attribute__((always_inline)) void isr_halt(uint8_t code, uint8_t
   halt_flag = 1;
 }
 
+// A stop that is not an emergency (the STOP byte, WATCHDOG): while segments run, the main loop
+// decelerates first (decel_poll); otherwise (homing at its start/stop rates, IDLE) at once.
+static inline __attribute__((always_inline)) void isr_stop(uint8_t code) {
+  if (halt_flag || state == S_HALTED || decel_req) return;
+  if (cfg_stop_ms && mode == MODE_SEG && stepping) {
+    decel_ms = 0;
+    decel_req = code;
+    return;
+  }
+  isr_halt(code, 0);
+}
+
 static inline __attribute__((always_inline)) void latch_now(void) {
-  for (uint8_t j = 0; j < N_JOINTS; j++) latched_cnt[j] = cnt[j];
-  latched_neg = cnt_neg;
+  for (uint8_t j = 0; j < N_JOINTS; j++) latched_cnt[j] = cnt[j];  // the instant that counts
+  memcpy(latched_base, pos_base, sizeof pos_base);
 }
 
 static inline __attribute__((always_inline)) void stop_timer(void) {
@@ -312,6 +391,11 @@ static inline __attribute__((always_inline)) uint32_t next_interval(void) {
   return iv;
 }
 
+// Unrolled per joint (constant indices and masks: no variable shifts, direct addresses).
+#define LOADJ(j)         \
+  cur_ad[j] = s->ad[j]; \
+  cur_acc[j] = half;
+
 // Make segment s current. Returns its first tick interval, or 0 if it halted instead.
 static inline __attribute__((always_inline)) uint32_t seg_load(const Seg *s) {
   if ((s->flags & SEG_PROBE) && probe_active()) {
@@ -320,7 +404,6 @@ static inline __attribute__((always_inline)) uint32_t seg_load(const Seg *s) {
     return 0;
   }
   DIR_PORT = (DIR_PORT & ~s->movemask) | s->dirlevel;
-  for (uint8_t j = 0; j < N_JOINTS; j++) pos_fold(j);
   cnt_neg = s->dirneg;
   uint16_t n = s->n;
   cur_n = n;
@@ -329,11 +412,9 @@ static inline __attribute__((always_inline)) uint32_t seg_load(const Seg *s) {
   cur_r = s->r;
   cur_racc = 0;
   cur_flags = s->flags;
+  cur_toward = s->movemask & (uint8_t)(s->dirneg ^ cfg_home_max);
   uint16_t half = n >> 1;
-  for (uint8_t j = 0; j < N_JOINTS; j++) {
-    cur_ad[j] = s->ad[j];
-    cur_acc[j] = half;
-  }
+  LOADJ(0) LOADJ(1) LOADJ(2) LOADJ(3) LOADJ(4) LOADJ(5)
   return next_interval();
 }
 
@@ -350,7 +431,7 @@ static inline __attribute__((always_inline)) uint32_t seg_end(void) {
   done = done + 1;
   if (!nx) {
     if (fl & SEG_CHAIN) {
-      isr_halt(C_QUEUE_UNDERRUN, 0);
+      isr_halt(decel_req ? decel_req : C_QUEUE_UNDERRUN, 0);
       return 0;
     }
     stop_timer();
@@ -378,8 +459,9 @@ static inline __attribute__((always_inline)) void pulse_end(uint16_t t0) {
     }                                   \
     cur_acc[j] = a;                     \
   }
-#define POS(j) \
-  if (bits & (1 << j)) cnt[j]++;
+#define POS(j)                    \
+  if (up & (1 << j)) cnt[j]++;     \
+  else if (dn & (1 << j)) cnt[j]--;
 
 static inline __attribute__((always_inline)) void seg_tick(void) {
   uint8_t bits = 0;
@@ -388,6 +470,7 @@ static inline __attribute__((always_inline)) void seg_tick(void) {
   if (bits) {
     STEP_PORT |= bits;
     uint16_t t0 = TCNT1;
+    uint8_t dn = bits & cnt_neg, up = bits & ~cnt_neg;
     POS(0) POS(1) POS(2) POS(3) POS(4) POS(5)
     pulse_end(t0);
   }
@@ -396,37 +479,41 @@ static inline __attribute__((always_inline)) void seg_tick(void) {
     iv = next_interval();
   else
     iv = seg_end();
-  if (iv) schedule(iv);
+  if (!iv) return;
+  schedule(iv + dextra);  // dextra: a decelerating stop's stretch (0 otherwise)
 }
+
+// One homing joint's DDA tick and its step (unrolled: constant masks, direct addresses).
+#define HACC(j)                                \
+  {                                            \
+    uint16_t r = hrate[j];                     \
+    if (r) {                                   \
+      if (harm & (1 << j)) {                   \
+        harm &= (uint8_t)~(1 << j);            \
+      } else {                                 \
+        uint16_t a = hacc[j] + r;              \
+        if (a >= HOME_TICK_HZ) {               \
+          a -= HOME_TICK_HZ;                   \
+          bits |= (1 << j);                    \
+        }                                      \
+        hacc[j] = a;                           \
+      }                                        \
+    }                                          \
+  }
+#define HSTEP(j)                                   \
+  if (bits & (1 << j)) {                           \
+    cnt[j] += (cnt_neg & (1 << j)) ? -1 : 1;       \
+    hmoved[j]++;                                   \
+    if (--hleft[j] == 0) hrate[j] = 0;             \
+  }
 
 static inline __attribute__((always_inline)) void home_tick(void) {
   uint8_t bits = 0;
-  for (uint8_t j = 0; j < N_JOINTS; j++) {
-    uint16_t r = hrate[j];
-    if (!r) continue;
-    uint8_t m = (uint8_t)(1 << j);
-    if (harm & m) {
-      harm &= ~m;
-      continue;
-    }
-    uint16_t a = hacc[j] + r;
-    if (a >= HOME_TICK_HZ) {
-      a -= HOME_TICK_HZ;
-      bits |= m;
-    }
-    hacc[j] = a;
-  }
+  HACC(0) HACC(1) HACC(2) HACC(3) HACC(4) HACC(5)
   if (bits) {
     STEP_PORT |= bits;
     uint16_t t0 = TCNT1;
-    for (uint8_t j = 0; j < N_JOINTS; j++) {
-      uint8_t m = (uint8_t)(1 << j);
-      if (bits & m) {
-        if (++cnt[j] == 0x8000) pos_fold(j);  // keep the 16-bit count small
-        hmoved[j]++;
-        if (--hleft[j] == 0) hrate[j] = 0;
-      }
-    }
+    HSTEP(0) HSTEP(1) HSTEP(2) HSTEP(3) HSTEP(4) HSTEP(5)
     pulse_end(t0);
   }
   schedule(HOME_TICK_COUNTS);
@@ -476,8 +563,32 @@ static void seg_kick(void) {
 // ------------------------------------------------------------------------------------------
 // the probe (section 9): external interrupt INT4
 
+// A latched edge that did not last: forget it, resume the paused step timer.
+static inline __attribute__((always_inline)) void probe_discard(void) {
+  probe_pend = 0;
+  TIMSK1 &= ~_BV(OCIE1B);
+  probe_discards = sat_inc(probe_discards);
+  DIAG_PORT &= ~_BV(DIAG_LATCH_BIT);
+  if (stepping && !halt_flag) TIMSK1 |= _BV(OCIE1A);  // a tick due meanwhile fires at once
+}
+
+static inline __attribute__((always_inline)) void probe_commit(void) {
+  uint16_t idx = probe_pend_index;
+  uint8_t had = halt_flag;
+  probe_pend = 0;
+  isr_halt(probe_pend_code, 0);
+  if (!had && halt_flag) halt_req_index = idx;  // the segment of the edge
+}
+
+// Any change of the probe input. An active edge while stepping latches the counts and pauses
+// the step timer (no pulse after the latch); the contact is committed when the input is still
+// active probe_confirm_us later (TIMER1_COMPB), and discarded if it goes inactive first.
 ISR(INT4_vect) {
-  if (!stepping) return;  // edges while IDLE or HALTED are ignored
+  if (!probe_active()) {
+    if (probe_pend) probe_discard();
+    return;
+  }
+  if (!stepping || probe_pend) return;  // edges while IDLE or HALTED are ignored
   uint8_t code;
   if (mode == MODE_SEG && (cur_flags & SEG_PROBE))
     code = C_PROBE_CONTACT;
@@ -488,16 +599,32 @@ ISR(INT4_vect) {
   TIMSK1 &= ~_BV(OCIE1A);  // no pulse after the latch
   latch_now();
   DIAG_PORT |= _BV(DIAG_LATCH_BIT);
-  isr_halt(code, 0);
+  probe_pend_code = code;
+  probe_pend_index = done;
+  probe_pend = 1;
+  uint16_t c = cfg_confirm_counts;
+  if (!c) {
+    probe_commit();
+    return;
+  }
+  OCR1B = TCNT1 + c;
+  TIFR1 = _BV(OCF1B);
+  TIMSK1 |= _BV(OCIE1B);
+}
+
+ISR(TIMER1_COMPB_vect) {
+  TIMSK1 &= ~_BV(OCIE1B);
+  if (!probe_pend) return;
+  if (probe_active())
+    probe_commit();
+  else
+    probe_discard();
 }
 
 static void probe_edge_config(void) {
-  // INT4: rising edge if the probe is active high, falling edge if active low
+  // INT4 on any logical change (ISC4 = 01): the active edge latches, the inactive one discards
   EIMSK &= ~_BV(INT4);
-  if (cfg_gflags & GF_PROBE_ACTIVE_LOW)
-    EICRB = (EICRB & ~(_BV(ISC41) | _BV(ISC40))) | _BV(ISC41);
-  else
-    EICRB |= _BV(ISC41) | _BV(ISC40);
+  EICRB = (EICRB & ~(_BV(ISC41) | _BV(ISC40))) | _BV(ISC40);
   EIFR = _BV(INTF4);
   EIMSK |= _BV(INT4);
 }
@@ -510,32 +637,40 @@ ISR(TIMER2_COMPA_vect) {
   ms_tick = 1;
   uint8_t raw = (LIMIT_PIN ^ cfg_limit_invert) & LIMIT_MASK;
   uint8_t db = lim_db, became_active = 0, became_inactive = 0;
-  uint8_t deb = cfg_debounce;
-  for (uint8_t j = 0; j < N_JOINTS; j++) {
-    uint8_t m = (uint8_t)(1 << j);
-    if ((raw ^ db) & m) {
-      if (lim_cnt[j] == 0) lim_first_pos[j] = pos_get(j);
-      if (++lim_cnt[j] >= deb) {
-        lim_cnt[j] = 0;
-        db ^= m;
-        if (db & m) {
-          became_active |= m;
-          lim_conf_pos[j] = lim_first_pos[j];
+  uint8_t diff = raw ^ db;
+  if (diff | lim_counting) {  // most milliseconds: no switch changing, nothing to do
+    uint8_t deb = cfg_debounce, counting = 0, m = 1;
+    for (uint8_t j = 0; j < N_JOINTS; j++, m <<= 1) {
+      if (diff & m) {
+        if (lim_cnt[j] == 0)
+          lim_first_pos[j] = pos_base[j] + cnt[j];
+        if (++lim_cnt[j] >= deb) {
+          lim_cnt[j] = 0;
+          db ^= m;
+          if (db & m) {
+            became_active |= m;
+            lim_conf_pos[j] = lim_first_pos[j];
+          } else {
+            became_inactive |= m;
+          }
         } else {
-          became_inactive |= m;
+          counting |= m;
         }
+      } else {
+        lim_cnt[j] = 0;
       }
-    } else {
-      lim_cnt[j] = 0;
     }
+    lim_counting = counting;
+    lim_db = db;
   }
-  lim_db = db;
-  if (became_active) {
-    if (state == S_RUNNING) {
-      uint8_t j = 0;
-      while (!(became_active & (1 << j))) j++;
-      isr_halt(C_LIMIT_HIT, j);
-    } else if (mode == MODE_HOME) {
+  // while RUNNING: a switch that becomes active, or an active one the segment moves toward
+  uint8_t hit = state == S_RUNNING ? (uint8_t)(became_active | (db & cur_toward)) : 0;
+  if (hit) {
+    uint8_t j = 0;
+    while (!(hit & (1 << j))) j++;
+    isr_halt(C_LIMIT_HIT, j);
+  } else if (became_active) {
+    if (mode == MODE_HOME) {
       uint8_t stop = became_active & hstop_active;
       for (uint8_t j = 0; j < N_JOINTS; j++)
         if (stop & (1 << j)) hrate[j] = 0;
@@ -563,8 +698,15 @@ ISR(TIMER2_COMPA_vect) {
   }
   if (cfg_watchdog_ms && (state == S_RUNNING || state == S_HOMING) &&
       (uptime_ms - last_frame_ms) >= cfg_watchdog_ms)
-    isr_halt(C_WATCHDOG, 0);
+    isr_stop(C_WATCHDOG);
+  if (decel_req) {  // a decelerating stop that overruns its ramp (main loop stuck) ends now
+    if (++decel_ms > cfg_stop_ms + 50u || !decel_ms) isr_halt(decel_req, 0);
+  }
 }
+
+// The hardware watchdog's first timeout (interrupt-and-reset mode): mark the reset to come, so
+// that the next boot reports WDRF (the bootloader clears MCUSR).
+ISR(WDT_vect) { wdt_mark = WDT_MARK; }
 
 // ------------------------------------------------------------------------------------------
 // USART0
@@ -576,8 +718,8 @@ ISR(USART0_RX_vect) {
     rx_overflows = sat_inc(rx_overflows);
     rx_overflow_flag = 1;
   }
-  if (b == B_STOP) {  // out of band (11.3): halt at once, never stored, never counted
-    if (state != S_HALTED) isr_halt(C_STOPPED, 0);
+  if (b == B_STOP) {  // out of band (11.3): stop, never stored, never counted
+    if (state != S_HALTED) isr_stop(C_STOPPED);
     return;
   }
   uint16_t h = rx_head;
@@ -600,7 +742,8 @@ ISR(USART0_UDRE_vect) {
 }
 
 static void tx_put(uint8_t b) {
-  while (tx_used == 0xFF) {
+  while (tx_used == 0xFF) {  // at most 22 ms on a real UART (simavr's may pause for its pty)
+    wdt_reset();
   }
   ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
     tx_buf[tx_head++] = b;
@@ -720,13 +863,20 @@ static void send_halt_event(void) {
 
 // Complete a requested halt: flush, record, event (sent by the main loop after any reply).
 static void finish_halt(void) {
-  uint8_t code, detail;
-  uint16_t index;
+  uint8_t code, detail, seg;
+  uint16_t index, sc;
   uint8_t was_halted = state == S_HALTED;  // only an E-stop halts a HALTED board again
   ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
     code = halt_req_code;
     detail = halt_req_detail;
     index = halt_req_index;
+    seg = halt_req_seg;
+    sc = dscale;
+    halt_req_seg = 0;
+    decel_req = 0;
+    decel_on = 0;
+    dscale = 256;
+    dextra = 0;
     halt_flag = 0;
     stop_timer();
     mode = MODE_NONE;
@@ -745,13 +895,23 @@ static void finish_halt(void) {
     drivers_set(0);
     referenced = 0;
   }
+  // An abrupt stop while a joint stepped faster than its home_fast_rate (the rate homing starts
+  // and stops at without a ramp) may have lost steps: that joint's reference is cleared.
+  refs_lost = 0;
+  if (seg) {
+    float per = (float)cur_q * cur_n + cur_r;  // segment time in counts (the 2 MHz timer)
+    float k = (float)TIMER_HZ * 256.0f / (per * (float)sc);
+    for (uint8_t j = 0; j < N_JOINTS; j++)
+      if ((float)cur_ad[j] * k > (float)cfg_fast[j]) refs_lost |= (uint8_t)(1 << j);
+    refs_lost &= referenced;
+    referenced &= ~refs_lost;
+  }
   if (code >= C_PROBE_CONTACT && code <= C_PROBE_UNEXPECTED) {
     probe_result = code;
     probe_count++;
     probe_index = index;
-    for (uint8_t j = 0; j < N_JOINTS; j++)  // pos_base has not changed since the latch
-      probe_steps[j] = (latched_neg & (1 << j)) ? pos_base[j] - latched_cnt[j]
-                                                : pos_base[j] + latched_cnt[j];
+    for (uint8_t j = 0; j < N_JOINTS; j++)  // the counts and base at the latch
+      probe_steps[j] = latched_base[j] + latched_cnt[j];
     event_pending = T_PROBE;
   } else {
     read_pos(stop_pos);
@@ -778,8 +938,10 @@ static uint16_t validate_config_part(uint8_t part, const uint8_t *d) {
   if (part >= N_CONFIG_PARTS) return (C_BAD_ARGUMENT << 8) | 0;
   if (part == N_JOINTS) {
     if (d[0] & GF_RESERVED) return (C_BAD_ARGUMENT << 8) | 1;
+    // the enable polarity is a build setting (pins.h): the flag must agree with it
+    if (!(d[0] & GF_ENABLE_ACTIVE_HIGH) != !ENABLE_ACTIVE_HIGH) return (C_BAD_ARGUMENT << 8) | 1;
     if (d[1] < 1 || d[1] > 50) return (C_BAD_ARGUMENT << 8) | 2;
-    for (uint8_t k = 5; k < CONFIG_PART_SIZE; k++)
+    for (uint8_t k = 8; k < CONFIG_PART_SIZE; k++)
       if (d[k]) return (C_BAD_ARGUMENT << 8) | (uint8_t)(1 + k);
     return 0;
   }
@@ -804,6 +966,8 @@ static void apply_part(uint8_t part) {
       cfg_debounce = d[1];
       cfg_watchdog_ms = rd16(d + 2);
       cfg_rearm_ms = d[4];
+      cfg_confirm_counts = 2u * d[5];
+      cfg_stop_ms = rd16(d + 6);
     }
     drivers_set(enabled);  // the enable pin's polarity may have changed (motors are off)
     probe_edge_config();
@@ -822,6 +986,10 @@ static void apply_part(uint8_t part) {
     cfg_dir_invert |= m;
   else
     cfg_dir_invert &= ~m;
+  if (d[20] & JF_HOME_TO_MAX)
+    cfg_home_max |= m;
+  else
+    cfg_home_max &= ~m;
   ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
     if (d[20] & JF_LIMIT_ACTIVE_LOW)
       cfg_limit_invert |= m;
@@ -1137,7 +1305,7 @@ static uint16_t cmd_segments(const uint8_t *p, uint8_t len) {
   uint8_t n = (len - 2) / 15;
   if (!configured) return RES(C_NOT_CONFIGURED, 0);
   uint8_t st = state;
-  if (st == S_HALTED || halt_flag) return RES(C_HALTED, 0);
+  if (st == S_HALTED || halt_flag || decel_req) return RES(C_HALTED, 0);  // stopping: refused
   if (st == S_HOMING) return RES(C_BAD_STATE, st);
   if (!enabled) return RES(C_MOTORS_DISABLED, 0);
   if (referenced != 0x3F) return RES(C_NOT_HOMED, ~referenced & 0x3F);
@@ -1160,6 +1328,12 @@ static uint16_t cmd_segments(const uint8_t *p, uint8_t len) {
     for (uint8_t j = 0; j < N_JOINTS; j++) {
       int32_t e = pl[j] + (int16_t)rd16(rec + 2 * j);
       if (e < 0 || e > cfg_max_steps[j]) return RES(C_SOFT_LIMIT, (k << 4) | j);
+    }
+    uint8_t act = lim_db;
+    for (uint8_t j = 0; j < N_JOINTS; j++) {  // toward an active limit switch
+      int16_t d = (int16_t)rd16(rec + 2 * j);
+      uint8_t m = (uint8_t)(1 << j);
+      if ((act & m) && d && ((d > 0) == !!(cfg_home_max & m))) return RES(C_LIMIT_ACTIVE, (k << 4) | j);
     }
     for (uint8_t j = 0; j < N_JOINTS; j++) pl[j] += (int16_t)rd16(rec + 2 * j);
   }
@@ -1347,7 +1521,7 @@ static void parse_byte(uint8_t b) {
 
 void fw_setup(void) {
   cli();
-  reset_cause = mcusr_mirror & 0x1F;
+  reset_cause = reset_cause_get();
   // outputs
   STEP_PORT &= ~STEP_MASK;
   STEP_DDR |= STEP_MASK;
@@ -1380,10 +1554,17 @@ void fw_setup(void) {
   UBRR0L = 16;
   UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
   UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
+  // drop what the bootloader left unread (avrdude's last bytes); this read of UCSR0A is also
+  // what lets simavr's USART ask its pty for input again after the bootloader
+  while (UCSR0A & _BV(RXC0)) (void)UDR0;
   probe_edge_config();
   // boot id: EEPROM counter
   boot_id = eeprom_read_word((const uint16_t *)0) + 1;
   eeprom_update_word((uint16_t *)0, boot_id);
+  // the hardware watchdog: 250 ms, interrupt then reset (the main loop feeds it every pass)
+  wdt_reset();
+  WDTCSR = _BV(WDCE) | _BV(WDE);
+  WDTCSR = _BV(WDIE) | _BV(WDE) | _BV(WDP2);
   sei();
   put_status(ob);
   ob[8] = PROTOCOL_VERSION;
@@ -1392,10 +1573,76 @@ void fw_setup(void) {
   send_event(T_BOOT, 12);
 }
 
+// A requested decelerating stop (isr_stop): the step intervals are stretched by dscale so that
+// every joint slows down linearly, reaching 0 after stop_ms x (its rate / its max_rate) at the
+// latest; the halt completes as soon as each joint is at or below its home_fast_rate (a rate it
+// can stop from at once), or when the queue runs out.
+static void decel_poll(void) {
+  uint8_t code = decel_req;
+  if (!code || halt_flag) return;
+  if (state != S_RUNNING) {  // the queue ran out (a planned stop): nothing left to slow down
+    main_halt(code, 0);
+    return;
+  }
+  uint16_t t;
+  ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { t = decel_ms; }
+  if (!decel_on) {
+    uint16_t ad[N_JOINTS];
+    float per;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+      memcpy(ad, cur_ad, sizeof ad);
+      per = ((float)cur_q * cur_n + cur_r) / (float)TIMER_HZ;  // seconds
+    }
+    float tr = 0.0f, fstop = 1.0f;
+    for (uint8_t j = 0; j < N_JOINTS; j++) {
+      if (!ad[j]) continue;
+      float v = (float)ad[j] / per;
+      float r = v / (float)cfg_max_rate[j];
+      if (r > tr) tr = r;
+      float f = (float)cfg_fast[j] / v;
+      if (f < fstop) fstop = f;
+    }
+    if (fstop >= 1.0f) {  // slow enough already
+      main_halt(code, 0);
+      return;
+    }
+    decel_t_ms = (uint16_t)((float)cfg_stop_ms * tr) + 1;
+    // the halt comes at the first ms past the time the slowest-to-stop joint is at 90 % of its
+    // home_fast_rate (the scale in force until then is the previous ms's: a margin)
+    decel_stop_ms = (uint16_t)((float)decel_t_ms * (1.0f - 0.9f * fstop)) + 1;
+    if (decel_stop_ms >= decel_t_ms) decel_stop_ms = decel_t_ms - 1;
+    decel_on = 1;
+  }
+  if (t >= decel_stop_ms) {
+    main_halt(code, 0);
+    return;
+  }
+  uint32_t sc = (256UL * decel_t_ms) / (uint16_t)(decel_t_ms - t);
+  if (sc > 0xFFFF) sc = 0xFFFF;
+  uint32_t q;
+  ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { q = cur_q; }
+  uint32_t ex = q < 0x10000UL ? (q * (sc - 256)) >> 8 : 0;  // the stretch of one tick
+  ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+    dscale = (uint16_t)sc;
+    dextra = ex;
+  }
+}
+
 void fw_loop(void) {
   for (;;) {
+    wdt_reset();
+    if (wdt_mark) {  // the watchdog interrupt fired but the loop recovered: re-arm it
+      wdt_mark = 0;
+      WDTCSR |= _BV(WDIE);
+    }
     // bytes from the receive ring, at most one frame's worth per pass
+#ifdef RIG_RX_STALL
+    // test builds only (firmware/Makefile rxstall): the simavr rig's rx_stall holds PF0 high
+    // to stall these reads, so that the receive ring overflows for real
+    for (uint8_t k = 0; k < ((PINF & 1) ? 0 : 80); k++) {
+#else
     for (uint8_t k = 0; k < 80; k++) {
+#endif
       uint16_t h;
       ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { h = rx_head; }
       uint16_t t = rx_tail;
@@ -1413,8 +1660,14 @@ void fw_loop(void) {
       ran_empty = 0;
       send_progress();
     }
+    if (decel_req) decel_poll();
     if (ms_tick) {
       ms_tick = 0;
+      for (uint8_t j = 0; j < N_JOINTS; j++) {  // keep the 16-bit counts small (FOLD_AT)
+        int16_t c;
+        ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { c = cnt[j]; }
+        if (c > FOLD_AT || c < -FOLD_AT) ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { pos_fold(j); }
+      }
       home_poll();
       if (state == S_RUNNING && get_done() != last_sent_done && tx_used < TX_RING - 32 &&
           (uint32_t)(uptime() - last_tx_ms) >= 10)

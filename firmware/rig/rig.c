@@ -2,7 +2,8 @@
  * exposes UART0 as a pseudo-terminal (simavr's uart_pty part), counts each joint's steps on its
  * step and direction pins and drives the probe, limit and E-stop inputs.
  *
- * Usage: rig FIRMWARE.elf [--realtime]
+ * Usage: rig FIRMWARE.elf|- [--realtime] [--no-wait] [--bootloader HEX]  ("-": erased application
+ * flash; --bootloader: the HEX in the boot section, started by the reset vector)
  *
  * Control channel: line-based text on stdin/stdout, one reply line per command (every reply line
  * starts with "ok", "err" or the queried name). See docs/firmware.md for the full list. The first
@@ -31,6 +32,8 @@
 #include <simavr/sim_avr.h>
 #include <simavr/sim_cycle_timers.h>
 #include <simavr/sim_elf.h>
+#include <simavr/sim_hex.h>
+#include <simavr/sim_interrupts.h>
 #include <simavr/sim_irq.h>
 #include <simavr/parts/uart_pty.h>
 
@@ -64,6 +67,54 @@ static int vs_mode[NJ];
 static int64_t vs_at[NJ];
 
 static int go; /* the simulation has been started */
+static int quiet; /* a triggered command (no reply line) */
+
+/* "at J COUNT CMD": run the control command CMD (silently) at the step edge where joint J's
+ * pin count becomes COUNT */
+#define N_AT 32
+static struct {
+  int used, joint;
+  int64_t count;
+  char cmd[64];
+} at_tab[N_AT];
+static uint64_t last_iv[NJ];  /* the last interval between two step edges of each joint */
+static uint64_t prev_rise[NJ];
+static uint16_t min_sp = 0xFFFF;
+static uint64_t enable_high_cycle; /* first cycle with the enable pin high (0: never) */
+static int command(char *line);
+
+/* Interrupt statistics per vector (simavr's pending/running IRQs): how often it ran, its
+ * longest run (entry to RETI) and its longest latency (raised to entry), in cycles. */
+#define N_VEC 57
+static struct {
+  uint64_t n, max_run, max_lat, t_pend, t_run;
+  int pend;
+} vs[N_VEC];
+static void vec_pending_cb(struct avr_irq_t *irq, uint32_t value, void *param) {
+  (void)irq;
+  int v = (int)(intptr_t)param;
+  if (value && !vs[v].pend) {
+    vs[v].pend = 1;
+    vs[v].t_pend = avr->cycle;
+  }
+}
+static void vec_running_cb(struct avr_irq_t *irq, uint32_t value, void *param) {
+  (void)irq;
+  int v = (int)(intptr_t)param;
+  if (value) {
+    vs[v].t_run = avr->cycle;
+    if (vs[v].pend) {
+      uint64_t l = avr->cycle - vs[v].t_pend;
+      if (l > vs[v].max_lat) vs[v].max_lat = l;
+      vs[v].pend = 0;
+    }
+  } else if (vs[v].t_run) {
+    uint64_t r = avr->cycle - vs[v].t_run;
+    vs[v].n++;
+    if (r > vs[v].max_run) vs[v].max_run = r;
+    vs[v].t_run = 0;
+  }
+}
 static uint64_t latch_cycle;  /* latch LED rising edge */
 static uint64_t probe_edge_cycle;
 static uint64_t isr_count, isr_high_cycles, isr_rise, isr_max;
@@ -108,6 +159,42 @@ static void eval_switch(int j) {
   else if (vs_mode[j] > 0) set_limit(j, count[j] >= vs_at[j]);
 }
 
+static avr_cycle_count_t probe_glitch_end(avr_t *a, avr_cycle_count_t when, void *param) {
+  (void)a;
+  (void)when;
+  (void)param;
+  set_probe(0);
+  return 0;
+}
+
+static void set_estop(int v) {
+  if (v != estop_level) {
+    estop_level = v;
+    set_external('G', 1 << 2, (uint8_t)(v << 2));
+    avr_raise_irq(estop_irq, v);
+  }
+}
+
+static avr_cycle_count_t estop_glitch_end(avr_t *a, avr_cycle_count_t when, void *param) {
+  (void)a;
+  (void)when;
+  (void)param;
+  set_estop(0);
+  return 0;
+}
+
+static avr_cycle_count_t at_fire(avr_t *a, avr_cycle_count_t when, void *param) {
+  (void)a;
+  (void)when;
+  int k = (int)(intptr_t)param;
+  char buf[64];
+  memcpy(buf, at_tab[k].cmd, sizeof buf);
+  quiet = 1;
+  command(buf);
+  quiet = 0;
+  return 0;
+}
+
 static avr_cycle_count_t glitch_end(avr_t *a, avr_cycle_count_t when, void *param) {
   (void)a;
   (void)when;
@@ -141,6 +228,13 @@ static void step_cb(struct avr_irq_t *irq, uint32_t value, void *param) {
       dir_changed[j] = 0;
     }
     count[j] += dir_level[j] ? 1 : -1;
+    if (prev_rise[j]) last_iv[j] = c - prev_rise[j];
+    prev_rise[j] = c;
+    for (int k = 0; k < N_AT; k++)
+      if (at_tab[k].used && at_tab[k].joint == j && at_tab[k].count == count[j]) {
+        at_tab[k].used = 0;
+        avr_cycle_timer_register(avr, 1, at_fire, (void *)(intptr_t)k);
+      }
     if (!total_steps) first_step_cycle = c;
     last_step_cycle = c;
     total_steps++;
@@ -196,6 +290,7 @@ static void enable_cb(struct avr_irq_t *irq, uint32_t value, void *param) {
   (void)irq;
   (void)param;
   enable_level = value ? 1 : 0;
+  if (enable_level && !enable_high_cycle) enable_high_cycle = avr->cycle ? avr->cycle : 1;
 }
 
 static double wall_now(void) {
@@ -209,6 +304,7 @@ static uint64_t cycle_start;
 
 static void reply(const char *fmt, ...) __attribute__((format(printf, 1, 2)));
 static void reply(const char *fmt, ...) {
+  if (quiet) return;
   va_list ap;
   va_start(ap, fmt);
   vfprintf(stdout, fmt, ap);
@@ -262,13 +358,62 @@ static int command(char *line) {
                              (void *)(intptr_t)j);
     reply("ok");
   } else if (!strcmp(a, "estop") && n >= 2) {
-    int v = atoi(b) ? 1 : 0;
-    if (v != estop_level) {
-      estop_level = v;
-      set_external('G', 1 << 2, (uint8_t)(v << 2));
-      avr_raise_irq(estop_irq, v);
-    }
+    set_estop(atoi(b) ? 1 : 0);
     reply("ok");
+  } else if (!strcmp(a, "probe_glitch") && n >= 2) {
+    /* a noise pulse: the probe pin goes high for CYCLES AVR cycles, then low again */
+    set_probe(1);
+    avr_cycle_timer_register(avr, (avr_cycle_count_t)strtoull(b, NULL, 10), probe_glitch_end,
+                             NULL);
+    reply("ok");
+  } else if (!strcmp(a, "estop_glitch") && n >= 2) {
+    set_estop(1);
+    avr_cycle_timer_register(avr, (avr_cycle_count_t)strtoull(b, NULL, 10), estop_glitch_end,
+                             NULL);
+    reply("ok");
+  } else if (!strcmp(a, "at") && n >= 3) {
+    /* at J COUNT CMD...: the rest of the line is the command */
+    int j = parse_joint(b);
+    const char *rest = strstr(line, c);
+    rest = rest ? rest + strlen(c) : NULL;
+    while (rest && *rest == ' ') rest++;
+    int k = 0;
+    while (k < N_AT && at_tab[k].used) k++;
+    if (j < 0 || !rest || !*rest || k == N_AT) return reply("err at"), 0;
+    at_tab[k].joint = j;
+    at_tab[k].count = strtoll(c, NULL, 10);
+    snprintf(at_tab[k].cmd, sizeof at_tab[k].cmd, "%s", rest);
+    at_tab[k].used = 1;
+    reply("ok");
+  } else if (!strcmp(a, "rx_stall") && n >= 2) {
+    /* PF0 high: a firmware built with RIG_RX_STALL stops reading its receive ring */
+    set_external('F', 1, atoi(b) ? 1 : 0);
+    avr_raise_irq(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('F'), 0), atoi(b) ? 1 : 0);
+    reply("ok");
+  } else if (!strcmp(a, "peek") && n >= 2) {
+    /* a data-space byte (registers, I/O, RAM), for diagnostics */
+    unsigned long ad = strtoul(b, NULL, 0);
+    if (ad > avr->ramend) return reply("err address"), 0;
+    reply("peek %lu %u", ad, (unsigned)avr->data[ad]);
+  } else if (!strcmp(a, "irq?")) {
+    /* one line: "irq" then, per vector that ran, V:COUNT:MAX_RUN:MAX_LATENCY */
+    char out[4096];
+    size_t k = (size_t)snprintf(out, sizeof out, "irq");
+    for (int v = 1; v < N_VEC && k < sizeof out - 64; v++)
+      if (vs[v].n)
+        k += (size_t)snprintf(out + k, sizeof out - k, " %d:%" PRIu64 ":%" PRIu64 ":%" PRIu64, v,
+                              vs[v].n, vs[v].max_run, vs[v].max_lat);
+    reply("%s", out);
+  } else if (!strcmp(a, "irq_reset")) {
+    for (int v = 0; v < N_VEC; v++) vs[v].n = vs[v].max_run = vs[v].max_lat = 0;
+    reply("ok");
+  } else if (!strcmp(a, "last_iv?")) {
+    reply("last_iv %" PRIu64 " %" PRIu64 " %" PRIu64 " %" PRIu64 " %" PRIu64 " %" PRIu64,
+          last_iv[0], last_iv[1], last_iv[2], last_iv[3], last_iv[4], last_iv[5]);
+  } else if (!strcmp(a, "sp?")) {
+    reply("sp %u", (unsigned)min_sp);
+  } else if (!strcmp(a, "enable_high?")) {
+    reply("enable_high %" PRIu64, enable_high_cycle);
   } else if (!strcmp(a, "probe_at") && n >= 3) {
     int j = parse_joint(b);
     if (j < 0) return reply("err joint"), 0;
@@ -346,18 +491,22 @@ static int poll_stdin(void) {
 
 int main(int argc, char **argv) {
   if (argc < 2) {
-    fprintf(stderr, "usage: %s FIRMWARE.elf [--realtime] [--no-wait]\n", argv[0]);
+    fprintf(stderr, "usage: %s FIRMWARE.elf|- [--realtime] [--no-wait] [--bootloader HEX]\n",
+            argv[0]);
     return 2;
   }
   int realtime = 0, nowait = 0;
+  const char *boot_hex = NULL;
   for (int i = 2; i < argc; i++) {
     if (!strcmp(argv[i], "--realtime")) realtime = 1;
     if (!strcmp(argv[i], "--no-wait")) nowait = 1;
+    if (!strcmp(argv[i], "--bootloader") && i + 1 < argc) boot_hex = argv[++i];
   }
   signal(SIGPIPE, SIG_IGN);
   elf_firmware_t fw;
   memset(&fw, 0, sizeof fw);
-  if (elf_read_firmware(argv[1], &fw) != 0) {
+  int have_elf = strcmp(argv[1], "-") != 0; /* "-": no application, erased flash */
+  if (have_elf && elf_read_firmware(argv[1], &fw) != 0) {
     fprintf(stderr, "rig: cannot read %s\n", argv[1]);
     return 2;
   }
@@ -368,9 +517,33 @@ int main(int argc, char **argv) {
   }
   avr_init(avr);
   avr->frequency = (uint32_t)F_CPU;
-  avr_load_firmware(avr, &fw);
+  if (have_elf) avr_load_firmware(avr, &fw);
   avr->frequency = (uint32_t)F_CPU;
   avr->log = 0;
+  if (boot_hex) {
+    /* The Mega's stk500v2 bootloader in the boot section, started by the reset vector (the
+     * BOOTRST fuse): avrdude uploads through it (simavr's self-programming), then it starts
+     * the application, as on a real board after a DTR reset. */
+    ihex_chunk_p ch = NULL;
+    int nc = read_ihex_chunks(boot_hex, &ch);
+    if (nc <= 0) {
+      fprintf(stderr, "rig: cannot read %s\n", boot_hex);
+      return 2;
+    }
+    uint32_t lo = UINT32_MAX;
+    for (int i = 0; i < nc; i++) {
+      if (ch[i].baseaddr + ch[i].size > avr->flashend + 1) {
+        fprintf(stderr, "rig: %s does not fit the flash\n", boot_hex);
+        return 2;
+      }
+      memcpy(avr->flash + ch[i].baseaddr, ch[i].data, ch[i].size);
+      if (ch[i].baseaddr < lo) lo = ch[i].baseaddr;
+    }
+    free_ihex_chunks(ch);
+    avr->reset_pc = lo;
+    avr->pc = lo;
+    avr->codeend = avr->flashend;
+  }
 
   uint32_t flags = 0;
   avr_ioctl(avr, AVR_IOCTL_UART_GET_FLAGS('0'), &flags);
@@ -397,6 +570,12 @@ int main(int argc, char **argv) {
   avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 7), latch_cb, NULL);
   avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 6), isr_cb, NULL);
   avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 7), enable_cb, NULL);
+  for (int v = 1; v < N_VEC; v++) {
+    avr_irq_t *vi = avr_get_interrupt_irq(avr, (uint8_t)v);
+    if (!vi) continue;
+    avr_irq_register_notify(vi + AVR_INT_IRQ_PENDING, vec_pending_cb, (void *)(intptr_t)v);
+    avr_irq_register_notify(vi + AVR_INT_IRQ_RUNNING, vec_running_cb, (void *)(intptr_t)v);
+  }
   probe_irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('E'), 4);
   estop_irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('G'), 2);
 
@@ -451,6 +630,8 @@ int main(int argc, char **argv) {
   for (;;) {
     for (int i = 0; i < 4000; i++) {
       st = avr_run(avr);
+      uint16_t sp = (uint16_t)(avr->data[0x5D] | (avr->data[0x5E] << 8));
+      if (sp < min_sp && sp > 0x200) min_sp = sp;
       if (st == cpu_Done || st == cpu_Crashed) break;
     }
     if (st == cpu_Done || st == cpu_Crashed) {
