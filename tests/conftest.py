@@ -65,8 +65,6 @@ def _open_sim(params: dict[str, Any], kw: dict[str, Any]) -> tuple[Arm, Any, Cal
 
 #: Reply timeout (s) of the boards served by another thread or process (see _open_simavr).
 LOADED_REPLY_TIMEOUT_S = 2.0
-#: ... and how long their host may be quiet before a board on a pty runs (s; PtyServer idle_s)
-LOADED_IDLE_S = 0.02
 #: URL parameters that lose, delay or corrupt frames: their tests rely on the reply timeout
 _LINK_FAULTS = {"drop", "corrupt", "delay_ms", "lose_after_s", "reset_after_s"}
 
@@ -74,10 +72,7 @@ _LINK_FAULTS = {"drop", "corrupt", "delay_ms", "lose_after_s", "reset_after_s"}
 def _open_pty(params: dict[str, Any], kw: dict[str, Any]) -> tuple[Arm, Any, Callable[[], None]]:
     link = make_link(parse_sim_url(_url(params)))
     faults = bool(set(params) & _LINK_FAULTS)
-    # the board runs once the host has been quiet this long: longer than the default 1 ms,
-    # so that a host thread slowed down by a loaded machine (and by the GIL it shares with
-    # the server's thread, switched every 5 ms) still keeps the queue fed
-    server = PtyServer(link, idle_s=0.001 if faults else LOADED_IDLE_S)
+    server = PtyServer(link)
     path = server.start()
     if not faults:
         # the simulator serves from a thread of this process, behind the GIL and a loaded
