@@ -92,7 +92,8 @@ def choose_increment(
     """The increment (up to :data:`MAX_STEPS` steps of each joint) whose advance along
     ``approach`` (unit: the direction of travel into the surface) lies within a factor of two
     of ``target_mm`` and whose sideways motion is at most ``max_lateral_mm``, with the least
-    ``|advance - target| + sideways motion``; None when no combination makes one (then a touch
+    ``|advance - target| + sideways motion``, plus a little for every step and for the way
+    forward within it; None when no combination makes one (then a touch
     cannot be made finer than a step there: e.g. straight down with the forearm level, where
     J2 alone moves the ball vertically)."""
     v = step_displacements(jac_pos, steps_per_rad)
@@ -112,9 +113,8 @@ def choose_increment(
     cost = np.abs(adv - target_mm) + lateral + STEP_COST_MM * _STEPS + 0.1 * there
     score = np.where(ok, cost, np.inf)
     i = int(np.argmin(score))
-    forward = (k[i] * (v @ n)) > 0.0
-    away = np.where(forward, 0, k[i]).astype(np.int64)
-    toward = np.where(forward, k[i], 0).astype(np.int64)
+    away = np.where(fwd[i], 0, k[i]).astype(np.int64)
+    toward = np.where(fwd[i], k[i], 0).astype(np.int64)
     return Increment(
         away, toward, float(adv[i]), float(lateral[i]),
         float(np.linalg.norm(away @ v)), float(np.linalg.norm(toward @ v)),
