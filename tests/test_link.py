@@ -497,18 +497,20 @@ def test_queue_underrun_and_disable_while_moving(transport):
 
 
 def test_watchdog(transport):
-    if transport.name == "simavr":
-        pytest.skip("relies on the simulator's simulated-time watchdog (firmware: test_firmware)")
-    cfg = None
+    """The link watchdog, on every transport: a host that keeps servicing the link keeps it fed
+    (idle, and through a long move), and a host that falls silent mid-move is stopped with
+    WATCHDOG, not left to run out its queue (QUEUE_UNDERRUN). The board's clock differs (the
+    Python simulator's lockstep time in-process, the wall clock behind the pty, simavr's own
+    clock), and so does the host's keep-alive clock with it."""
     arm0 = transport.arm(world="table")
-    cfg = P.BoardConfig(arm0.config.joints, P.GlobalConfig(watchdog_ms=40))
+    joints = arm0.config.joints
     arm0.close()
+    cfg = P.BoardConfig(joints, P.GlobalConfig(watchdog_ms=40))
     arm = transport.arm({"board_config": cfg}, world="table")
     arm.enable()
-    arm.set_position(HOME_END)  # homing would trip the watchdog too (no frame for seconds)
-    # the host keeps the watchdog fed while it waits: a PING once no frame went out for
-    # watchdog_ms / 4 (10 ms), no sooner; ten of them take at least 90 ms, however busy the
-    # machine (the 60 s bound only catches a host that stopped pinging)
+    arm.set_position(HOME_END)
+    # idle: a PING once no frame went out for watchdog_ms / 4 (10 ms), no sooner; ten of them
+    # take at least 90 ms (the 60 s bound only catches a host that stopped pinging)
     sent0 = arm.stats.frames_sent
     t0 = time.monotonic()
     while arm.stats.frames_sent - sent0 < 10:
@@ -516,11 +518,62 @@ def test_watchdog(transport):
         arm.transport.service()
     assert time.monotonic() - t0 >= 9 * 0.010
     assert arm.status().state is State.IDLE  # and the board's watchdog did not fire
-    # but the simulator's watchdog runs on simulated time: a long simulated move fires it
-    plan = random_plan(arm.position(), 40, amp=2, dur=50_000)  # 2 s with no host frame
+    if transport.name == "sim":
+        # in lockstep the keep-alive follows the board's clock: a 2 s move completes, and
+        # the PINGs in it are what a real host would have sent (one per 10 ms, about 200)
+        pings0 = arm.stats.frames_sent
+        arm.run(random_plan(arm.position(), 40, amp=2, dur=50_000))
+        assert arm.status().state is State.IDLE
+        assert 150 <= arm.stats.frames_sent - pings0 - 10 <= 400
+    # the host goes silent with four chained segments (260 ms) queued and owes the fifth
+    arm.transport._keepalive = lambda: None  # type: ignore[method-assign]
+    nxt = arm.status().next_index
+    pos0 = arm.position()
+    away = [-1 if j.flags & P.JointFlags.HOME_TO_MAX else 1 for j in joints]  # off the switches
+    seg = P.Segments.from_arrays(nxt, np.tile(away, (4, 1)), 65_000, SegFlags.CHAIN)
+    arm.transact(seg)
+    arm._next_index = (nxt + 4) & 0xFFFF
     with pytest.raises(E.WatchdogError) as ei:
-        arm.run(plan)
+        arm.wait_idle()
     check_message(ei.value, Code.WATCHDOG)
+    arm.clear()
+    moved = np.abs(arm.position() - pos0)
+    assert (moved < 4).all()  # stopped before the queue ran out
+
+
+def test_a_halt_at_speed_clears_the_reference_of_the_fast_joints(transport):
+    """Section 11.1 on every transport: a halt during segment motion clears the reference of
+    each joint that was stepping faster than its home_fast_rate (here: the queue runs out under
+    a fast J4 and a slow J1), and a STOP, which decelerates, keeps every reference."""
+    arm = transport.arm(world="table")
+    joints = arm.config.joints
+    away = np.array([-1 if j.flags & P.JointFlags.HOME_TO_MAX else 1 for j in joints])
+    arm.enable()
+    arm.set_position(HOME_END)
+    assert arm.status().referenced == 0x3F
+    dur = 50_000  # us
+    fast4 = joints[3].home_fast_rate * 2 * dur // 1_000_000  # J4 at twice its fast rate
+    slow1 = joints[0].home_fast_rate // 2 * dur // 1_000_000  # J1 at half of its own
+    step = away * np.array([slow1, 0, 0, fast4, 0, 0])
+    nxt = arm.status().next_index
+    arm.transact(P.Segments.from_arrays(nxt, np.tile(step, (2, 1)), dur, SegFlags.CHAIN))
+    arm._next_index = (nxt + 2) & 0xFFFF
+    with pytest.raises(E.QueueUnderrunError):
+        arm.wait_idle()
+    st = arm.status()
+    assert st.referenced == 0x3F & ~0x08
+    assert not st.homed
+    arm.clear()
+    arm.set_position(arm.position())
+    assert arm.status().referenced == 0x3F
+    # a STOP in the same fast move: it decelerates (stop_ramp_ms), every reference stays
+    nxt = arm.status().next_index
+    arm.transact(P.Segments.from_arrays(nxt, np.tile(step, (4, 1)), dur, SegFlags.CHAIN))
+    arm._next_index = (nxt + 4) & 0xFFFF
+    arm.stop()
+    st = arm.status()
+    assert st.state is State.HALTED and st.halt_code is Code.STOPPED
+    assert st.referenced == 0x3F
 
 
 def test_no_session_and_protocol_mismatch(transport):

@@ -509,7 +509,7 @@ class Arm:
         homed = self.transport.homed
         self.transact(P.Home.sequence(*stages), "home")
         deadline = time.monotonic() + timeout_s
-        self.transport.last_rx = time.monotonic()
+        self.transport.last_rx = self.transport.now()
         while True:
             self.transport.service()
             if len(self.transport.halts) > n_halts:
@@ -517,7 +517,7 @@ class Arm:
                 raise E.error_for(h.code, h.detail, "homing", segment_index=None, steps=h.steps)
             if self.transport.homed > homed:
                 return self.position()
-            if time.monotonic() - self.transport.last_rx > POLL_S:
+            if self.transport.quiet_s() > POLL_S:
                 st = self.transact(P.QueryStatus())
                 assert isinstance(st, P.StatusReply)
                 if st.status.state is State.HALTED:
@@ -526,7 +526,7 @@ class Arm:
                 if st.status.state is State.IDLE:
                     self.stats.recoveries += 1
                     return self.position()
-                self.transport.last_rx = time.monotonic()
+                self.transport.last_rx = self.transport.now()
             if time.monotonic() > deadline:
                 self.stop(wait=False)
                 raise E.LinkTimeoutError(f"homing did not finish within {timeout_s:g} s")
@@ -535,7 +535,7 @@ class Arm:
         """Wait until the board is IDLE (queue run out); a halt raises its exception."""
         n_halts = len(self.transport.halts)
         deadline = time.monotonic() + timeout_s
-        self.transport.last_rx = time.monotonic()
+        self.transport.last_rx = self.transport.now()
         while True:
             self.transport.service()
             if len(self.transport.halts) > n_halts:
@@ -547,9 +547,9 @@ class Arm:
             if st.state is State.HALTED and not self.transport.unanswered:
                 h = self._recover_halt(n_halts)
                 raise E.error_for(h.code, h.detail, segment_index=h.segment_index, steps=h.steps)
-            if time.monotonic() - self.transport.last_rx > POLL_S and not self.transport.unanswered:
+            if self.transport.quiet_s() > POLL_S and not self.transport.unanswered:
                 self.transact(P.QueryStatus())
-                self.transport.last_rx = time.monotonic()
+                self.transport.last_rx = self.transport.now()
             if time.monotonic() > deadline:
                 raise E.LinkTimeoutError(f"the board did not become idle within {timeout_s:g} s")
 
@@ -664,7 +664,7 @@ class Arm:
         queued_any = False  # some segments of this plan were accepted (they may be running)
         refused = False  # some were refused because the board had halted meanwhile
         i = 0
-        self.transport.last_rx = time.monotonic()
+        self.transport.last_rx = self.transport.now()
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         start_index = self._next_index
         try:
@@ -728,13 +728,10 @@ class Arm:
                 self.transport.service()
                 if progress is not None:
                     progress(min(n, (self.status_block.done - start_index) & 0xFFFF), n)
-                if (
-                    time.monotonic() - self.transport.last_rx > POLL_S
-                    and not self.transport.unanswered
-                ):
+                if self.transport.quiet_s() > POLL_S and not self.transport.unanswered:
                     q = self.transact(P.QueryStatus())
                     assert isinstance(q, P.StatusReply)
-                    self.transport.last_rx = time.monotonic()
+                    self.transport.last_rx = self.transport.now()
                     if q.status.state is State.HALTED and len(self.transport.halts) == n_halts:
                         return self._recover_halt(n_halts, q)
                 if deadline is not None and time.monotonic() > deadline:

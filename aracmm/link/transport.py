@@ -161,7 +161,7 @@ class Transport:
         self.window = 1  #: frames that may be unanswered
         self.rx_window = 64  #: bytes that may be in flight
         #: when the last board frame arrived (the driver restarts it when it starts waiting)
-        self.last_rx = time.monotonic()
+        self.last_rx = self.now()
         self._seq = 0
         self._unanswered: OrderedDict[int, Pending] = OrderedDict()
         self._outbox: deque[Pending] = deque()
@@ -239,7 +239,7 @@ class Transport:
             self.stats.crc_errors += st.crc_errors - crc0
             self.stats.frame_errors += st.frame_errors - fe0
         if got:
-            self.last_rx = time.monotonic()
+            self.last_rx = self.now()
             self._silent_timeouts = 0
         self._flush()
         if self._fatal is not None:
@@ -318,7 +318,7 @@ class Transport:
             p.reply = msg
             del self._unanswered[frame.seq]
             if p.writes == 1:
-                rtt = (time.monotonic() - p.t_sent) * 1e3
+                rtt = (self.now() - p.t_sent) * 1e3
                 s = self.stats
                 s.rtt_count += 1
                 s.rtt_sum_ms += rtt
@@ -368,7 +368,7 @@ class Transport:
     # ------------------------------------------------------------------ outgoing frames
 
     def _resend_all(self) -> None:
-        self._resend_t = time.monotonic()
+        self._resend_t = self.now()
         pend = [p for p in self._unanswered.values() if p.written and p not in self._outbox]
         for p in pend:
             p.written = False
@@ -391,7 +391,7 @@ class Transport:
             if not self._credit_ok(len(p.wire)):
                 return
             self._outbox.popleft()
-            now = time.monotonic()
+            now = self.now()
             self._last_tx_t = now
             self.write(p.wire)
             self._tx_count = (self._tx_count + len(p.wire)) & 0xFFFF
@@ -435,14 +435,24 @@ class Transport:
         self._check_timeouts()
         self._keepalive()
 
+    def now(self) -> float:
+        """Seconds on the clock the board runs on, which the link's timing (reply timeouts,
+        the keep-alive, :attr:`last_rx`) follows: the port's ``link_clock`` where it has one
+        (the simulator in lockstep), else the wall clock."""
+        clock = getattr(self.serial_port, "link_clock", None)
+        return float(clock()) if clock is not None else time.monotonic()
+
+    def quiet_s(self) -> float:
+        """Seconds (on :meth:`now`'s clock) since :attr:`last_rx`."""
+        return self.now() - self.last_rx
+
     def _keepalive(self) -> None:
         """With the board's watchdog on (section 11.5), send a PING when no frame has been
-        written for a quarter of ``watchdog_ms`` (wall clock; the simulator's watchdog runs on
-        its virtual clock, so there it still fires during long simulated moves)."""
+        written for a quarter of ``watchdog_ms`` on the board's clock (:meth:`now`)."""
         wd = self.watchdog_ms
         if not wd or not self.session or self._in_keepalive or self.window_full():
             return
-        if time.monotonic() - self._last_tx_t < wd * 0.25e-3:
+        if self.now() - self._last_tx_t < wd * 0.25e-3:
             return
         self._in_keepalive = True
         try:
@@ -457,11 +467,11 @@ class Transport:
         oldest = written[0]
         inflight = P.bytes_in_flight(self._tx_count, self.status_block.rx_count)
         limit = self.reply_timeout_s + BYTE_TIME_S * inflight
-        now = time.monotonic()
+        now = self.now()
         if now - oldest.t_sent < limit:
             return
         self.stats.timeouts += 1
-        if now - self.last_rx >= limit:
+        if self.quiet_s() >= limit:
             self._silent_timeouts += 1
         if self._silent_timeouts >= MAX_RESENDS:
             raise E.LinkLostError(
@@ -501,7 +511,7 @@ class Transport:
             self.write(wire)
             self.stats.frames_sent += 1
             p = Pending(seq, P.Hello(version), wire, written=True, writes=1)
-            p.t_sent = time.monotonic()
+            p.t_sent = self.now()
             self._unanswered[seq] = p
             deadline = time.monotonic() + HELLO_INTERVAL_S
             while p.reply is None and time.monotonic() < deadline:

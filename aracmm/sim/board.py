@@ -199,6 +199,7 @@ class SimBoard(SegmentExecution):
         self.probe_record: tuple[Code, int, int, tuple[int, ...]] = (Code.OK, 0, 0, (0,) * 6)
         self.crc_errors = self.frame_errors = self.rx_overflows = self.duplicates = 0
         self.homing: HomingPlan | None = None
+        self.seg_running = None
         self.last_rx_us = self.now_us
         self._r_active = self.r_tip
         self._active_cache: tuple[Any, bool] | None = None
@@ -689,6 +690,8 @@ class SimBoard(SegmentExecution):
             return
         if seg_index is None:
             seg_index = self.queue[0].index if self.queue else self.next_index
+        self.referenced &= ~self.references_lost(code)
+        self.seg_running = None
         self.done = self.next_index
         self.queue.clear()
         self.homing = None

@@ -87,6 +87,11 @@ class SegmentExecution:
     progress_pending: bool
     last_tx_us: float
     last_rx_us: float
+    seg_running: QueuedSegment | None  #: the segment stepping (or that just ended)
+    #: the link watchdog runs on simulated time (lockstep with an in-process host whose
+    #: keep-alive follows the same clock); False where the server runs it on the wall clock
+    #: instead (:mod:`aracmm.sim.pty`, whose hosts ping on their wall clock)
+    watchdog_on_sim_time: bool = True
     homing: HomingPlan | None
     out: list[bytes]
     stats: BoardStats
@@ -139,7 +144,7 @@ class SegmentExecution:
         has been produced (``until_output``) or nothing moves any more."""
         t_end = self.now_us + budget_us
         n_out = len(self.out)
-        wd = self.cfg.global_.watchdog_ms * 1000.0 if self.cfg is not None else 0.0
+        wd = self.watchdog_us if self.watchdog_on_sim_time else 0.0
         while self.moving and self.now_us < t_end:
             if wd and self.now_us >= self.last_rx_us + wd:
                 self._halt(Code.WATCHDOG)
@@ -156,12 +161,44 @@ class SegmentExecution:
                 self._halt(Code.WATCHDOG)
                 break
 
+    def references_lost(self, code: Code) -> int:
+        """The joints whose reference a halt with ``code`` now clears (section 11.1), as the
+        firmware decides it: those stepping faster than their ``home_fast_rate`` in the segment
+        that runs, unless the halt decelerates (STOP and WATCHDOG with a ``stop_ramp_ms``; the
+        simulated arm stops where the ramp starts)."""
+        seg = self.seg_running
+        if self.state is not State.RUNNING or seg is None or self.cfg is None:
+            return 0
+        if code in (Code.STOPPED, Code.WATCHDOG) and self.cfg.global_.stop_ramp_ms:
+            return 0
+        rate = np.abs(seg.delta) * 1e6 / max(seg.dur_us, 1)
+        fast = np.array([j.home_fast_rate for j in self.cfg.joints])
+        return int(sum(1 << j for j in range(6) if rate[j] > fast[j]))
+
+    @property
+    def awaiting_successor(self) -> bool:
+        """The running segment is the last one queued and chained: the host owes the next
+        one, and a real board gives it the segment's real duration to send it."""
+        return self.state is State.RUNNING and len(self.queue) == 1 and self.queue[0].chain
+
+    @property
+    def watchdog_us(self) -> float:
+        """The configured link watchdog (us; 0: off)."""
+        return self.cfg.global_.watchdog_ms * 1000.0 if self.cfg is not None else 0.0
+
+    def watchdog_expired(self) -> None:
+        """The host has been silent for the watchdog time (the wall-clock watchdog of a
+        server, :mod:`aracmm.sim.pty`): stop as the firmware does (WATCHDOG)."""
+        if self.moving:
+            self._halt(Code.WATCHDOG)
+
     def _clock(self, t_us: float) -> None:
         self.stats.sim_time_us += t_us - self.now_us
         self.now_us = t_us
 
     def _advance_segment(self, t_end: float) -> None:
         seg = self.queue[0]
+        self.seg_running = seg
         if not seg.checked:
             with np.errstate(invalid="ignore", divide="ignore"):
                 self._lookahead()
@@ -199,6 +236,7 @@ class SegmentExecution:
                 self._halt(Code.QUEUE_UNDERRUN, seg_index=self.next_index)
                 return
             self.state = State.IDLE
+            self.seg_running = None
             self.progress_pending = False
             self._event(P.Progress(self._status()))
             return

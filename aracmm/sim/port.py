@@ -203,15 +203,16 @@ class SimLink:
     def clear_host_input(self) -> None:
         self._out.clear()
 
-    def step(self) -> bool:
-        """The host is waiting: let the board run until it says something. False if nothing
-        moves (so waiting longer is pointless)."""
+    def step(self, budget_us: float = math.inf) -> bool:
+        """The host is waiting: let the board run until it says something (or for at most
+        ``budget_us`` of simulated time). False if nothing moves (so waiting longer is
+        pointless)."""
         self._check_clock()
         if self.counters.lost:
             return False
         if not self.board.moving:
             return False
-        self.board.advance()
+        self.board.advance(budget_us)
         self._check_clock()
         self.pump()
         return True
@@ -380,6 +381,7 @@ class Serial(SerialBase):
         opts = parse_sim_url(str(self._port))
         self.link = make_link(opts)
         self._wall = time.monotonic()
+        self._ahead_s = 0.0  # how far lockstep steps ran the board ahead of the wall clock
         self.is_open = True
 
     @property
@@ -400,6 +402,21 @@ class Serial(SerialBase):
         now = time.monotonic()
         self.link.idle(now - self._wall)
         self._wall = now
+
+    def link_clock(self) -> float:
+        """The clock (s) the driver times this board by (``Transport.now``: reply timeouts,
+        the keep-alive): the wall clock plus the time the board ran ahead of it in lockstep
+        steps, so that a lost frame is resent, and the watchdog fed, after as much of the
+        board's time as on a real arm, and time still passes while the board does not run."""
+        return time.monotonic() + self._ahead_s
+
+    def _step_budget_us(self) -> float:
+        """How far one lockstep step may run the board: with its watchdog on, a quarter of
+        the watchdog time, so that a waiting host gets control back (and sends its keep-alive
+        PING) before the watchdog could fire; else until the board says something."""
+        cfg = self.link.board.cfg
+        wd = cfg.global_.watchdog_ms if cfg is not None else 0
+        return wd * 250.0 if wd else math.inf
 
     @property
     def in_waiting(self) -> int:
@@ -424,8 +441,16 @@ class Serial(SerialBase):
             now = time.monotonic()
             if nxt is not None and nxt <= now:
                 continue
-            if nxt is None and self.link.step():
-                continue
+            if nxt is None:
+                budget = self._step_budget_us()
+                t0, sim0 = now, self.link.board.now_us
+                ran = self.link.step(budget)
+                dt = (self.link.board.now_us - sim0) * 1e-6 - (time.monotonic() - t0)
+                self._ahead_s += max(0.0, dt)
+                if ran:
+                    if math.isfinite(budget) and self.link.next_release() is None:
+                        break  # the budget ran out in silence: the host's turn (keep-alive)
+                    continue
             if deadline is not None and now >= deadline:
                 break
             if buf and nxt is None:

@@ -7,7 +7,15 @@ slave path (pyserial's real ``Serial``, a terminal program) talks to the simulat
 a Mega on ``/dev/ttyACM0``.
 
 Lockstep: while the board moves, it runs whenever the host has sent nothing for ``idle_s``
-(1 ms), until it has something to say; so the host keeps the queue fed however slow it is.
+(1 ms), until it has something to say, so simulated motion runs much faster than real time.
+Two things follow the wall clock instead, as on a real board, because the host does:
+
+- the last queued segment of a chained move runs no faster than real time (the host owes the
+  next segment, and a real board would give it that segment's duration to send it: a host
+  thread that loses the processor for a few milliseconds does not starve the queue);
+- the link watchdog (``watchdog_ms``, docs/protocol.md 11.5) counts the wall time without a
+  valid frame from the host, leaving out the time the board itself spends simulating, since
+  the host's keep-alive PINGs follow its wall clock.
 
 The board sends BOOT once, when the server starts. pyserial flushes the input when it opens a
 port, so a host that connects later does not see it (as with a board that was not reset on
@@ -16,6 +24,7 @@ open); the driver then greets the board without waiting for BOOT (pty ports cann
 
 from __future__ import annotations
 
+import math
 import os
 import select
 import threading
@@ -59,11 +68,19 @@ class PtyServer:
         """Serve until :meth:`stop` (or KeyboardInterrupt when run in the foreground)."""
         self._running = True
         link = self.link
-        last = time.monotonic()
+        board = link.board
+        board.watchdog_on_sim_time = False  # the wall clock's, below
+        last = t_step = time.monotonic()
+        quiet = 0.0  # wall seconds without a valid frame from the host (not counting steps)
+        frames_in = board.stats.frames_in
         while self._running:
             now = time.monotonic()
             link.idle(now - last)
+            quiet += now - last
             last = now
+            wd = board.watchdog_us * 1e-6
+            if wd and board.moving and quiet >= wd:
+                board.watchdog_expired()
             link.pump()
             data = link.host_read(1 << 16)
             if data:
@@ -85,9 +102,16 @@ class PtyServer:
                     chunk = b""
                 if chunk:
                     link.host_write(chunk)
+                    if board.stats.frames_in != frames_in:
+                        frames_in = board.stats.frames_in
+                        quiet = 0.0
                 continue
             if nxt is None or nxt > time.monotonic():
-                link.step()
+                now = time.monotonic()
+                budget = (now - t_step) * 1e6 if board.awaiting_successor else math.inf
+                link.step(budget)
+                t_step = time.monotonic()
+                last += t_step - now  # the board's own computing is no host silence
 
     def _write_all(self, data: bytes) -> None:
         view = memoryview(data)

@@ -130,8 +130,8 @@ class GlobalConfig:
     ``flags``: by default ESTOP_PRESENT (docs/firmware.md has the E-stop wiring).
     ``limit_debounce_ms``: a limit switch changes state after this many consecutive 1 ms
     samples agree (1..50). ``watchdog_ms``: stop (WATCHDOG) if the arm is moving and no valid
-    frame arrived for this long (0: off, the default: the simulator's clock runs in lockstep
-    with the host, not with the wall clock the keep-alive PINGs follow, docs/protocol.md 11.5).
+    frame arrived for this long (default 1000; 0: off; docs/protocol.md 11.5): the host's
+    keep-alive PINGs every quarter of it.
     ``probe_rearm_ms``: a probe edge during a non-probing move
     is an alarm only if the probe had been released for at least this long (kinematic probes
     chatter while they reseat after a contact). ``probe_confirm_us``: a probe edge counts only
@@ -142,7 +142,7 @@ class GlobalConfig:
 
     flags: GlobalFlags = DEFAULT_GLOBAL_FLAGS
     limit_debounce_ms: int = 3
-    watchdog_ms: int = 0
+    watchdog_ms: int = 1000
     probe_rearm_ms: int = 20
     probe_confirm_us: int = 30
     stop_ramp_ms: int = 100
