@@ -45,7 +45,7 @@ def config(**glob: object) -> P.BoardConfig:
     """make_config's joints with the host's default global part (plus ``glob``)."""
     g = dataclasses.replace(P.GlobalConfig(), **glob)  # type: ignore[arg-type]
     if BASELINE:  # what the older host sent: no E-stop, no watchdog, bytes 5..7 zero
-        g = dataclasses.replace(g, probe_confirm_us=0, stop_ramp_ms=0)
+        g = dataclasses.replace(g, probe_confirm_us=0, stop_ramp_ms=0, watchdog_ms=0)
         if "flags" not in glob:
             g = dataclasses.replace(g, flags=P.GlobalFlags(0))
     return P.BoardConfig(make_config().joints, g)
@@ -244,9 +244,11 @@ def test_stop_decelerates_and_keeps_the_references(board: SimavrBoard, link: Lin
 
 
 def test_host_vanishes_mid_move(board: SimavrBoard, link: Link) -> None:
-    """The host closes the port with 4 s of motion queued: a 1000 ms link watchdog stops the
-    arm about a second later (WATCHDOG, decelerating: the references stay)."""
-    link.ready(config(watchdog_ms=1000))
+    """The host closes the port with 4 s of motion queued: the host's default configuration
+    (a 1000 ms link watchdog) stops the arm about a second later (WATCHDOG, decelerating: the
+    references stay)."""
+    assert P.GlobalConfig().watchdog_ms == 1000
+    link.ready(config())
     board.isr_reset()
     back_and_forth = [([650, 0, 0, 0, 0, 0], 65_000, SegFlags.CHAIN)]
     back_and_forth.append(([-650, 0, 0, 0, 0, 0], 65_000, SegFlags.CHAIN))
