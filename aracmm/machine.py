@@ -3,7 +3,8 @@
 :class:`Machine` is the contract (straight lines and joint hops of the ball centre, probe
 searches, the joints, the clock, recovery); the procedures (:mod:`aracmm.procedures`) use
 nothing else, so the same procedure runs on the arm behind the link (:class:`ArmMachine`,
-opened with :func:`open_arm`, the one way to open a port) and on the dry run's estimate
+opened with :func:`open_arm`, the one way to open a port: it lives in :mod:`aracmm.ports` and is
+re-exported here) and on the dry run's estimate
 (:class:`EstimatingMachine`). A probe that goes wrong raises one of the machine's own
 exceptions (:class:`MachineProbeError`); :class:`ArmMachine` translates the link's alarms into
 them, so no procedure imports :mod:`aracmm.link`.
@@ -31,6 +32,7 @@ from aracmm import transforms as tf
 from aracmm.errors import AracmmError, UnreachableError
 from aracmm.motion import vernier
 from aracmm.motion.states import drive_directions, previous_step_state
+from aracmm.ports import open_arm as open_arm
 
 F64 = NDArray[np.float64]
 
@@ -213,36 +215,6 @@ def check_reachable(
 
 
 # ------------------------------------------------------------------------------ the arm
-
-
-def _register_sim() -> None:
-    from aracmm.sim.port import register
-
-    register()
-
-
-def check_port(port: str) -> str:
-    """``port`` if it names a port; an empty or blank one (an unset variable in a script) is an
-    error, never the simulator (which is only ever chosen by name: ``sim://``)."""
-    if not isinstance(port, str) or not port.strip():
-        raise AracmmError(
-            "the port is empty (is $ARACMM_PORT set to an empty string?): give --port with a"
-            " device (/dev/ttyACM0), a pyserial URL, or sim:// for the simulator"
-        )
-    return port
-
-
-def open_arm(port: str, model: Any, **options: Any) -> Any:
-    """A connected :class:`aracmm.link.arm.Arm` on ``port`` (a device, a pyserial URL or
-    ``sim://...``, whose handler is registered here; an empty one is an error:
-    :func:`check_port`) for ``model``; ``options`` go to the Arm (``configure``,
-    ``allow_disable``). The one way to open an arm."""
-    check_port(port)
-    if port.startswith("sim://"):
-        _register_sim()
-    from aracmm.link.arm import Arm
-
-    return Arm(port, model, **options)
 
 
 def homing_directions(model: Any) -> F64:

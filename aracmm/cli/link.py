@@ -18,12 +18,11 @@ import click
 import numpy as np
 
 from aracmm import kinematics as K
-from aracmm import motion
 from aracmm.cli._common import echo_json, main_group, usage_error
 from aracmm.cli.kin import config_option
 from aracmm.config import data_path, default_config_path, load_model
 from aracmm.link.protocol import Code, State, StatusFlags
-from aracmm.machine import open_arm
+from aracmm.ports import open_arm
 
 DEFAULT_PORT = "sim://"
 
@@ -155,6 +154,7 @@ def home_cmd(
 
     Example: aracmm home --port /dev/ttyACM0
     """
+    from aracmm import motion  # here: status and clear need no motion planning
     from aracmm.cli.calibrate import home_rezero, rezero_plan
 
     config = Path(config_path) if config_path else default_config_path()

@@ -24,7 +24,6 @@ positions are computed from the states themselves, not from this linearisation).
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass
 
@@ -50,11 +49,11 @@ REACH_STEPS = 40
 MAX_STEPS = 3
 #: What one step more in an increment counts against it (mm of advance or sideways motion).
 STEP_COST_MM = 0.0005
-#: Every increment of up to MAX_STEPS steps a joint (the zero increment left out).
-_COMBOS = np.array(
-    [c for c in itertools.product(range(-MAX_STEPS, MAX_STEPS + 1), repeat=6) if any(c)],
-    dtype=np.int64,
-)
+#: Every increment of up to MAX_STEPS steps a joint (the zero increment left out), in the order
+#: of ``itertools.product(range(-MAX_STEPS, MAX_STEPS + 1), repeat=6)``; built by numpy (a Python
+#: loop over the 7**6 tuples cost every command that opens an arm 0.1 s at import).
+_COMBOS = np.indices((2 * MAX_STEPS + 1,) * 6, dtype=np.int64).reshape(6, -1).T - MAX_STEPS
+_COMBOS = _COMBOS[_COMBOS.any(axis=1)]
 _STEPS = np.abs(_COMBOS).sum(axis=1)
 
 
