@@ -671,9 +671,10 @@ def _check_structure(model: ArmModel, path: str) -> None:
 def data_path(*parts: str) -> Path:
     """A file shipped inside the package (``aracmm/data``): the default arm model, the
     simulator's worlds (``sim/*.toml``) and their meshes (``sim/meshes``)."""
-    from importlib.resources import files
-
-    return Path(str(files("aracmm.data").joinpath(*parts)))
+    # The package's directory rather than importlib.resources: the same path for an installed
+    # or an editable package (the data is read as plain files, so a zipped package was never
+    # served either), without importing importlib.resources at every command's start.
+    return Path(__file__).parent.joinpath("data", *parts)
 
 
 def default_config_path() -> Path:

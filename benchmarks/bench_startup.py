@@ -7,9 +7,15 @@ caches as an installed package would (``PYTHONDONTWRITEBYTECODE`` is removed fro
 environment, and the warm-up run writes them), so the figure is what a user sees from the
 second run on. ``cli_start_s`` is the slowest of the three medians.
 
+``--before DIR`` also times another tree of the package (``DIR/aracmm``: e.g. an earlier
+commit, ``git archive COMMIT aracmm | tar -x -C DIR``), run by run in turn with this one, so
+that a shared machine's load falls on both alike; both run from an empty directory with
+``PYTHONPATH`` naming their tree (so neither finds a ``./configs`` of a checkout), and the
+JSON line gains the before medians (``before_cli_*_s``).
+
 Prints one line per command, then one JSON line.
 
-    python benchmarks/bench_startup.py [--runs 7]
+    python benchmarks/bench_startup.py [--runs 7] [--before DIR]
 """
 
 from __future__ import annotations
@@ -20,7 +26,9 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 COMMANDS = {
     "help": ["--help"],
@@ -29,12 +37,13 @@ COMMANDS = {
 }
 
 
-def once(argv: list[str], env: dict[str, str]) -> float:
+def once(argv: list[str], env: dict[str, str], cwd: str | None = None) -> float:
     """Wall time (s) of one process ``argv``."""
     t0 = time.perf_counter()
     subprocess.run(
         argv,
         env=env,
+        cwd=cwd,
         check=True,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -42,36 +51,54 @@ def once(argv: list[str], env: dict[str, str]) -> float:
     return time.perf_counter() - t0
 
 
+def line(name: str, cmd: list[str], times: list[float]) -> str:
+    return (
+        f"{name:<7}aracmm {' '.join(cmd):<28} median {statistics.median(times):.3f} s"
+        f" (min {min(times):.3f}, max {max(times):.3f}, {len(times)} runs)"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=7, help="timed runs of each command")
+    ap.add_argument("--before", metavar="DIR", help="also time the package tree DIR/aracmm")
     args = ap.parse_args()
     env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
     env.pop("ARACMM_PORT", None)  # status on the simulator
+    trees = {"": (env, None)}
+    if args.before:
+        if not (Path(args.before) / "aracmm" / "__init__.py").is_file():
+            sys.exit(f"bench_startup: {args.before}/aracmm/__init__.py: no package tree there")
+        here = str(Path(__file__).resolve().parent.parent)
+        empty = tempfile.mkdtemp(prefix="bench_startup_")
+        trees = {
+            "after": ({**env, "PYTHONPATH": here}, empty),
+            "before": ({**env, "PYTHONPATH": str(Path(args.before).resolve())}, empty),
+        }
     bare = statistics.median([once([sys.executable, "-c", "pass"], env) for _ in range(3)])
-    out: dict[str, float] = {}
+    out: dict[str, dict[str, float]] = {name: {} for name in trees}
     for key, cmd in COMMANDS.items():
         argv = [sys.executable, "-m", "aracmm", *cmd]
-        once(argv, env)  # warm-up: bytecode caches
-        times = [once(argv, env) for _ in range(args.runs)]
-        out[key] = statistics.median(times)
-        print(
-            f"aracmm {' '.join(cmd):<28} median {out[key]:.3f} s"
-            f" (min {min(times):.3f}, max {max(times):.3f}, {args.runs} runs)"
-        )
+        times: dict[str, list[float]] = {name: [] for name in trees}
+        for tree_env, cwd in trees.values():
+            once(argv, tree_env, cwd)  # warm-up: bytecode caches
+        for _ in range(args.runs):
+            for name, (tree_env, cwd) in trees.items():
+                times[name].append(once(argv, tree_env, cwd))
+        for name in trees:
+            out[name][key] = statistics.median(times[name])
+            print(line(name, cmd, times[name]))
     print(f"python -c pass (the interpreter alone)  median {bare:.3f} s")
-    print(
-        json.dumps(
-            {
-                "cli_start_s": round(max(out.values()), 3),
-                "cli_help_s": round(out["help"], 3),
-                "cli_fk_s": round(out["fk"], 3),
-                "cli_status_s": round(out["status"], 3),
-                "python_bare_s": round(bare, 3),
-                "runs": args.runs,
-            }
-        )
-    )
+    now = out["after" if args.before else ""]
+    result = {
+        "cli_start_s": round(max(now.values()), 3),
+        "cli_help_s": round(now["help"], 3),
+        "cli_fk_s": round(now["fk"], 3),
+        "cli_status_s": round(now["status"], 3),
+    }
+    if args.before:
+        result.update({f"before_cli_{k}_s": round(v, 3) for k, v in out["before"].items()})
+    print(json.dumps({**result, "python_bare_s": round(bare, 3), "runs": args.runs}))
 
 
 if __name__ == "__main__":
