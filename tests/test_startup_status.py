@@ -32,6 +32,8 @@ HEAVY = (
     "aracmm.calibration",
 )
 BAD_WORLD = "sim://?world=no-such-world"
+#: run name -> its exit code, stdout, stderr and the heavy modules imported by then
+Seen = dict[str, dict[str, object]]
 
 PROBE = """
 import json, sys
@@ -55,7 +57,7 @@ def config() -> str:
 
 
 @pytest.fixture(scope="module")
-def seen(config: str) -> dict[str, dict[str, object]]:
+def seen(config: str) -> Seen:
     """``status`` (JSON, then text) and a bad world in one fresh interpreter, in that order
     (this one has imported everything already)."""
     runs = {
@@ -67,20 +69,18 @@ def seen(config: str) -> dict[str, dict[str, object]]:
         [sys.executable, "-c", PROBE.format(heavy=repr(HEAVY), runs=repr(runs))],
         capture_output=True, text=True, check=True, timeout=120,
     )  # fmt: skip
-    result: dict[str, dict[str, object]] = json.loads(out.stdout.splitlines()[-1])
+    result: Seen = json.loads(out.stdout.splitlines()[-1])
     return result
 
 
-def test_status_imports_nothing_heavy(seen: dict[str, dict[str, object]]) -> None:
+def test_status_imports_nothing_heavy(seen: Seen) -> None:
     assert [seen[k]["code"] for k in ("json", "text", "bad")] == [0, 0, 2]
     assert seen["json"]["heavy"] == []
     assert seen["text"]["heavy"] == []
     assert seen["bad"]["heavy"] == []  # the error path neither
 
 
-def test_status_says_what_the_library_says(
-    seen: dict[str, dict[str, object]], config: str
-) -> None:
+def test_status_says_what_the_library_says(seen: Seen, config: str) -> None:
     """The same figures as the driver's on a fresh simulated board (the one ``sim://``
     opens), the text shows them, and a bad port is the library's error in one line."""
     with open_arm("sim://", load_model(config), configure=None) as arm:
