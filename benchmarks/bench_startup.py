@@ -5,7 +5,9 @@ its default world) as subprocesses of this interpreter (``python -m aracmm``), s
 each after one warm-up run, and takes the median wall time of each. Python writes its bytecode
 caches as an installed package would (``PYTHONDONTWRITEBYTECODE`` is removed from the
 environment, and the warm-up run writes them), so the figure is what a user sees from the
-second run on. ``cli_start_s`` is the slowest of the three medians.
+second run on. ``cli_start_s`` is the slowest of the three medians. Each line also gives the
+median CPU time (user + system) of the process, which a busy machine inflates less than the
+wall time (a process waiting for a core uses none).
 
 ``--before DIR`` also times another tree of the package (``DIR/aracmm``: e.g. an earlier
 commit, ``git archive COMMIT aracmm | tar -x -C DIR``), run by run in turn with this one, so
@@ -23,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -37,8 +40,15 @@ COMMANDS = {
 }
 
 
-def once(argv: list[str], env: dict[str, str], cwd: str | None = None) -> float:
-    """Wall time (s) of one process ``argv``."""
+def cpu_children() -> float:
+    """CPU time (s, user + system) of this process's finished children so far."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def once(argv: list[str], env: dict[str, str], cwd: str | None = None) -> tuple[float, float]:
+    """Wall time and CPU time (s) of one process ``argv``."""
+    c0 = cpu_children()
     t0 = time.perf_counter()
     subprocess.run(
         argv,
@@ -48,13 +58,15 @@ def once(argv: list[str], env: dict[str, str], cwd: str | None = None) -> float:
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, cpu_children() - c0
 
 
-def line(name: str, cmd: list[str], times: list[float]) -> str:
+def line(name: str, cmd: list[str], runs: list[tuple[float, float]]) -> str:
+    times = [wall for wall, _ in runs]
     return (
         f"{name:<7}aracmm {' '.join(cmd):<28} median {statistics.median(times):.3f} s"
-        f" (min {min(times):.3f}, max {max(times):.3f}, {len(times)} runs)"
+        f" (min {min(times):.3f}, max {max(times):.3f}, {len(times)} runs),"
+        f" cpu {statistics.median(cpu for _, cpu in runs):.3f} s"
     )
 
 
@@ -65,7 +77,7 @@ def main() -> None:
     args = ap.parse_args()
     env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
     env.pop("ARACMM_PORT", None)  # status on the simulator
-    trees = {"": (env, None)}
+    trees: dict[str, tuple[dict[str, str], str | None]] = {"": (env, None)}
     if args.before:
         if not (Path(args.before) / "aracmm" / "__init__.py").is_file():
             sys.exit(f"bench_startup: {args.before}/aracmm/__init__.py: no package tree there")
@@ -75,29 +87,34 @@ def main() -> None:
             "after": ({**env, "PYTHONPATH": here}, empty),
             "before": ({**env, "PYTHONPATH": str(Path(args.before).resolve())}, empty),
         }
-    bare = statistics.median([once([sys.executable, "-c", "pass"], env) for _ in range(3)])
+    bare = statistics.median([once([sys.executable, "-c", "pass"], env)[0] for _ in range(3)])
     out: dict[str, dict[str, float]] = {name: {} for name in trees}
+    cpu: dict[str, dict[str, float]] = {name: {} for name in trees}
     for key, cmd in COMMANDS.items():
         argv = [sys.executable, "-m", "aracmm", *cmd]
-        times: dict[str, list[float]] = {name: [] for name in trees}
+        times: dict[str, list[tuple[float, float]]] = {name: [] for name in trees}
         for tree_env, cwd in trees.values():
             once(argv, tree_env, cwd)  # warm-up: bytecode caches
         for _ in range(args.runs):
             for name, (tree_env, cwd) in trees.items():
                 times[name].append(once(argv, tree_env, cwd))
         for name in trees:
-            out[name][key] = statistics.median(times[name])
+            out[name][key] = statistics.median(wall for wall, _ in times[name])
+            cpu[name][key] = statistics.median(c for _, c in times[name])
             print(line(name, cmd, times[name]))
     print(f"python -c pass (the interpreter alone)  median {bare:.3f} s")
-    now = out["after" if args.before else ""]
+    tree = "after" if args.before else ""
+    now = out[tree]
     result = {
         "cli_start_s": round(max(now.values()), 3),
         "cli_help_s": round(now["help"], 3),
         "cli_fk_s": round(now["fk"], 3),
         "cli_status_s": round(now["status"], 3),
+        **{f"cpu_{k}_s": round(v, 3) for k, v in cpu[tree].items()},
     }
     if args.before:
         result.update({f"before_cli_{k}_s": round(v, 3) for k, v in out["before"].items()})
+        result.update({f"before_cpu_{k}_s": round(v, 3) for k, v in cpu["before"].items()})
     print(json.dumps({**result, "python_bare_s": round(bare, 3), "runs": args.runs}))
 
 
