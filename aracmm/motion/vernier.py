@@ -51,7 +51,7 @@ MAX_STEPS = 3
 STEP_COST_MM = 0.0005
 #: Every increment of up to MAX_STEPS steps a joint (the zero increment left out), in the order
 #: of ``itertools.product(range(-MAX_STEPS, MAX_STEPS + 1), repeat=6)``; built by numpy (a Python
-#: loop over the 7**6 tuples cost every command that opens an arm 0.1 s at import).
+#: loop over the 7**6 tuples cost 0.1 s at every import of the machine contract).
 _COMBOS = np.indices((2 * MAX_STEPS + 1,) * 6, dtype=np.int64).reshape(6, -1).T - MAX_STEPS
 _COMBOS = _COMBOS[_COMBOS.any(axis=1)]
 _STEPS = np.abs(_COMBOS).sum(axis=1)
