@@ -78,6 +78,7 @@ def main() -> None:
     env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
     env.pop("ARACMM_PORT", None)  # status on the simulator
     trees: dict[str, tuple[dict[str, str], str | None]] = {"": (env, None)}
+    empty = None
     if args.before:
         if not (Path(args.before) / "aracmm" / "__init__.py").is_file():
             sys.exit(f"bench_startup: {args.before}/aracmm/__init__.py: no package tree there")
@@ -102,6 +103,8 @@ def main() -> None:
             out[name][key] = statistics.median(wall for wall, _ in times[name])
             cpu[name][key] = statistics.median(c for _, c in times[name])
             print(line(name, cmd, times[name]))
+    if empty is not None:
+        os.rmdir(empty)
     print(f"python -c pass (the interpreter alone)  median {bare:.3f} s")
     tree = "after" if args.before else ""
     now = out[tree]
