@@ -372,6 +372,7 @@ class Serial(SerialBase):
 
     link: SimLink
     is_open: bool
+    _ahead_s = 0.0  # how far lockstep steps ran the board ahead of the wall clock (s)
 
     def open(self) -> None:
         if self._port is None:
@@ -381,7 +382,7 @@ class Serial(SerialBase):
         opts = parse_sim_url(str(self._port))
         self.link = make_link(opts)
         self._wall = time.monotonic()
-        self._ahead_s = 0.0  # how far lockstep steps ran the board ahead of the wall clock
+        self._ahead_s = 0.0
         self.is_open = True
 
     @property
