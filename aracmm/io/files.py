@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO
@@ -84,6 +83,8 @@ def atomic_write(path: Source, write: Callable[[IO[bytes]], None]) -> None:
     if not directory.is_dir():
         raise fail(path, f"cannot write: directory {os.fspath(directory)!r} does not exist")
     mode = _new_file_mode(target)
+    import tempfile  # here: it costs every command's start-up, and only writing needs it
+
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
     except OSError as exc:

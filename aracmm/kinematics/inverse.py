@@ -41,7 +41,6 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -123,6 +122,8 @@ def run_in_chunks(n: int, chunk: int, work: Callable[[int, int], None]) -> None:
     starts = range(0, n, chunk)
     workers = min(_threads(), len(starts))
     if workers > 1:
+        from concurrent.futures import ThreadPoolExecutor  # only here: start-up cost
+
         with ThreadPoolExecutor(max_workers=workers) as pool:
             list(pool.map(lambda s: work(s, min(n, s + chunk)), starts))
     else:
