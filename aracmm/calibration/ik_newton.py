@@ -5,8 +5,11 @@ Everything is component-major (joints ``(6, M)``, frames ``(4 columns, 3, M)``, 
 ``(6 rows, 6 joints, M)``), so that every numpy operation streams over the M poses; what costs
 is the number of passes over memory and numpy's trigonometry, so the joint angles' cosines and
 sines are carried along and turned by each step (:func:`_turn`), the 6 x 6 systems are solved
-in closed form by blocks about the wrist (:func:`_solve6`), converged rows leave the working
-set and the few slow ones of every chunk are finished together (:func:`refine`).
+in closed form by blocks about the wrist (:func:`_factor6`, :func:`_apply6`), each step is
+corrected by its own second-order effect where that is safe (one iteration fewer, see
+:func:`_newton`), converged rows leave the working set and the few slow ones of every chunk
+are finished together (:func:`refine`). The 3 x 3 blocks are multiplied by ``np.einsum`` and
+written in place (numpy's temporaries of the size of a chunk cost as much as the arithmetic).
 """
 
 from __future__ import annotations
@@ -61,17 +64,22 @@ def _chain_frames(ch: Chain, cs: F64) -> tuple[F64, F64, F64]:
     return cols, z, o
 
 
+#: Steps (rad) up to which :func:`_turn` sums the series rather than calling np.cos/np.sin.
+SERIES_MAX_RAD = 0.03
+
+
 def _turn(cs: F64, q: F64, off: F64, dq: F64) -> F64:
     """``(2, 6, M)`` cosines and sines of ``q + off + dq`` from ``cs`` those of ``q + off``: the
-    angle sum with the series of ``dq`` (to 1e-18 below 0.01 rad), ``np.cos``/``np.sin`` for
-    larger steps (numpy's trigonometry costs as much as a Newton step's arithmetic)."""
+    angle sum with the series of ``dq`` (to 1e-19 below :data:`SERIES_MAX_RAD`),
+    ``np.cos``/``np.sin`` for larger steps (numpy's trigonometry costs as much as a Newton
+    step's arithmetic)."""
     x2 = dq * dq
     sd = dq * (1.0 - x2 / 6.0 * (1.0 - x2 / 20.0 * (1.0 - x2 / 42.0)))
     cd = 1.0 - x2 / 2.0 * (1.0 - x2 / 12.0 * (1.0 - x2 / 30.0 * (1.0 - x2 / 56.0)))
     out = np.empty_like(cs)
     np.subtract(cs[0] * cd, cs[1] * sd, out=out[0])
     np.add(cs[1] * cd, cs[0] * sd, out=out[1])
-    big = np.nonzero(np.abs(dq) >= 0.01)
+    big = np.nonzero(np.abs(dq) >= SERIES_MAX_RAD)
     if big[0].size:
         t = q[big] + off[big[0], 0] + dq[big]
         out[0][big], out[1][big] = np.cos(t), np.sin(t)
@@ -100,23 +108,65 @@ def _rot_err(r: F64, rd: F64) -> F64:
 
 
 def _cross(a: F64, b: F64) -> F64:
-    """Cross products of vectors along axis 0 (``(3, ...)``, broadcast)."""
-    return np.stack(
-        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-    )
+    """Cross products of vectors along axis 0 (``(3, ...)``, broadcast), into one new array
+    (no temporaries the size of the result but one)."""
+    a, b = np.broadcast_arrays(a, b)
+    out = np.empty(a.shape)
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        np.multiply(a[j], b[k], out=out[i])
+        out[i] -= a[k] * b[j]
+    return out
 
 
 def _inv3(m: F64) -> F64:
     """Inverses of ``(3, 3, M)`` matrices: the adjugate's rows are crossed column pairs."""
-    cof = _cross(m[:, [1, 2, 0]], m[:, [2, 0, 1]])  # (component, row of the inverse, M)
-    return cof.transpose(1, 0, 2) / np.sum(m[:, 0] * cof[:, 0], axis=0)
+    return _inv3_det(m)[0]
+
+
+def _inv3_det(m: F64) -> tuple[F64, F64]:
+    """:func:`_inv3` and the determinants ``(M,)``."""
+    out = np.empty(m.shape)
+    c = m[:, 0], m[:, 1], m[:, 2]  # the columns (3, M)
+    for r, (p, q) in enumerate(((c[1], c[2]), (c[2], c[0]), (c[0], c[1]))):
+        for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+            np.multiply(p[j], q[k], out=out[r, i])
+            out[r, i] -= p[k] * q[j]
+    det = np.einsum("km,km->m", c[0], out[0])
+    out /= det
+    return out, det
 
 
 def _mm(a: F64, b: F64) -> F64:
     """``(3, 3, M) @ (3, 3, M)`` or ``(3, 3, M) @ (3, M)``."""
     if b.ndim == 2:
-        return a[:, 0] * b[0] + a[:, 1] * b[1] + a[:, 2] * b[2]
-    return a[:, 0, None] * b[0] + a[:, 1, None] * b[1] + a[:, 2, None] * b[2]
+        return np.einsum("ikm,km->im", a, b)
+    return np.einsum("ikm,kjm->ijm", a, b)
+
+
+def _factor6(jac: F64, u: F64) -> tuple[F64, ...]:
+    """The factors of :func:`_solve6`'s block solve of ``jac`` ``(6, 6, M)`` about ``p + u
+    length`` (``u`` ``(3, M)``), for :func:`_apply6` to use on any number of right-hand
+    sides: the wrist block's inverse ``dinv``, ``g = dinv W1``, the Schur complement's inverse,
+    the moved linear rows' wrist block, ``u``, and the determinants of the wrist block and of
+    the Schur complement ``(M,)`` (how far the row is from the wrist, and from the elbow and
+    shoulder, singularities)."""
+    w = jac[3:]
+    a = jac[:3] + _cross(w, u[:, None])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dinv, det = _inv3_det(w[:, 3:])
+        g = _mm(dinv, w[:, :3])
+        sinv, det_s = _inv3_det(a[:, :3] - _mm(a[:, 3:], g))
+    return dinv, g, sinv, a[:, 3:], u, det, det_s
+
+
+def _apply6(fac: tuple[F64, ...], rhs: F64) -> F64:
+    """``jac^-1 rhs`` ``(6, M)`` with the factors of :func:`_factor6`."""
+    dinv, g, sinv, a2, u = fac[:5]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ev = rhs[:3] + _cross(rhs[3:], u)
+        h = _mm(dinv, rhs[3:])
+        x1 = _mm(sinv, ev - _mm(a2, h))
+        return np.concatenate([x1, h - _mm(g, x1)])
 
 
 def _solve6(jac: F64, rhs: F64, u: F64) -> F64:
@@ -126,15 +176,45 @@ def _solve6(jac: F64, rhs: F64, u: F64) -> F64:
     the wrist joints barely move it, and the wrist block ``D`` is eliminated (Schur
     complement; 3 x 3 inverses by adjugates). Not finite where ``D`` or the complement is
     exactly singular (the wrist singularity)."""
-    w = jac[3:]
-    a = jac[:3] + _cross(w, u[:, None])
-    ev = rhs[:3] + _cross(rhs[3:], u)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        dinv = _inv3(w[:, 3:])
-        g = _mm(dinv, w[:, :3])
-        h = _mm(dinv, rhs[3:])
-        x1 = _mm(_inv3(a[:, :3] - _mm(a[:, 3:], g)), ev - _mm(a[:, 3:], h))
-    return np.concatenate([x1, h - _mm(g, x1)])
+    return _apply6(_factor6(jac, u), rhs)
+
+
+def _second_order(jac: F64, dq: F64, length: float) -> F64:
+    """``(6, M)`` second-order part of the pose change of the step ``dq`` ``(6, M)`` (mm;
+    rotation rows times ``length``) on the Jacobian ``jac`` ``(6, 6, M)``.
+
+    The step is the product of the joints' screw motions at the current pose, joint 1
+    outermost; with ``w_j = z_j dq_j`` and ``v_j = (z_j x (p - o_j)) dq_j`` (the Jacobian's
+    columns times the step) and ``s_j = w_1 + ... + w_(j-1) + w_j / 2``, the point moves by
+    ``sum v_j + sum s_j x v_j`` and the rotation vector is ``sum w_j + 1/2 sum s_j x w_j``
+    (Baker-Campbell-Hausdorff) to second order; this returns the second sums.
+    """
+    x = jac * dq  # (6 rows, 6 joints, M): v_j, then w_j times length
+    s = x[3:] * (0.5 / length)
+    run = s[:, 0] + s[:, 0]
+    for j in range(1, 6):  # the running sum (np.cumsum over this axis is slow)
+        s[:, j] += run
+        if j < 5:
+            run += x[3:, j] * (1.0 / length)
+
+    h = np.empty((6, dq.shape[1]))
+    x2 = x.reshape(2, 3, 6, -1)
+    for k, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
+        np.einsum("jm,kjm->km", s[a], x2[:, b], out=h[k::3])
+        h[k::3] -= np.einsum("jm,kjm->km", s[b], x2[:, a])
+    h[3:] *= 0.5
+    return h
+
+
+#: Plain Newton steps get :func:`_second_order`'s correction where they are below
+#: ``SECOND_ORDER_MAX_RAD`` (the largest joint's) and the row is regular: the wrist block's
+#: and the Schur complement's determinants above these fractions of ``length**3`` (about
+#: ``|sin q5|`` and the wrist centre's distance from the J1 axis, and the elbow's bend, in
+#: units of the arm). Elsewhere (far starts, near singularities: a few % of random poses) the
+#: iteration is the plain damped Newton of before, which keeps the converged set the same.
+SECOND_ORDER_MAX_RAD = 0.05
+SECOND_ORDER_MIN_WRIST = 0.05
+SECOND_ORDER_MIN_SCHUR = 0.005
 
 
 @dataclass
@@ -183,7 +263,10 @@ def _newton(
     ``(6, N)`` and ``out_err`` ``(N,)`` at ``st.idx``; returns the rows still going.
 
     Errors and steps are in mm (rotation rows times ``length``). A step that lowers the error
-    is kept and the next one is a plain Newton step (``J dq = e``: quadratic convergence); a
+    is kept and the next one is a plain Newton step (``J dq = e``: quadratic convergence),
+    less, on regular rows with small steps, ``J^-1`` of its second-order effect
+    (:func:`_second_order`, with the same factors: cubic convergence, so that the calibrated
+    arm is met to 1e-9 mm two steps from the nominal closed form's start, not three); a
     step that raises it is undone and retried with damping ``(J^T J + lam I) dq = J^T e``,
     ``lam`` growing tenfold each time (singular or far starts). Converged rows leave the
     working set as soon as they are an eighth of it (until then their step is zero).
@@ -229,10 +312,23 @@ def _newton(
             np.copyto(jac, st.jac, where=rej)
             np.copyto(rhs, st.rhs, where=rej)
         st.jac, st.rhs = jac, rhs
-        dq = _solve6(jac, rhs, (o[4] - p) / length)
+        fac = _factor6(jac, (o[4] - p) / length)
+        dq = _apply6(fac, rhs)
         if n_done:
             dq[:, ~keep] = 0.0
         big = np.max(np.abs(dq), axis=0)  # NaN where the solve was singular
+        # regular rows' plain Newton steps, less their second-order effect (the Chebyshev
+        # method: cubic convergence; from the nominal start one step fewer)
+        with np.errstate(invalid="ignore"):
+            plain = (big < SECOND_ORDER_MAX_RAD) & (st.lam == 0.0)
+            plain &= np.abs(fac[5]) > SECOND_ORDER_MIN_WRIST * length**3
+            plain &= np.abs(fac[6]) > SECOND_ORDER_MIN_SCHUR * length**3
+        if plain.any():
+            corr = _apply6(fac, _second_order(jac, dq, length))
+            if not plain.all():
+                corr[:, ~plain] = 0.0
+            dq -= corr
+            big = np.max(np.abs(dq), axis=0)
         singular = ~np.isfinite(big) & (st.lam == 0.0)
         st.lam[singular] = 1e-9  # an exactly singular Jacobian: damp these rows
         damped = np.nonzero((st.lam > 0.0) & keep)[0]
@@ -256,9 +352,9 @@ def _newton(
 #: Newton iterations run chunk by chunk; the few rows still going after them are gathered
 #: from every chunk and finished together (a chunk of a few stragglers costs as much per
 #: iteration as a full one).
-_FIRST_ITERATIONS = 5
+_FIRST_ITERATIONS = 3
 #: Rows per chunk: the solver's arrays of a chunk stay in cache.
-CHUNK = 4096
+CHUNK = 8192
 
 
 def refine(
