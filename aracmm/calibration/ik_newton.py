@@ -73,12 +73,27 @@ def _turn(cs: F64, q: F64, off: F64, dq: F64) -> F64:
     angle sum with the series of ``dq`` (to 1e-19 below :data:`SERIES_MAX_RAD`),
     ``np.cos``/``np.sin`` for larger steps (numpy's trigonometry costs as much as a Newton
     step's arithmetic)."""
-    x2 = dq * dq
-    sd = dq * (1.0 - x2 / 6.0 * (1.0 - x2 / 20.0 * (1.0 - x2 / 42.0)))
-    cd = 1.0 - x2 / 2.0 * (1.0 - x2 / 12.0 * (1.0 - x2 / 30.0 * (1.0 - x2 / 56.0)))
+    x2 = dq * dq  # the series by Horner's rule, in place
+    sd = x2 * (-1.0 / 42.0)
+    cd = x2 * (-1.0 / 56.0)
+    for k_s, k_c in ((20.0, 30.0), (6.0, 12.0)):
+        sd += 1.0
+        sd *= x2
+        sd *= -1.0 / k_s
+        cd += 1.0
+        cd *= x2
+        cd *= -1.0 / k_c
+    sd += 1.0
+    sd *= dq
+    cd += 1.0
+    cd *= x2
+    cd *= -0.5
+    cd += 1.0
     out = np.empty_like(cs)
-    np.subtract(cs[0] * cd, cs[1] * sd, out=out[0])
-    np.add(cs[1] * cd, cs[0] * sd, out=out[1])
+    np.multiply(cs[0], cd, out=out[0])
+    out[0] -= cs[1] * sd
+    np.multiply(cs[1], cd, out=out[1])
+    out[1] += cs[0] * sd
     big = np.nonzero(np.abs(dq) >= SERIES_MAX_RAD)
     if big[0].size:
         t = q[big] + off[big[0], 0] + dq[big]
@@ -276,7 +291,7 @@ def _newton(
         ep = st.tg[3] - cols[3]
         er = _rot_err(cols[:3], st.tg[:3])
         er *= length
-        e = np.sqrt(np.sum(ep * ep, axis=0)) + np.sqrt(np.sum(er * er, axis=0))
+        e = np.sqrt(np.einsum("im,im->m", ep, ep)) + np.sqrt(np.einsum("im,im->m", er, er))
         act = st.err > tol_mm
         better = (e < st.err) & act
         rej = act & ~better
