@@ -9,7 +9,7 @@ in closed form by blocks about the wrist (:func:`_factor6`, :func:`_apply6`), ea
 corrected by its own second-order effect where that is safe (one iteration fewer, see
 :func:`_newton`), converged rows leave the working set and the few slow ones of every chunk
 are finished together (:func:`refine`). The 3 x 3 blocks are multiplied by ``np.einsum`` and
-written in place (numpy's temporaries of the size of a chunk cost as much as the arithmetic).
+the adjugates and cross products written in place (fewer temporaries, fewer passes).
 """
 
 from __future__ import annotations
@@ -368,7 +368,7 @@ def _newton(
 #: from every chunk and finished together (a chunk of a few stragglers costs as much per
 #: iteration as a full one).
 _FIRST_ITERATIONS = 3
-#: Rows per chunk: the solver's arrays of a chunk stay in cache.
+#: Rows per chunk (measured here: 8,192 a little faster than 4,096; 16,384 three times slower).
 CHUNK = 8192
 
 
