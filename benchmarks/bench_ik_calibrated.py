@@ -314,12 +314,14 @@ def same(a: K.IKResult, b: K.IKResult) -> bool:
 
 
 def roundtrip_mm(kin: K.Kinematics, params: M.CalibrationParams, poses: F64, r: K.IKResult):
-    """Max position error (mm) and rotation error (mm at the characteristic length) of the
-    picks that are ok."""
+    """Max position error (mm) and rotation angle times the characteristic length (mm) of the
+    picks that are ok (the angle from the antisymmetric part and the trace of ``R' R^T``)."""
     back = M.fk(kin, params, r.joints[r.ok])
     dp = np.linalg.norm(back[:, :3, 3] - poses[r.ok, :3, 3], axis=1)
-    dr = np.linalg.norm(back[:, :3, :3] - poses[r.ok, :3, :3], axis=(1, 2))
-    return float(dp.max()), float(dr.max() * kin.characteristic_length_mm)
+    d = back[:, :3, :3] @ np.swapaxes(poses[r.ok, :3, :3], 1, 2)
+    sn = np.linalg.norm(d - np.swapaxes(d, 1, 2), axis=(1, 2)) / (2.0 * math.sqrt(2.0))
+    ang = np.arctan2(sn, (np.trace(d, axis1=1, axis2=2) - 1.0) / 2.0)
+    return float(dp.max()), float(ang.max() * kin.characteristic_length_mm)
 
 
 def main() -> None:
@@ -377,7 +379,7 @@ def main() -> None:
     print(f"  ratio (median of rounds): {speedup:.2f}x; candidate / nominal closed form "
           f"({rate_nom:,.0f}/s): {rate_new / rate_nom:.2f}")  # fmt: skip
     print(f"  same picks, ok and masks as the baseline: {equal}; ok {r_new.ok.mean():.4f}; "
-          f"max |FK(IK(T)) - T| {dp:.1e} mm, rotation {dr:.1e} mm at L")  # fmt: skip
+          f"max |FK(IK(T)) - T| {dp:.1e} mm, rotation {dr:.1e} rad x L (mm)")  # fmt: skip
     print(f"calibrated IK, every branch, {m:,} poses: baseline {all_old:,.0f}/s, candidate "
           f"{all_new:,.0f}/s ({all_new / all_old:.2f}x); same: {eq_all}")  # fmt: skip
     print(f"load average {load0:.1f} -> {load1:.1f} (2 cores)")

@@ -81,7 +81,7 @@ def test_same_picks_and_masks_as_the_frozen_solver():
     assert 0.95 < new.ok.mean() < 1.0  # some poses out of reach: both must say so
     assert np.abs(new.joints - old.joints)[new.ok].max() < 1e-9
     dp, dr = BENCH_MOD.roundtrip_mm(KIN, params, poses, new)
-    assert dp <= 1e-9 and dr <= 2e-9
+    assert dp <= 1e-9 and dr <= 1e-9 + 1e-12
 
 
 def test_every_branch_converges_where_the_frozen_solver_does():
