@@ -26,7 +26,7 @@ CPPFLAGS += -I$(CURDIR)/aracmm_mega $(FW_DEFS)
 
 include $(ARDMK_DIR)/Arduino.mk
 
-.PHONY: fwsize rig rxstall
+.PHONY: fwsize rig rxstall ide-build
 # the receive-stall test build (tests/test_firmware_rx_overflow.py): build-rxstall/
 rxstall:
 	$(MAKE) OBJDIR=$(CURDIR)/build-rxstall FW_DEFS=-DRIG_RX_STALL
@@ -36,3 +36,23 @@ fwsize: $(TARGET_ELF)
 
 rig: $(TARGET_ELF)
 	$(MAKE) -C rig
+
+# The Arduino IDE's route (docs/firmware.md): the same sketch built by arduino-builder, the IDE's
+# engine (apt-get install arduino-builder arduino-core-avr), for the board "Arduino Mega or Mega
+# 2560" with its ATmega2560. `make ide-build` writes build-ide/aracmm_mega.ino.{elf,hex};
+# IDE_BUILD=DIR builds into DIR instead (tests/test_firmware_ide.py). Hardware: arduino-core-avr's
+# arduino:avr platform and arduino-builder's own platform.txt (its ctags recipe, which the IDE
+# package `arduino` ships as hardware/platform.txt). Tools: none are looked up (the platform's
+# compiler.path is /usr/bin/), but the option is mandatory. -DDECIMAL_DIG=17 goes where an IDE
+# user puts it (compiler.cpp.extra_flags), for the core's WString.cpp under avr-gcc 5.4.
+ARDUINO_BUILDER ?= arduino-builder
+IDE_BUILD ?= $(CURDIR)/build-ide
+IDE_FQBN = arduino:avr:mega:cpu=atmega2560
+IDE_HARDWARE = -hardware $(ARDUINO_DIR)/hardware -hardware /usr/share/arduino-builder
+IDE_TOOLS = -tools /usr/share/arduino-builder
+IDE_PREFS = -prefs=compiler.cpp.extra_flags=-DDECIMAL_DIG=17
+
+ide-build:
+	mkdir -p $(IDE_BUILD)
+	$(ARDUINO_BUILDER) -compile $(IDE_HARDWARE) $(IDE_TOOLS) -fqbn $(IDE_FQBN) \
+		-build-path $(IDE_BUILD) $(IDE_PREFS) $(CURDIR)/aracmm_mega/aracmm_mega.ino
