@@ -19,12 +19,14 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
+import shlex
 import shutil
 import struct
 import subprocess
 from pathlib import Path
 
 import pytest
+from doc_commands import document_blocks
 from simavr_rig import FIRMWARE_DIR, SimavrBoard, build, tools_missing
 from test_firmware import HANG_S, Link
 
@@ -183,3 +185,22 @@ def test_ide_build_answers_hello_as_the_makefile_build(ide_elf: Path, make_elf: 
     assert ide["result"] == P.Code.OK and ide["protocol_version"] == P.PROTOCOL_VERSION
     assert ide["n_joints"] == 6
     assert ide == _hello(make_elf)
+
+
+def test_docs_show_the_command_make_ide_build_runs() -> None:
+    """docs/firmware.md's arduino-builder command by hand is the one the make target (the one
+    the tests above run) runs."""
+    r = subprocess.run(
+        ["make", "-n", "--no-print-directory", "-C", str(FIRMWARE_DIR), "ide-build"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    recipe = r.stdout.split("-------------------------\n")[-1]  # after arduino-mk's banner
+    recipe = recipe.replace("\\\n", " ").replace(str(FIRMWARE_DIR), "firmware")
+    make_runs = [shlex.split(line) for line in recipe.splitlines() if line.strip()]
+    (block,) = [b for b in document_blocks("docs/firmware.md") if "arduino-builder -c" in b.text]
+    documented = [shlex.split(c.text) for c in block.commands()]
+    assert documented[0] == ["make", "-C", "firmware", "ide-build"]
+    assert documented[1:] == make_runs
+    assert make_runs[-1][0] == "arduino-builder" and "-DDECIMAL_DIG=17" in make_runs[-1][-2]
