@@ -40,14 +40,20 @@ AVR6 = 6  # the architecture of the 256 KB parts (ATmega2560/2561): 3-byte progr
 APP_FLASH = 256 * 1024 - 8 * 1024
 
 
-@pytest.fixture(scope="module")
-def ide_elf(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """``make -C firmware ide-build`` into a fresh folder; the ELF it wrote."""
+@pytest.fixture(scope="module", autouse=True)
+def _arduino_builder() -> None:
+    """Skip without arduino-builder, except in CI, which must run these tests; anything else
+    missing (the Makefile build's tools, the simavr rig) fails the test that needs it."""
     if shutil.which("arduino-builder") is None:
         why = "the IDE build needs arduino-builder (apt-get install arduino-builder)"
         if os.environ.get("CI"):
             pytest.fail(f"CI must run the IDE build test: {why}")
         pytest.skip(why)
+
+
+@pytest.fixture(scope="module")
+def ide_elf(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``make -C firmware ide-build`` into a fresh folder; the ELF it wrote."""
     out = tmp_path_factory.mktemp("build-ide")
     r = subprocess.run(
         ["make", "-C", str(FIRMWARE_DIR), "ide-build", f"IDE_BUILD={out}"],
