@@ -42,8 +42,8 @@ rig: $(TARGET_ELF)
 # 2560" with its ATmega2560. `make ide-build` writes build-ide/aracmm_mega.ino.{elf,hex};
 # IDE_BUILD=DIR builds into DIR instead (tests/test_firmware_ide.py). Hardware: arduino-core-avr's
 # arduino:avr platform and arduino-builder's own platform.txt (its ctags recipe, which the IDE
-# package `arduino` ships as hardware/platform.txt). Tools: none are looked up (the platform's
-# compiler.path is /usr/bin/), but the option is mandatory. -DDECIMAL_DIG=17 goes where an IDE
+# package `arduino` ships as hardware/platform.txt). Tools: the build uses none from there (the
+# platform's compiler.path is /usr/bin/), but the option is mandatory. -DDECIMAL_DIG=17 goes where an IDE
 # user puts it (compiler.cpp.extra_flags), for the core's WString.cpp under avr-gcc 5.4.
 ARDUINO_BUILDER ?= arduino-builder
 IDE_BUILD ?= $(CURDIR)/build-ide
