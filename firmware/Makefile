@@ -43,8 +43,8 @@ rig: $(TARGET_ELF)
 # IDE_BUILD=DIR builds into DIR instead (tests/test_firmware_ide.py). Hardware: arduino-core-avr's
 # arduino:avr platform and arduino-builder's own platform.txt (its ctags recipe, which the IDE
 # package `arduino` ships as hardware/platform.txt). Tools: the build uses none from there (the
-# platform's compiler.path is /usr/bin/), but the option is mandatory. -DDECIMAL_DIG=17 goes where an IDE
-# user puts it (compiler.cpp.extra_flags), for the core's WString.cpp under avr-gcc 5.4.
+# platform's compiler.path is /usr/bin/), but the option is mandatory. -DDECIMAL_DIG=17 goes
+# where an IDE user puts it (compiler.cpp.extra_flags), for the core's WString.cpp (avr-gcc 5).
 ARDUINO_BUILDER ?= arduino-builder
 IDE_BUILD ?= $(CURDIR)/build-ide
 IDE_FQBN = arduino:avr:mega:cpu=atmega2560
