@@ -576,6 +576,30 @@ def test_a_halt_at_speed_clears_the_reference_of_the_fast_joints(transport):
     assert st.referenced == 0x3F
 
 
+def test_an_interrupt_in_the_middle_of_a_write_leaves_the_link_usable(transport):
+    """Ctrl-C may land while a frame is being written (its bytes already on the wire): the
+    frame must stay queued or count as written, so that its reply is taken or the reply timeout
+    resends it. A frame that is neither held the window shut for good, and the next sixteen
+    commands hung (a scan interrupted at the wrong moment never exited)."""
+    arm = transport.arm(world="table")
+    t = arm.transport
+    port = t.port
+    real = port.write
+
+    def write(data):
+        real(data)  # the bytes went out ...
+        port.write = real
+        raise KeyboardInterrupt  # ... and the interrupt came before the driver noted it
+
+    port.write = write
+    with pytest.raises(KeyboardInterrupt):
+        arm.status()
+    assert all(p.written or p in t._outbox for p in t._unanswered.values())
+    for _ in range(2 * t.window):  # more than the window: one lost frame would hang here
+        assert arm.status().state is State.IDLE
+    assert not t._unanswered
+
+
 def test_no_session_and_protocol_mismatch(transport):
     arm = transport.arm({"connect": False}, world="table")
     arm.open()

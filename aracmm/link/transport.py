@@ -390,10 +390,11 @@ class Transport:
                 continue
             if not self._credit_ok(len(p.wire)):
                 return
-            self._outbox.popleft()
+            # the frame counts as written before its bytes go out: an interrupt (Ctrl-C) in the
+            # write then leaves a frame the reply timeout resends, never one that is neither
+            # queued nor written and holds the window shut for good
             now = self.now()
             self._last_tx_t = now
-            self.write(p.wire)
             self._tx_count = (self._tx_count + len(p.wire)) & 0xFFFF
             p.written = True
             p.tx_end = self._tx_count
@@ -402,6 +403,8 @@ class Transport:
             if p.writes == 1:
                 p.t_first = now
             self.stats.frames_sent += 1
+            self._outbox.popleft()
+            self.write(p.wire)
 
     def window_full(self) -> bool:
         """At most :attr:`window` frames unanswered, counted as a span of sequence numbers:
