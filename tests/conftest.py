@@ -134,6 +134,18 @@ def _open_simavr(params: dict[str, Any], kw: dict[str, Any]) -> tuple[Arm, Any, 
     # loses nothing and no simavr test injects faults, so a reply timeout only a hang
     # reaches costs nothing.
     kw.setdefault("reply_timeout_s", LOADED_REPLY_TIMEOUT_S)
+    # The rig is not throttled to real time: on an idle machine simavr runs the firmware several
+    # times faster than real time, so the link watchdog (1000 ms of the firmware's clock by
+    # default) fired between keep-alives that follow the host's wall clock (250 ms apart). The
+    # suite's simavr boards run without it unless a test configures one (test_watchdog,
+    # tests/test_firmware_hazards.py's vanishing host); a real Mega runs in real time.
+    if "board_config" not in kw:
+        from aracmm.config import load_model
+        from aracmm.link.protocol import BoardConfig, GlobalConfig
+
+        kw["board_config"] = BoardConfig.from_model(
+            load_model(), global_=GlobalConfig(watchdog_ms=0)
+        )
     try:
         port = serial.Serial(board.port, 115200, timeout=0.01)
         arm = Arm(port, **kw)

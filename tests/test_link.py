@@ -140,7 +140,9 @@ def test_handshake_identity_and_status(transport):
     assert (info.protocol_version, info.n_joints, info.firmware) == (1, 6, "1.0.0")
     assert info.queue_size == 64 and info.max_segments_per_frame == 4 and info.rx_window == 256
     st = arm.status()
-    assert st.config_hash == arm.config.hash() == P.BoardConfig.from_model(arm.model).hash()
+    assert st.config_hash == arm.config.hash()
+    if transport.simulated:  # the simavr boards run without the watchdog (conftest.py)
+        assert arm.config.hash() == P.BoardConfig.from_model(arm.model).hash()
     assert st.flags & P.StatusFlags.CONFIGURED and not st.homed
     assert st.state is State.IDLE
     arm.enable()
