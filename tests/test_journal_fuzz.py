@@ -63,7 +63,8 @@ def check_answer(tmp: Path, body: bytes) -> None:
         return
     # success: every point of the CSV is the last record of that point in the journal
     records: dict[tuple[int, int], dict] = {}
-    for line in body.split(b"\n")[1:]:
+    # a last line without its newline is torn (docs/scanning.md), dropped even when it parses
+    for line in body.split(b"\n")[1:-1]:
         if line.strip():
             try:
                 d = json.loads(line)
