@@ -300,6 +300,88 @@ def fit_circle(points: ArrayLike) -> CircleFit:
     return CircleFit(c + mean, nn, float(x[5]), r, _covariance(jac, r2), it)
 
 
+# -------------------------------------------------------------------------------- cylinder
+
+
+@dataclass(frozen=True)
+class CylinderFit(_Residuals):
+    point: F64  # (3,) on the axis, nearest the points' centroid
+    axis: F64  # (3,) unit
+    radius: float
+    residuals: F64  # (N,) distance from the axis minus the radius, mm
+    covariance: F64  # (5, 5): two shifts of the axis, two tilts (rad), radius
+    iterations: int
+
+    @property
+    def diameter(self) -> float:
+        return 2.0 * self.radius
+
+
+def fit_cylinder(points: ArrayLike, axis0: ArrayLike | None = None) -> CylinderFit:
+    """Least-squares cylinder by orthogonal distances (at least 5 points, not all on one
+    circle). ``axis0``: the nominal axis to start from (default: the points' largest
+    principal axis, which holds for a cylinder longer than it is wide).
+
+    Start: the axis direction ``axis0`` through the least-squares circle of the points
+    projected on the plane normal to it. Then the five parameters (the axis point's two
+    shifts and the direction's two tilts, in the start's frame, and the radius) are refined on
+    the distances ``|(p - c) x a| - r``. The axis point returned is the one nearest the
+    centroid of the points; the axis's sign is that of ``axis0`` (or +z, +y, +x)."""
+    p = _points(points, 5, "cylinder")
+    mean = p.mean(axis=0)
+    q = p - mean
+    if axis0 is None:
+        a0 = np.linalg.svd(q, full_matrices=False)[2][0]
+    else:
+        a0 = np.asarray(axis0, dtype=float).reshape(3)
+        if not np.all(np.isfinite(a0)) or np.linalg.norm(a0) < 1e-12:
+            raise FitError("cylinder fit: the start axis must be a non-zero vector")
+        a0 = a0 / np.linalg.norm(a0)
+    u, w = perp_basis(a0)
+    xy = np.column_stack([q @ u, q @ w])
+    heights = q @ a0
+    if np.ptp(heights) <= 1e-9 * max(1.0, float(np.abs(xy).max())):
+        raise FitError("cylinder fit: the points lie on one circle (touch two or more heights)")
+    a = np.column_stack([2.0 * xy, np.ones(len(xy))])
+    sol, *_ = np.linalg.lstsq(a, np.sum(xy * xy, axis=1), rcond=None)
+    r0 = math.sqrt(max(sol[2] + sol[:2] @ sol[:2], 1e-300))
+
+    def unpack(x: F64) -> tuple[F64, F64]:
+        c = x[0] * u + x[1] * w
+        aa = a0 + x[2] * u + x[3] * w
+        return c, aa / np.linalg.norm(aa)
+
+    def resid(x: F64) -> F64:
+        c, aa = unpack(x)
+        return np.linalg.norm(np.cross(q - c, aa), axis=1) - x[4]
+
+    def rj(x: F64) -> tuple[F64, F64]:
+        r = resid(x)
+        jac = np.empty((r.size, 5))
+        for k in range(5):
+            step = 1e-7 if k in (2, 3) else 1e-6 * max(1.0, abs(x[k]))
+            xp, xm = x.copy(), x.copy()
+            xp[k] += step
+            xm[k] -= step
+            jac[:, k] = (resid(xp) - resid(xm)) / (2 * step)
+        return r, jac
+
+    x0 = np.array([sol[0], sol[1], 0.0, 0.0, r0])
+    x, it = _levenberg_marquardt(rj, x0)
+    r, jac = rj(x)
+    c, aa = unpack(x)
+    if axis0 is None:
+        for k in (2, 1, 0):
+            if abs(aa[k]) > 1e-12:
+                if aa[k] < 0:
+                    aa = -aa
+                break
+    elif aa @ a0 < 0:
+        aa = -aa
+    c = c + ((0.0 - c) @ aa) * aa  # the axis point nearest the centroid (the origin of q)
+    return CylinderFit(c + mean, aa, float(x[4]), r, _covariance(jac, r), it)
+
+
 # -------------------------------------------------------------------------------- enclosing
 
 
