@@ -45,6 +45,7 @@ TIP_R = 2.0  # the ball (Ø4)
 STYLUS_R = 1.0  # the stylus (Ø2)
 STYLUS_LEN = 30.0
 STANDOFF = 5.0  # the touch starts this far before the ball centre at contact
+BODY_CLEARANCE = 5.0  # where the stylus meets the probe's body, clear of the part by this
 SEGMENTS = int(NOMINAL["mesh"]["segments"])
 #: Binary STL stores float32: a vertex is off its float64 position by half an ulp, at most
 #: 2**-18 * 64 mm = 3.8e-6 mm per coordinate in this part's range (< 128 mm).
@@ -245,16 +246,21 @@ def test_ball_and_stylus_fit() -> None:
     the faceted wall comes in by 2 (1 - cos(pi / 128)) = 0.0006 mm, the ball's tangency to the
     two facets beside the edge); on the way in from its start 5 mm out it touches nothing; with
     the probe pointing down its stylus (Ø2, 30 mm) keeps clear of the part over the whole touch
-    (the overhang's underside needs a tilted probe and is left out of that)."""
+    and its top, where the probe's body begins, 5 mm from it (so a hole is touched no deeper
+    than the stylus allows); the ball stays 1 mm above the table. The overhang's underside
+    needs a tilted probe and is left out of the stylus's checks."""
     facet_in = TIP_R * (1 - math.cos(math.pi / SEGMENTS)) + F32
     for name, p, n, tol in TOUCHES:
         centres, stylus = _probe_down_path(p, n)
         d = _distance(centres)
         assert abs(d[0] - TIP_R) <= (facet_in if tol > 1e-6 else 1e-6), (name, p, d[0])
         assert (d >= TIP_R - facet_in).all(), (name, p, d.min())
+        assert (centres[:, 2] >= TIP_R + 1.0).all(), (name, p)  # the ball clear of the table
         if name not in UNDERSIDE:
             ds = _distance(stylus)
             assert ds.min() >= STYLUS_R - 1e-6, (name, p, ds.min())
+            body = _distance(centres + [0.0, 0.0, STYLUS_LEN])
+            assert body.min() >= BODY_CLEARANCE, (name, p, body.min())
 
 
 def test_every_touch_is_reachable_with_the_probe_down() -> None:
@@ -337,7 +343,7 @@ def test_new_files_are_package_data() -> None:
 def test_321_finds_the_worlds_placement(tmp_path: Path, world: str) -> None:
     """``aracmm align examples/inspect/part_321.toml`` on the ideal simulator finds the part
     where the world put it: every corner of its bounding box within 0.1 mm, the rotation
-    within 0.05 deg (vernier touches; measured 0.02 mm and 0.007 deg). The clamp of
+    within 0.05 deg (vernier touches; measured 0.015 mm and 0.0074 deg). The clamp of
     part_obstacle is not in the alignment's way."""
     out = tmp_path / "part.frame.json"
     r = CliRunner().invoke(
