@@ -153,6 +153,16 @@ MAX_DENSITY = 1000.0
     help="Deviation map from above and cross-sections of the first and last grid column "
     "(needs the plot extra: matplotlib).",
 )
+@click.option(
+    "--html",
+    "html_out",
+    type=click.Path(dir_okay=False),
+    default=None,
+    metavar="FILE",
+    help="Write the self-contained HTML report (the reference in 3D, the scan coloured by "
+    "signed deviation, the statistics; opens offline), with FILE's stem .inspection.json and "
+    ".inspection.csv (every point) beside it.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def chamfer_cmd(
     scan: str,
@@ -167,6 +177,7 @@ def chamfer_cmd(
     seed: int,
     ply_out: str | None,
     png_out: str | None,
+    html_out: str | None,
     as_json: bool,
 ) -> None:
     """Compare SCAN (STL, PLY, CSV or XYZ, mm) with the reference REF (STL or PLY mesh).
@@ -199,7 +210,8 @@ def chamfer_cmd(
         )
     if png_out is not None and importlib.util.find_spec("matplotlib") is None:
         raise usage_error(f"--png-out needs matplotlib, which is not installed: {PLOT_HINT}")
-    for out in (ply_out, png_out):
+    html_files = report_files(html_out, (scan, ref)) if html_out is not None else None
+    for out in (ply_out, png_out, html_out):
         if out is not None and not Path(out).resolve().parent.is_dir():
             raise usage_error(f"cannot write {out}: its directory does not exist")
     if part_frame is not None and init_transform is not None:
@@ -220,7 +232,7 @@ def chamfer_cmd(
         seed=seed,
         align=align,
         init_transform=init,
-        signed=ply_out is not None or png_out is not None,
+        signed=ply_out is not None or png_out is not None or html_out is not None,
     )
     report = cmp.compare_scan(points, reference, faces, options)
     if ply_out is not None:
@@ -236,16 +248,60 @@ def chamfer_cmd(
         )
     if png_out is not None:
         write_png(png_out, report, reference)
+    if html_files is not None:
+        source = part_frame or (init_transform and "--init-transform")
+        write_html(html_files, report, reference, scan, ref, source)
     summary = report.to_dict()
     summary["scan"] = {"file": scan, "format": scan_format}
     summary["ref"] = {"file": ref, "format": ref_data.format}
-    summary["outputs"] = {"ply": ply_out, "png": png_out}
+    summary["outputs"] = {"ply": ply_out, "png": png_out, "html": html_out}
+    if html_files is not None:
+        summary["outputs"].update(report_json=html_files[1], points_csv=html_files[2])
     summary["part_frame"] = part_frame
     summary["timings_s"] = report.timings
     if as_json:
         echo_json(summary)
         return
     _print_human(report, scan, ref)
+
+
+def report_files(html: str, inputs: tuple[str, ...]) -> tuple[str, str, str]:
+    """``--html FILE``: FILE, and the report's JSON and CSV beside it (FILE's stem
+    ``.inspection.json`` / ``.inspection.csv``); none of them may be an input file."""
+    p = Path(html)
+    files = (html, str(p.with_suffix(".inspection.json")), str(p.with_suffix(".inspection.csv")))
+    given = {Path(i).resolve() for i in inputs}
+    for f in files:
+        if Path(f).resolve() in given:
+            raise usage_error(f"--html {html}: would overwrite the input {f}")
+    return files
+
+
+def write_html(
+    files: tuple[str, str, str],
+    report: cmp.ChamferReport,
+    reference: Mesh,
+    scan: str,
+    ref: str,
+    source: str | None,
+) -> None:
+    """Write the comparison's HTML report, its JSON and its per-point CSV."""
+    from datetime import UTC, datetime
+
+    from aracmm.compare.inspection_report import chamfer_report_dict
+    from aracmm.io import report_html
+
+    data = chamfer_report_dict(
+        report,
+        reference,
+        scan_file=scan,
+        ref_file=ref,
+        created=datetime.now(UTC).isoformat(timespec="seconds"),
+        alignment_source=source,
+    )
+    report_html.write_report(files[0], data, reference.vertices, reference.faces)
+    report_html.write_report_json(files[1], data)
+    report_html.write_points_csv(files[2], data)
 
 
 def _print_human(r: cmp.ChamferReport, scan: str, ref: str) -> None:
