@@ -51,6 +51,8 @@ MAX_FACES = 50_000
 MAX_MARKERS = 20_000
 #: The most rows of the per-point table in the page (the CSV and JSON hold every point).
 MAX_TABLE_ROWS = 2_000
+#: Up to this many points the JSON is indented (readable); beyond, compact.
+JSON_INDENT_POINTS = 2_000
 #: Above this many points the per-point table starts folded.
 OPEN_TABLE_ROWS = 50
 
@@ -454,22 +456,18 @@ def build_figure(
     finite = pa.deviation[np.isfinite(pa.deviation)]
     lim = float(np.abs(finite).max()) if len(finite) else 1.0
     lim = max(lim, 1e-6)
-    shown = pa.shown[sel]
+    shown = pa.shown[sel].astype(np.float32)  # float32: half the bytes, 0.01 µm at 1 m
     st = pa.status[sel]
-    dev = pa.deviation[sel]
-    text = np.array(
-        [
-            f"{_e(pa.ids[i])}<br>deviation {_signed(float(pa.deviation[i]))} mm<br>{pa.status[i]}"
-            for i in sel
-        ],
-        dtype=object,
-    )
+    dev = pa.deviation[sel].astype(np.float32)
+    # hover text: the id (escaped) only; the deviation comes from customdata and the status
+    # is the trace's (the text is most of the markers' bytes)
+    ids = np.array([_e(pa.ids[i]) for i in sel], dtype=object)
     measured = ~np.isin(st, UNMEASURED) & np.isfinite(dev)
     groups = (
-        ("measured", measured & (st != "out"), 4, "circle", True),
-        ("out of tolerance", measured & (st == "out"), 8, "diamond", False),
+        ("measured", measured & (st != "out"), 4, "circle", True, "ok"),
+        ("out of tolerance", measured & (st == "out"), 8, "diamond", False, "out"),
     )
-    for name, mask, size, symbol, bar in groups:
+    for name, mask, size, symbol, bar, word in groups:
         if not mask.any():
             continue
         traces.append(
@@ -479,8 +477,10 @@ def build_figure(
                 z=shown[mask, 2],
                 mode="markers",
                 name=name,
-                text=text[mask],
-                hovertemplate="%{text}<extra></extra>",
+                text=ids[mask],
+                customdata=dev[mask],
+                hovertemplate=f"%{{text}}<br>deviation %{{customdata:+.4f}} mm<br>{word}"
+                "<extra></extra>",
                 marker=dict(
                     size=size,
                     symbol=symbol,
@@ -499,6 +499,7 @@ def build_figure(
         traces[-1].marker.colorbar = dict(title=dict(text="deviation (mm)"))
     grey = ~measured
     if grey.any():
+        words = np.array([f"{i}<br>{s}" for i, s in zip(ids[grey], st[grey], strict=True)])
         traces.append(
             go.Scatter3d(
                 x=shown[grey, 0],
@@ -506,7 +507,7 @@ def build_figure(
                 z=shown[grey, 2],
                 mode="markers",
                 name="not measured (at nominal)",
-                text=text[grey],
+                text=words,
                 hovertemplate="%{text}<extra></extra>",
                 marker=dict(size=4, symbol="square", color="grey"),
             )
@@ -702,9 +703,12 @@ def write_report(
 
 
 def report_json(report: Mapping[str, Any]) -> str:
-    """The report as JSON text (checked first; no NaN: strict JSON)."""
+    """The report as JSON text (checked first; no NaN: strict JSON), indented up to
+    :data:`JSON_INDENT_POINTS` points, compact beyond (half the size)."""
     validate_report(report)
-    return json.dumps(report, indent=1, allow_nan=False) + "\n"
+    if len(report["points"]) <= JSON_INDENT_POINTS:
+        return json.dumps(report, indent=1, allow_nan=False) + "\n"
+    return json.dumps(report, separators=(",", ":"), allow_nan=False) + "\n"
 
 
 def write_report_json(path: Source, report: Mapping[str, Any]) -> None:
