@@ -786,3 +786,37 @@ def test_chamfer_html_bad_directory_is_one_line(tmp_path: Path) -> None:
         main_group, ["chamfer", "a.csv", "b.stl", "--html", str(tmp_path / "no" / "r.html")]
     )
     assert res.exit_code == 2 and "directory does not exist" in res.output
+
+
+# ---------------------------------------------------------------------------- aracmm scan --html
+
+
+def test_scan_writes_the_html_report(tmp_path: Path) -> None:
+    """A 3 x 4 scan of the simulator's wing with --html: the page, its JSON and CSV, one point
+    per grid point at the scan's own CSV coordinates, the arm block filled in."""
+    out = tmp_path / "w.stl"
+    page = tmp_path / "w.html"
+    grid = ["--corner", "300", "-20", "40", "--rows", "3", "--cols", "4", "--pitch", "6"]
+    res = CliRunner().invoke(
+        main_group, ["scan", *grid, "-o", str(out), "--json", "--html", str(page)]
+    )
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["files"]["html"] == str(page)
+    rep = json.loads((tmp_path / "w.inspection.json").read_text())
+    assert rep["kind"] == "scan" and len(rep["points"]) == 12
+    assert all(p["status"] == "ok" and p["deviation_mm"] is None for p in rep["points"])
+    scan_rows = list(csv.DictReader(io.StringIO((tmp_path / "w.csv").read_text())))
+    for row, p in zip(scan_rows, rep["points"], strict=True):
+        assert p["id"] == f"r{row['row']}c{row['col']}"
+        assert p["measured"] == [float(row[k]) for k in ("x", "y", "z")]
+    assert rep["arm"]["tip_diameter_mm"] > 0 and "nominal kinematics" in rep["arm"]["calibration"]
+    assert rep["arm"]["elapsed_s"] == pytest.approx(summary["arm_time_s"], abs=1e-3)
+    t = parse(page.read_text(encoding="utf-8"))
+    assert len(t.tables["points"]) == 13
+    assert (tmp_path / "w.inspection.csv").read_text() == rh.points_csv(rep)
+    # the report is checked before the scan: an existing page is not overwritten
+    res = CliRunner().invoke(main_group, ["scan", *grid, "-o", str(tmp_path / "x.stl"),
+                                          "--html", str(page)])  # fmt: skip
+    assert res.exit_code == 2 and "exists" in res.output
+    assert not (tmp_path / "x.stl").exists()

@@ -201,7 +201,7 @@ def chamfer_cmd(
       aracmm chamfer wing.csv examples/wing/naca6409.stl --init-transform=-250,75,0,0,0,0 \\
           --mode points --density 10
       aracmm chamfer wing.ply examples/wing/naca6409.stl --init-transform=-250,75,0,0,0,0 \\
-          --align icp --ply-out dev.ply --png-out dev.png
+          --align icp --ply-out dev.ply --png-out dev.png --html dev.html
     """
     if not 0 < density <= MAX_DENSITY:
         raise usage_error(

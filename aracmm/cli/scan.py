@@ -19,6 +19,7 @@ from aracmm.machine import TRAVEL_SPEED_MM_S, machine_session
 from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid
 from aracmm.procedures import align as A
 from aracmm.procedures import scan as S
+from aracmm.procedures import scan_report as R
 
 _CYCLE = ProbeCycle()  # the defaults, one source: aracmm.planning
 _RETRACT = RetractPolicy()
@@ -204,6 +205,12 @@ class _Progress:
     " (down to a quarter of the pitch; docs/scanning.md, 'Adaptive refinement').",
 )
 @click.option("--budget", type=int, help="With --refine: at most this many points added.")
+@click.option(
+    "--html",
+    type=click.Path(dir_okay=False),
+    metavar="FILE",
+    help="Also write the self-contained HTML report, its .inspection.json and .inspection.csv.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable summary.")
 @port_option
 @config_option
@@ -247,6 +254,8 @@ def scan_cmd(**o: Any) -> None:
     if frame is not None and not o["dry_run"]:
         A.check_part_copy(job.stl, o["force"])
     try:
+        if o["html"] is not None and not o["dry_run"]:
+            R.check_html_target(o["html"], job.stl, overwrite=o["force"])
         if o["outputs_only"]:
             result = S.write_results(job, S.outputs_only_run(job))
         else:
@@ -260,8 +269,11 @@ def scan_cmd(**o: Any) -> None:
     part_copy = None
     if frame is not None and "stl" in result.files:
         part_copy = str(A.write_part_copy(result.files["stl"], frame, o["force"]))
+    html = None if o["html"] is None else R.write_scan_report(o["html"], model, job, result)
     if o["as_json"]:
         summary = result.to_dict()
+        if html is not None:
+            summary["files"].update(html=html[0], html_json=html[1], html_csv=html[2])
         if part_copy is not None:
             summary["files"]["part_stl"] = part_copy
         echo_json(summary)
@@ -282,6 +294,8 @@ def scan_cmd(**o: Any) -> None:
             click.echo(f"  {result.files[k]}")
     if part_copy is not None:
         click.echo(f"  {part_copy} (in the part frame of {o['part_frame']})")
+    for f in html or ():
+        click.echo(f"  {f}")
 
 
 def _given(ctx: click.Context, name: str) -> bool:

@@ -462,7 +462,8 @@ def build_figure(
     # hover text: the id (escaped) only; the deviation comes from customdata and the status
     # is the trace's (the text is most of the markers' bytes)
     ids = np.array([_e(pa.ids[i]) for i in sel], dtype=object)
-    measured = ~np.isin(st, UNMEASURED) & np.isfinite(dev)
+    placed = ~np.isin(st, UNMEASURED) & np.isfinite(pa.measured[sel]).all(axis=1)
+    measured = placed & np.isfinite(dev)
     groups = (
         ("measured", measured & (st != "out"), 4, "circle", True, "ok"),
         ("out of tolerance", measured & (st == "out"), 8, "diamond", False, "out"),
@@ -497,7 +498,21 @@ def build_figure(
     if not groups[0][1].any() and groups[1][1].any():
         traces[-1].marker.showscale = True
         traces[-1].marker.colorbar = dict(title=dict(text="deviation (mm)"))
-    grey = ~measured
+    plain = placed & ~measured  # measured, without a deviation (a scan has no reference)
+    if plain.any():
+        traces.append(
+            go.Scatter3d(
+                x=shown[plain, 0],
+                y=shown[plain, 1],
+                z=shown[plain, 2],
+                mode="markers",
+                name="measured (no deviation)",
+                text=ids[plain],
+                hovertemplate="%{text}<br>no deviation<extra></extra>",
+                marker=dict(size=3, symbol="circle", color="#335"),
+            )
+        )
+    grey = ~placed
     if grey.any():
         words = np.array([f"{i}<br>{s}" for i, s in zip(ids[grey], st[grey], strict=True)])
         traces.append(
@@ -680,8 +695,8 @@ def render_report(
         "</div>\n"
         "<h2>The part and the points</h2>"
         '<p class="note">deviation along the outward normal: red outside the material, blue '
-        "inside; diamonds: out of tolerance; grey squares: not measured, at the nominal "
-        f"place. {'; '.join(_e(n) for n in notes)}.</p>\n"
+        "inside; diamonds: out of tolerance; dark dots: measured, no deviation; grey squares: "
+        f"not measured, at the nominal place. {'; '.join(_e(n) for n in notes)}.</p>\n"
         f'<div id="view">{figure}</div>\n'
         f"<h2>Features</h2>{_features_html(report['features'])}\n"
         f'<h2>Alignment</h2><div id="alignment">{_alignment_html(report["alignment"])}</div>\n'
