@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import base64
 import csv
+import html
 import io
 import json
 import math
@@ -33,6 +34,8 @@ from typing import Any
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
 from aracmm import shapes
@@ -321,6 +324,32 @@ def test_csv_round_trip() -> None:
         assert row[14] == p["status"] and row[15] == p["note"]
 
 
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(
+    ident=st.text(min_size=0, max_size=12),
+    note=st.text(max_size=20),
+    xyz=st.lists(finite, min_size=3, max_size=3),
+    dev=st.none() | finite,
+)
+def test_csv_and_json_round_trip_any_text_and_float(
+    ident: str, note: str, xyz: list[float], dev: float | None
+) -> None:
+    rep = make_report(n=2)
+    p = rep["points"][0]
+    p.update(id=ident, note=note, nominal=xyz, measured=None if dev is None else xyz)
+    p["deviation_mm"] = dev
+    row = list(csv.reader(io.StringIO(rh.points_csv(rep), newline="")))[1]
+    assert row[0] == ident and row[15] == note
+    assert [float(c) for c in row[2:5]] == xyz
+    assert row[11] == ("" if dev is None else repr(dev)) and (dev is None or float(row[11]) == dev)
+    assert json.loads(rh.report_json(rep)) == rep
+    page = rh.render_report(rep, np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
+    assert ident == "" or html.escape(ident) in page
+
+
 def test_csv_quotes_commas_and_newlines() -> None:
     rep = make_report(n=3)
     rep["points"][0]["id"] = 'a,"b"\nc'
@@ -336,7 +365,7 @@ def test_json_round_trip_and_files(tmp_path: Path) -> None:
     rh.write_points_csv(tmp_path / "r.csv", rep)
     rh.write_report(tmp_path / "r.html", rep, v, f)
     assert json.loads((tmp_path / "r.json").read_text()) == rep
-    assert (tmp_path / "r.csv").read_text() == rh.points_csv(rep)
+    assert (tmp_path / "r.csv").read_bytes().decode() == rh.points_csv(rep)
     assert (tmp_path / "r.html").read_text(encoding="utf-8") == rh.render_report(rep, v, f)
 
 
@@ -814,7 +843,7 @@ def test_scan_writes_the_html_report(tmp_path: Path) -> None:
     assert rep["arm"]["elapsed_s"] == pytest.approx(summary["arm_time_s"], abs=1e-3)
     t = parse(page.read_text(encoding="utf-8"))
     assert len(t.tables["points"]) == 13
-    assert (tmp_path / "w.inspection.csv").read_text() == rh.points_csv(rep)
+    assert (tmp_path / "w.inspection.csv").read_bytes().decode() == rh.points_csv(rep)
     # the report is checked before the scan: an existing page is not overwritten
     res = CliRunner().invoke(main_group, ["scan", *grid, "-o", str(tmp_path / "x.stl"),
                                           "--html", str(page)])  # fmt: skip

@@ -263,6 +263,8 @@ def chamfer_cmd(
         echo_json(summary)
         return
     _print_human(report, scan, ref)
+    if html_files is not None:
+        click.echo(f"report: {', '.join(html_files)}")
 
 
 def report_files(html: str, inputs: tuple[str, ...]) -> tuple[str, str, str]:

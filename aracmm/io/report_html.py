@@ -401,6 +401,13 @@ td.na{color:#888} tr.out td{background:#fde8e8}
 """
 
 
+def _compact(a: F64) -> NDArray[np.floating[Any]]:
+    """float32 (half the bytes in the page; 0.12 µm steps at 1 m) when every finite value
+    fits in it, else float64 as given."""
+    finite = a[np.isfinite(a)]
+    return a.astype(np.float32) if not len(finite) or np.abs(finite).max() < 1e37 else a
+
+
 def build_figure(
     report: Mapping[str, Any], vertices: F64, faces: I64, seed: int = 0
 ) -> tuple[Any, list[str]]:
@@ -456,9 +463,9 @@ def build_figure(
     finite = pa.deviation[np.isfinite(pa.deviation)]
     lim = float(np.abs(finite).max()) if len(finite) else 1.0
     lim = max(lim, 1e-6)
-    shown = pa.shown[sel].astype(np.float32)  # float32: half the bytes, 0.01 µm at 1 m
+    shown = _compact(pa.shown[sel])
     st = pa.status[sel]
-    dev = pa.deviation[sel].astype(np.float32)
+    dev = _compact(pa.deviation[sel])
     # hover text: the id (escaped) only; the deviation comes from customdata and the status
     # is the trace's (the text is most of the markers' bytes)
     ids = np.array([_e(pa.ids[i]) for i in sel], dtype=object)
@@ -736,11 +743,12 @@ def _cell(v: Any) -> str:
 
 
 def points_csv(report: Mapping[str, Any]) -> str:
-    """The per-point CSV: the header :data:`CSV_COLUMNS`, then one row per point; empty cells
-    for None; numbers with 17 significant digits (``repr``: float64 round-trips)."""
+    """The per-point CSV (RFC 4180: CRLF line ends, a field with a comma, quote, CR or LF
+    quoted): the header :data:`CSV_COLUMNS`, then one row per point; empty cells for None;
+    numbers with 17 significant digits (``repr``: float64 round-trips)."""
     validate_report(report)
     buf = _io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
+    w = csv.writer(buf, lineterminator="\r\n")  # RFC 4180: a CR or LF in a field is quoted
     w.writerow(CSV_COLUMNS)
     for p in report["points"]:
         m = p["measured"] if p["measured"] is not None else (None, None, None)
