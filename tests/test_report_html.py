@@ -727,26 +727,41 @@ def test_the_page_renders_in_headless_chromium(browser: Browser, tmp_path: Path)
     rh.write_report(path, rep, v, f)
     browser.open(path)
     assert browser.wait_for("!!document.querySelector('#view-plot .gl-container canvas')")
-    browser.pump(3.0)  # let WebGL draw
-    assert browser.problems() == []
     # the feature table, in the DOM after the scripts ran
     rows = browser.eval("document.querySelectorAll('#features tbody tr').length")
     assert rows == len(rep["features"])
     assert browser.eval("document.querySelectorAll('#features td.fail').length") == 1
     assert browser.eval("document.getElementById('view-plot').data.length") >= 3
-    img = browser.screenshot("view")
-    assert img.shape[0] > 300 and img.shape[1] > 600
+    # WebGL draws in its own time on a busy machine: look again until the view is drawn
+    deadline = time.monotonic() + browser.timeout
+    while True:
+        browser.pump(1.0)
+        figures = view_figures(browser.screenshot("view"))
+        if all(figures[k] > LEAST[k] for k in LEAST) or time.monotonic() > deadline:
+            break
+    for k, least in LEAST.items():
+        assert figures[k] > least, (k, figures)
+    assert browser.problems() == []
+
+
+#: What the 3D view's screenshot must hold at least: the fraction of pixels that are not
+#: white (the mesh fills a good part of it), distinct colours, the fraction of light grey (the
+#: part), red and blue pixels (the markers of both signs).
+LEAST = {"nonwhite": 0.10, "colours": 500, "grey": 0.03, "red": 500, "blue": 500}
+
+
+def view_figures(img: np.ndarray) -> dict[str, float]:
+    assert img.shape[0] > 300 and img.shape[1] > 600, img.shape
     rgb = img[..., :3]
-    nonwhite = (rgb < 0.94).any(axis=2).mean()
-    colours = len(np.unique((rgb * 255).astype(np.uint8).reshape(-1, 3), axis=0))
     r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
     grey = (np.abs(r - g) < 0.03) & (np.abs(g - b) < 0.03) & (r > 0.55) & (r < 0.92)
-    red = (r > 0.55) & (g < 0.45) & (b < 0.45)
-    blue = (b > 0.45) & (r < 0.35)
-    assert nonwhite > 0.10, nonwhite  # the mesh fills a good part of the view
-    assert colours > 500, colours
-    assert grey.mean() > 0.03, grey.mean()  # the light grey part
-    assert red.sum() > 50 and blue.sum() > 50, (red.sum(), blue.sum())  # coloured markers
+    return {
+        "nonwhite": float((rgb < 0.94).any(axis=2).mean()),
+        "colours": len(np.unique((rgb * 255).astype(np.uint8).reshape(-1, 3), axis=0)),
+        "grey": float(grey.mean()),
+        "red": int(((r - b > 0.3) & (r > 0.5)).sum()),  # markers: the axes' text is neither
+        "blue": int(((b - r > 0.3) & (b > 0.5)).sum()),
+    }
 
 
 def test_the_harness_sees_errors(browser: Browser, tmp_path: Path) -> None:
@@ -764,8 +779,8 @@ def test_the_harness_sees_errors(browser: Browser, tmp_path: Path) -> None:
     assert "console.error: deliberate" in found
     assert "exception:" in found and "undefinedFunction" in found
     assert "network request: http://127.0.0.1:9/x.png" in found
-    img = browser.screenshot("view")
-    assert (img[..., :3] < 0.94).any(axis=2).mean() < 0.01
+    blank = view_figures(browser.screenshot("view"))
+    assert blank["nonwhite"] < 0.01 and blank["red"] == blank["blue"] == 0
 
 
 # ------------------------------------------------------------------------- aracmm chamfer --html
