@@ -87,6 +87,13 @@ class Probe:
     #: written by ``aracmm qualify``: the ball centre in the flange frame as measured on a
     #: reference sphere at several J6 spins; None: nominal (``length_mm`` and ``offset_mm``)
     qualified_tool_mm: tuple[float, float, float] | None = None
+    #: the stylus shaft: diameter, and length from the ball centre back to the probe body (mm)
+    stylus_diameter_mm: float = 2.0
+    stylus_length_mm: float = 30.0
+    #: the probe body: a cylinder of this diameter (mm) from the stylus end up to the flange
+    #: (``length_mm`` from the ball centre); rigid, no switch (the collision model,
+    #: :mod:`aracmm.inspection.collision`, and the simulator's crash)
+    body_diameter_mm: float = 25.0
 
     @property
     def tip_radius_mm(self) -> float:
@@ -398,8 +405,31 @@ def _parse_probe(data: dict[str, Any], path: str) -> Probe:
         if "qualified_tool_mm" in t.data
         else None
     )
+    d = Probe(length, tip)
+    # the defaults, cut down for a probe too small for them (a tiny ball, a short tool)
+    stylus_d = t.number(
+        "stylus_diameter_mm", 0.0, 50.0, lo_open=True, default=min(d.stylus_diameter_mm, tip / 2)
+    )
+    stylus_l = t.number(
+        "stylus_length_mm",
+        0.0,
+        1000.0,
+        lo_open=True,
+        default=min(d.stylus_length_mm, length / 2) if length > 0 else d.stylus_length_mm,
+    )
+    body_d = t.number("body_diameter_mm", 0.0, 500.0, lo_open=True, default=d.body_diameter_mm)
     t.finish()
-    return Probe(length, tip, offset, eff, qual)
+    if stylus_d >= tip:
+        raise ConfigError(
+            f"{path}: probe.stylus_diameter_mm: must be smaller than tip_diameter_mm"
+            f" ({tip:g}), got {stylus_d:g}"
+        )
+    if stylus_l >= length:
+        raise ConfigError(
+            f"{path}: probe.stylus_length_mm: must be shorter than length_mm ({length:g}: the"
+            f" probe body runs from the stylus end to the flange), got {stylus_l:g}"
+        )
+    return Probe(length, tip, offset, eff, qual, stylus_d, stylus_l, body_d)
 
 
 def _parse_motion(data: Any, path: str) -> MotionLimits:

@@ -69,6 +69,11 @@ FIRMWARE_ONLY = {
     "TX_RING": "the firmware's transmit buffer size; not on the wire",
 }
 
+#: codes only the simulator sends (the firmware cannot detect them), and why
+SIMULATOR_ONLY_CODES = {
+    "C_CRASH": "the probe body hit something: the simulator sees it, a real arm has no sensor",
+}
+
 #: Python constants of the wire the header does not define, and why
 PYTHON_ONLY = {
     "HEADER_SIZE": "the frame layout (LEN SEQ TYPE); the firmware indexes the bytes",
@@ -105,6 +110,8 @@ def python_side() -> dict[str, tuple[str, int]]:
     out: dict[str, tuple[str, int]] = {}
     for prefix, enum in ENUMS.items():
         for member in enum:
+            if prefix + str(member.name) in SIMULATOR_ONLY_CODES:
+                continue
             out[prefix + str(member.name)] = (f"{enum.__name__}.{member.name}", int(member.value))
     for name, py in SCALARS.items():
         out[name] = (f"aracmm.link.protocol.{py}", int(getattr(P, py)))

@@ -302,6 +302,12 @@ class FirmwareInternalError(AlarmError):
     code = Code.INTERNAL
 
 
+class CrashError(AlarmError):
+    """The probe body hit something: the simulator's CRASH (the firmware never sends it)."""
+
+    code = Code.CRASH
+
+
 #: Code -> exception class, for every code except OK.
 ERROR_CLASSES: dict[Code, type[BoardError]] = {
     cls.code: cls
@@ -339,6 +345,7 @@ ERROR_CLASSES: dict[Code, type[BoardError]] = {
         QueueUnderrunError,
         WatchdogError,
         FirmwareInternalError,
+        CrashError,
     )
 }
 

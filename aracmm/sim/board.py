@@ -61,6 +61,7 @@ from aracmm import kinematics as K
 from aracmm.config import ArmModel
 from aracmm.link import protocol as P
 from aracmm.link.protocol import Code, MsgType, State, StatusFlags
+from aracmm.sim.body import ProbeShape
 from aracmm.sim.execution import QueuedSegment, SegmentExecution
 from aracmm.sim.homing import HomingPlan, plan_homing
 from aracmm.sim.physics import TrueArm
@@ -89,6 +90,8 @@ class BoardStats:
     steps_issued: int = 0  #: step pulses, all joints
     states_checked: int = 0  #: step states put through FK and the contact check
     probe_contacts: int = 0
+    shaft_contacts: int = 0  #: probe triggers made by the stylus shaft (the ball's are the rest)
+    crashes: int = 0  #: CRASH halts: the probe body hit something
     frames_in: int = 0
     frames_out: int = 0
     boots: int = 0
@@ -135,6 +138,10 @@ class SimBoard(SegmentExecution):
         physical = self.kin.with_tool(model.probe.flange_T_tool(physical=True))
         self.true_arm = TrueArm(physical, world.errors, world.seed, homing_seed)
         self.r_tip = float(model.probe.tip_radius_mm)
+        self.shape = ProbeShape(world.contact, model.probe)
+        #: (code, part) of every contact event executed: part "ball", "stylus" or "body" (what
+        #: the simulator knows and a real board cannot report)
+        self.contact_log: list[tuple[Code, str]] = []
         self.queue_size = queue_size
         self.rx_window = rx_window
         self.max_per_frame = max_segments_per_frame
@@ -270,10 +277,14 @@ class SimBoard(SegmentExecution):
         """True joint positions in steps (what the limit switches see)."""
         return counters - self.offset - self.true_arm.lost
 
+    def tool_poses(self, counters: I64, dirs: F64 | None = None) -> F64:
+        """``(K, 4, 4)`` true tool poses (ball centre, probe axis) for ``(K, 6)`` counters."""
+        q = self.true_arm.joint_angles(self.motor(np.atleast_2d(counters)), dirs)
+        return self.true_arm.tool_poses(q)
+
     def centers(self, counters: I64, dirs: F64 | None = None) -> F64:
         """``(K, 3)`` true ball centres for ``(K, 6)`` counters."""
-        q = self.true_arm.joint_angles(self.motor(np.atleast_2d(counters)), dirs)
-        return self.true_arm.tool_poses(q)[:, :3, 3]
+        return self.tool_poses(counters, dirs)[:, :3, 3]
 
     def tip_now(self) -> F64:
         key = (self.pos.tobytes(), self.true_arm.lost.tobytes(), self.offset.tobytes())
@@ -310,6 +321,8 @@ class SimBoard(SegmentExecution):
         with np.errstate(invalid="ignore"):
             hit = self.world.contact.first_contact(c[None], self._r_active)
         active = hit is not None
+        if not active:  # a deflected shaft opens the seat as the ball does
+            active = bool(self.shape.touching(self.tool_poses(self.pos[None]))[0][0])
         self._active_cache = (key, active)
         return active
 

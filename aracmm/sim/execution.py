@@ -26,6 +26,7 @@ from aracmm.sim.contact import _closest_points
 
 if TYPE_CHECKING:
     from aracmm.sim.board import BoardStats
+    from aracmm.sim.body import ProbeShape
     from aracmm.sim.homing import HomingPlan
     from aracmm.sim.physics import TrueArm
     from aracmm.sim.world import World
@@ -52,6 +53,8 @@ class QueuedSegment:
     tip1: F64 = field(default_factory=lambda: np.zeros(3))
     #: (tick 0..n, code, detail): halt after ``tick`` steps of this segment
     event: tuple[int, Code, int] | None = None
+    #: the part of the probe the event's contact is made with: "ball", "stylus" or "body"
+    event_part: str = "ball"
     run_dir: F64 | None = None  # approach direction of the probe run (world, unit)
 
     @property
@@ -98,6 +101,8 @@ class SegmentExecution:
     world: World
     true_arm: TrueArm
     r_tip: float
+    shape: ProbeShape
+    contact_log: list[tuple[Code, str]]
     max_steps: I64
     home_max: NDArray[np.bool_]
     _r_active: float
@@ -114,6 +119,7 @@ class SegmentExecution:
     if TYPE_CHECKING:  # the board's methods this half calls
 
         def centers(self, counters: I64, dirs: F64 | None = None) -> F64: ...
+        def tool_poses(self, counters: I64, dirs: F64 | None = None) -> F64: ...
         def motor(self, counters: I64) -> I64: ...
         def phys(self, counters: I64) -> I64: ...
         def _switch_active(self, phys: I64) -> NDArray[np.bool_]: ...
@@ -219,6 +225,11 @@ class SegmentExecution:
             if code is Code.PROBE_CONTACT:
                 self._overshoot(seg)
                 self.stats.probe_contacts += 1
+            if seg.event_part == "stylus":
+                self.stats.shaft_contacts += 1
+            if code is Code.CRASH:
+                self.stats.crashes += 1
+            self.contact_log.append((code, seg.event_part))
             self._halt(code, detail, seg_index=seg.index, latched=self.pos.copy())
             return
         # the segment ends
@@ -301,7 +312,8 @@ class SegmentExecution:
             raw = np.sign(np.diff(prev, axis=0)).astype(float)
             all_dirs = _ffill(raw, self.la_dir)
             dirs = np.vstack([self.la_dir[None], all_dirs])
-        centers = self.centers(prev, dirs)
+        poses = self.tool_poses(prev, dirs)
+        centers = poses[:, :3, 3]
         self.stats.states_checked += len(prev)
         offs = np.concatenate([[0], np.cumsum(owner)]).astype(np.int64)
         for i, s in enumerate(segs):
@@ -311,7 +323,8 @@ class SegmentExecution:
             s.tip0, s.tip1 = centers[a], centers[b]
             s.checked = True
         # the first contact event, run by run
-        best: tuple[int, int, Code] | None = None  # (batch state index, segment, code)
+        # (batch state index, segment, code, part of the probe)
+        best: tuple[int, int, Code, str] | None = None
         i = 0
         while i < len(segs):
             kind = segs[i].probe
@@ -325,14 +338,16 @@ class SegmentExecution:
                 and self.la_run[0] == kind
                 and (not kind or self.la_run[3])
             )
-            hit = self._check_run(segs[i : j + 1], centers[a : b + 1], prev[a], kind, cont)
+            run = segs[i : j + 1]
+            hit = self._check_run(run, centers[a : b + 1], prev[a], kind, cont)
+            hit = self._check_body(run, poses[a : b + 1], kind, cont, hit)
             if hit is not None:
-                rel, code = hit
+                rel, code, part = hit
                 if rel == 0:  # at the start of the run (already triggered)
-                    best = (a, i, code)
+                    best = (a, i, code, part)
                 else:
                     idx = a + rel
-                    best = (idx, int(np.searchsorted(offs, idx, side="left")) - 1, code)
+                    best = (idx, int(np.searchsorted(offs, idx, side="left")) - 1, code, part)
                 break
             i = j + 1
         # limit switches along the path (only the debounced change to active counts)
@@ -354,9 +369,10 @@ class SegmentExecution:
                 )
                 best = None
         if best is not None:
-            idx, seg_i, code = best
+            idx, seg_i, code, part = best
             tick = 0 if code is Code.PROBE_ALREADY_TRIGGERED else idx - int(offs[seg_i])
             segs[seg_i].event = (tick, code, 0)
+            segs[seg_i].event_part = part
         self.la_pos = states[-1].copy() if len(states) else self.la_pos
         if dirs is not None:
             self.la_dir = all_dirs[-1].copy()
@@ -430,6 +446,44 @@ class SegmentExecution:
             touching = True
         return None  # pragma: no cover
 
+    def _check_body(
+        self,
+        segs: list[QueuedSegment],
+        poses: F64,
+        probe: bool,
+        cont: bool,
+        ball: tuple[int, Code] | None,
+    ) -> tuple[int, Code, str] | None:
+        """The stylus shaft and the probe body over one run, up to the ball's event ``ball``
+        (``(k, code)`` of :meth:`_check_run`, or None): the first of the three wins, the ball
+        on a tie with the shaft, the body (CRASH) on a tie with either.
+
+        The shaft: on a probing run a touch is PROBE_CONTACT (PROBE_ALREADY_TRIGGERED when it
+        touches as a new run starts); on another it is PROBE_UNEXPECTED. The body: a touch is
+        CRASH. A part touching as the run starts (a retract from a shaft contact, a move off
+        after a crash) is followed until it is free; a touch after that counts (the shaft's
+        only after ``probe_rearm_ms`` free)."""
+        last = len(poses) - 1 if ball is None else ball[0]
+        out: tuple[int, Code, str] | None = None if ball is None else (ball[0], ball[1], "ball")
+        if getattr(self, "stuck_probe", False):
+            return out
+        shaft, body = self.shape.touching(poses[: last + 1])
+        times = self._run_times(segs)
+        rearm_us = (self.cfg.global_.probe_rearm_ms if self.cfg is not None else 20) * 1000.0
+        if probe and shaft[0] and not cont:
+            k_s: int | None = 0
+        else:
+            k_s = _first_touch(shaft, times, rearm_us if not probe else 0.0)
+        k_b = _first_touch(body, times, 0.0)
+        if k_s is not None and (out is None or k_s < out[0]):
+            if k_s == 0:
+                out = (0, Code.PROBE_ALREADY_TRIGGERED, "stylus")
+            else:
+                out = (k_s, Code.PROBE_CONTACT if probe else Code.PROBE_UNEXPECTED, "stylus")
+        if k_b is not None and (out is None or k_b <= out[0]):
+            out = (k_b, Code.CRASH, "body")
+        return out
+
     @staticmethod
     def _run_times(segs: list[QueuedSegment]) -> F64:
         """Times (us, from the run start) of state 0 (start) and every step state."""
@@ -480,6 +534,20 @@ def _ffill(raw: F64, initial: F64) -> F64:
     idx = np.where(raw != 0.0, np.arange(k)[:, None], -1)
     np.maximum.accumulate(idx, axis=0, out=idx)
     return np.where(idx >= 0, raw[np.maximum(idx, 0), np.arange(raw.shape[1])], initial)
+
+
+def _first_touch(touch: NDArray[np.bool_], times: F64, rearm_us: float) -> int | None:
+    """The first state (>= 1) at which a part comes into contact: where ``touch`` turns true
+    after being false (and, if it was touching at the start, after it has been free for
+    ``rearm_us``: chatter while a deflected stylus leaves is not a new touch), or None."""
+    on = np.flatnonzero(touch[1:] & ~touch[:-1]) + 1
+    if not on.size:
+        return None
+    if not touch[0]:
+        return int(on[0])
+    free = int(np.argmin(touch))  # the first free state (touch[0] is True, on.size > 0)
+    later = on[(on > free) & (times[on] - times[free] >= rearm_us)]
+    return int(later[0]) if later.size else None
 
 
 def _touching(contact: Any, centers: F64, r: float) -> NDArray[np.bool_]:

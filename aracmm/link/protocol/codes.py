@@ -61,6 +61,8 @@ class Code(IntEnum):
     WATCHDOG = 0x49
     DISABLED_WHILE_MOVING = 0x4A
     INTERNAL = 0x4B
+    #: the simulator's only: a real arm has no sensor for it (docs/protocol.md, 12.1)
+    CRASH = 0x4C
 
     @property
     def kind(self) -> CodeKind:
@@ -185,4 +187,9 @@ CODE_INFO: dict[Code, tuple[CodeKind, str]] = {
         "the motors were disabled while moving; motion stopped and the position is lost",
     ),
     Code.INTERNAL: (CodeKind.ALARM, "internal firmware fault; motion stopped"),
+    Code.CRASH: (
+        CodeKind.ALARM,
+        "the probe body hit something (simulator only: a real arm has no sensor for this);"
+        " motion stopped",
+    ),
 }
