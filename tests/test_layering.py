@@ -25,6 +25,7 @@ PURE = (
     "aracmm.metrology",
     "aracmm.compare",
     "aracmm.calibration",
+    "aracmm.inspection",
 )
 IO_ROOMS = ("aracmm.link", "aracmm.sim", "aracmm.procedures", "aracmm.cli", "serial")
 #: ... except the protocol codec, which is pure itself (motion takes its wire limits from it).

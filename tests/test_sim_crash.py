@@ -32,7 +32,9 @@ R_TIP = MODEL.probe.tip_radius_mm
 DOWN = np.array([0.0, 0.0, -1.0])
 
 
-def _world(tmp: Path, name: str, boxes: dict[str, tuple[tuple[float, ...], tuple[float, ...]]]) -> str:
+def _world(
+    tmp: Path, name: str, boxes: dict[str, tuple[tuple[float, ...], tuple[float, ...]]]
+) -> str:
     """A world file with axis-aligned boxes ``name: (extents, centre)`` on the table."""
     text = [f'name = "{name}"', "table_z_mm = 0.0", 'errors = "ideal"', "seed = 1", ""]
     for obj, (ext, ctr) in boxes.items():
@@ -204,7 +206,9 @@ def test_probe_shape_planes_and_triangles() -> None:
     m = box_mesh((4.0, 4.0, 4.0), (300.0, 10.0, 15.0))
     world = ContactWorld(m.vertices[m.faces])
     shape = ProbeShape(world, MODEL.probe)
-    poses = tf.pose(np.array([[300.0, 10.0 - 2.0 - R_STYLUS + 0.01, 5.0], [300.0, 3.0, 5.0]]),
-                    np.radians([[180.0, 0.0, 0.0]] * 2))
+    poses = tf.pose(
+        np.array([[300.0, 10.0 - 2.0 - R_STYLUS + 0.01, 5.0], [300.0, 3.0, 5.0]]),
+        np.radians([[180.0, 0.0, 0.0]] * 2),
+    )
     shaft, body = shape.touching(poses)
     assert shaft.tolist() == [True, False] and body.tolist() == [False, False]

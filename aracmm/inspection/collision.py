@@ -316,13 +316,24 @@ class MeshIndex:
         self.triangles: F64 = tri[self.index]
         self.lo: F64 = self.triangles.min(axis=1) if len(tri) else np.zeros((0, 3))
         self.hi: F64 = self.triangles.max(axis=1) if len(tri) else np.zeros((0, 3))
+        #: a bounding sphere of each triangle (the centroid, the farthest corner): a second,
+        #: tighter prune than the boxes for long or slanted shapes
+        self.centre: F64 = self.triangles.mean(axis=1) if len(tri) else np.zeros((0, 3))
+        self.radius: F64 = (
+            np.linalg.norm(self.triangles - self.centre[:, None], axis=2).max(axis=1)
+            if len(tri)
+            else np.zeros(0)
+        )
         starts = np.arange(0, len(tri), _BLOCK)
         if len(tri):
             self.block_lo: F64 = np.minimum.reduceat(self.lo, starts, axis=0)
             self.block_hi: F64 = np.maximum.reduceat(self.hi, starts, axis=0)
+            #: a point of the mesh in each block (its middle triangle's centroid)
+            self.block_rep: F64 = self.centre[np.minimum(starts + _BLOCK // 2, len(tri) - 1)]
         else:
             self.block_lo = np.zeros((0, 3))
             self.block_hi = np.zeros((0, 3))
+            self.block_rep = np.zeros((0, 3))
 
     def __len__(self) -> int:
         return len(self.triangles)
@@ -338,6 +349,21 @@ def _gap2(lo: F64, hi: F64, blo: F64, bhi: F64) -> F64:
     return np.sum(g * g, axis=-1)
 
 
+def _point_gap(shape: F64, x: F64) -> F64:
+    """Distance from points ``x`` to segments ``(K, 2, 3)`` or quads ``(K, 4, 3)``, paired."""
+    if shape.shape[1] == 2:
+        d = shape[:, 1] - shape[:, 0]
+        dd = np.einsum("ij,ij->i", d, d)
+        lam = np.einsum("ij,ij->i", x - shape[:, 0], d) / np.where(dd > 0, dd, 1.0)
+        q = shape[:, 0] + np.clip(lam, 0.0, 1.0)[:, None] * d
+        return np.asarray(np.linalg.norm(x - q, axis=1))
+    out = np.full(len(x), np.inf)
+    for i, j, k in ((0, 1, 2), (0, 2, 3)):
+        q, _ = closest_points_on_triangles(x, shape[:, i], shape[:, j], shape[:, k])
+        out = np.minimum(out, np.linalg.norm(x - q, axis=1))
+    return out
+
+
 def _narrow(shape: F64, tri: F64) -> tuple[F64, F64, F64]:
     """Distance of segments ``(K, 2, 3)`` or quads ``(K, 4, 3)`` to triangles, paired."""
     if shape.shape[1] == 2:
@@ -345,9 +371,7 @@ def _narrow(shape: F64, tri: F64) -> tuple[F64, F64, F64]:
     return _quad_triangle_distance(shape, tri)
 
 
-def _query(
-    mi: MeshIndex, shapes: F64, limit: F64
-) -> tuple[F64, I64, F64, F64]:
+def _query(mi: MeshIndex, shapes: F64, limit: F64) -> tuple[F64, I64, F64, F64]:
     """Nearest triangle of each shape (``(S, V, 3)``: V = 2 segments, 4 quads) within
     ``limit`` (``(S,)`` mm, inf: unbounded). Returns (distance (inf: none within the limit),
     stored triangle index (-1), point on the shape, point on the mesh)."""
@@ -366,16 +390,13 @@ def _query(
         bound = limit[c0:c1].copy()
         gb = _gap2(lo[:, None], hi[:, None], mi.block_lo[None], mi.block_hi[None])  # (c, B)
         unb = np.flatnonzero(~np.isfinite(bound))
-        if unb.size:  # an upper bound: the exact distance to the nearest block's triangles
-            nb = np.argmin(gb[unb], axis=1)
-            rows = np.repeat(unb, _BLOCK)
-            tris = (nb[:, None] * _BLOCK + np.arange(_BLOCK)[None]).ravel()
-            keep = tris < m
-            rows, tris = rows[keep], tris[keep]
-            d, _, _ = _narrow(sh[rows], mi.triangles[tris])
-            ub = np.full(c1 - c0, np.inf)
-            np.minimum.at(ub, rows, d)
-            bound[unb] = ub[unb]
+        if unb.size:  # an upper bound: the distance to a point of the mesh in each block
+            rep = mi.block_rep[None]
+            pg = _point_gap(
+                np.repeat(sh[unb], len(mi.block_rep), axis=0),
+                np.broadcast_to(rep, (unb.size, *mi.block_rep.shape)).reshape(-1, 3),
+            ).reshape(unb.size, -1)
+            bound[unb] = pg.min(axis=1)
         bound2 = bound * bound * (1 + 1e-9) + 1e-18
         si, bi = np.nonzero(gb <= bound2[:, None])
         if si.size == 0:
@@ -385,6 +406,13 @@ def _query(
         keep = tris < m
         rows, tris = rows[keep], tris[keep]
         keep = _gap2(lo[rows], hi[rows], mi.lo[tris], mi.hi[tris]) <= bound2[rows]
+        rows, tris = rows[keep], tris[keep]
+        # a triangle's centroid is one of its points: its distance bounds the shape's from
+        # above, and less the triangle's radius from below
+        pg = _point_gap(sh[rows], mi.centre[tris])
+        ub = bound.copy()
+        np.minimum.at(ub, rows, pg)
+        keep = pg - mi.radius[tris] <= ub[rows] * (1 + 1e-9) + 1e-9
         rows, tris = rows[keep], tris[keep]
         for p0 in range(0, len(rows), _PAIRS):
             r = rows[p0 : p0 + _PAIRS]
@@ -615,7 +643,9 @@ def first_collision_sweep(
 # The reference
 
 
-def brute_force_distances(segments_a: ArrayLike, segments_b: ArrayLike, triangles: ArrayLike) -> F64:
+def brute_force_distances(
+    segments_a: ArrayLike, segments_b: ArrayLike, triangles: ArrayLike
+) -> F64:
     """Distance (mm) from each segment ``(S, 3)``-``(S, 3)`` to the nearest of all triangles
     ``(M, 3, 3)``: every pair, no broad phase (the reference of the tests and the benchmark)."""
     a = np.asarray(segments_a, dtype=np.float64).reshape(-1, 3)

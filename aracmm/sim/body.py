@@ -121,9 +121,7 @@ def _cylinder_hits(a: F64, b: F64, r: float, tri: F64) -> B1:
     # the axis line (a segment longer than the triangle's span) against the triangle
     z_lo = np.minimum(z.min(axis=1), 0.0) - 1.0
     z_hi = np.maximum(z.max(axis=1), h) + 1.0
-    d, _, on_t = segment_triangle_distance(
-        a + z_lo[:, None] * u, a + z_hi[:, None] * u, tri
-    )
+    d, _, on_t = segment_triangle_distance(a + z_lo[:, None] * u, a + z_hi[:, None] * u, tri)
     zt = np.einsum("kj,kj->k", on_t - a, u)
     inside = (zt >= 0.0) & (zt <= h)
     best = np.where(inside, d, best)

@@ -339,8 +339,8 @@ class SegmentExecution:
                 and (not kind or self.la_run[3])
             )
             run = segs[i : j + 1]
-            hit = self._check_run(run, centers[a : b + 1], prev[a], kind, cont)
-            hit = self._check_body(run, poses[a : b + 1], kind, cont, hit)
+            ball = self._check_run(run, centers[a : b + 1], prev[a], kind, cont)
+            hit = self._check_body(run, poses[a : b + 1], kind, cont, ball)
             if hit is not None:
                 rel, code, part = hit
                 if rel == 0:  # at the start of the run (already triggered)
