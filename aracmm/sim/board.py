@@ -211,6 +211,7 @@ class SimBoard(SegmentExecution):
         self._r_active = self.r_tip
         self._active_cache: tuple[Any, bool] | None = None
         self._tip_cache: tuple[Any, F64] | None = None
+        self._pose_cache: tuple[Any, F64] | None = None
         self._la_reset()
         self.stats.boots += 1
         self._event(P.Boot(self._status(), P.PROTOCOL_VERSION, reset_cause, self.boot_id))
@@ -294,6 +295,31 @@ class SimBoard(SegmentExecution):
         self._tip_cache = (key, c)
         return c
 
+    def _shaft_touching_now(self, c: F64) -> bool:
+        """Whether the stylus shaft touches the world now (``c``: the ball centre)."""
+        reach = self.shape.l_stylus + self.shape.r_stylus  # the shaft is within this of c
+        cw = self.world.contact
+        if all(float((c - p) @ n) > reach for p, n in cw.planes) and not (
+            len(cw.triangles) and cw.candidates(c - reach, c + reach).size
+        ):
+            return False
+        key = (self.pos.tobytes(), self.true_arm.lost.tobytes(), self.offset.tobytes())
+        if self._pose_cache is not None and self._pose_cache[0] == key:
+            pose = self._pose_cache[1]
+        else:
+            pose = self.tool_poses(self.pos[None])[0]
+            self._pose_cache = (key, pose)
+        s_end = c - self.shape.l_stylus * pose[:3, 2]
+        r = self.shape.r_stylus
+        if any(min(float((c - p) @ n), float((s_end - p) @ n)) <= r for p, n in cw.planes):
+            return True
+        if not (
+            len(cw.triangles)
+            and cw.candidates(np.minimum(c, s_end) - r, np.maximum(c, s_end) + r).size
+        ):
+            return False
+        return bool(self.shape.touching(pose[None])[0][0])
+
     def _switch_active(self, phys: I64) -> NDArray[np.bool_]:
         act = np.where(self.home_max, phys >= self.max_steps, phys <= 0)
         stuck = np.array([(self.stuck_switches >> j) & 1 for j in range(6)], dtype=bool)
@@ -322,7 +348,7 @@ class SimBoard(SegmentExecution):
             hit = self.world.contact.first_contact(c[None], self._r_active)
         active = hit is not None
         if not active:  # a deflected shaft opens the seat as the ball does
-            active = bool(self.shape.touching(self.tool_poses(self.pos[None]))[0][0])
+            active = self._shaft_touching_now(c)
         self._active_cache = (key, active)
         return active
 

@@ -51,6 +51,7 @@ class QueuedSegment:
     dirs: F64 = field(default_factory=lambda: np.zeros((0, 6)))  # (n, 6) held directions
     tip0: F64 = field(default_factory=lambda: np.zeros(3))
     tip1: F64 = field(default_factory=lambda: np.zeros(3))
+    pose1: F64 = field(default_factory=lambda: np.eye(4))  # the true tool pose at the end
     #: (tick 0..n, code, detail): halt after ``tick`` steps of this segment
     event: tuple[int, Code, int] | None = None
     #: the part of the probe the event's contact is made with: "ball", "stylus" or "body"
@@ -108,6 +109,7 @@ class SegmentExecution:
     _r_active: float
     _active_cache: tuple[Any, bool] | None
     _tip_cache: tuple[Any, F64] | None
+    _pose_cache: tuple[Any, F64] | None
     # the lookahead's
     la_pos: I64
     la_dir: F64
@@ -268,6 +270,7 @@ class SegmentExecution:
         if k == seg.n_ticks:  # the lookahead knows the centre there
             key = (self.pos.tobytes(), self.true_arm.lost.tobytes(), self.offset.tobytes())
             self._tip_cache = (key, seg.tip1)
+            self._pose_cache = (key, seg.pose1)
 
     def _overshoot(self, seg: QueuedSegment) -> None:
         if seg.run_dir is None:
@@ -321,6 +324,7 @@ class SegmentExecution:
             s.states = states[a:b]
             s.dirs = all_dirs[a:b]
             s.tip0, s.tip1 = centers[a], centers[b]
+            s.pose1 = poses[b]
             s.checked = True
         # the first contact event, run by run
         # (batch state index, segment, code, part of the probe)
