@@ -212,6 +212,7 @@ class SimBoard(SegmentExecution):
         self._active_cache: tuple[Any, bool] | None = None
         self._tip_cache: tuple[Any, F64] | None = None
         self._pose_cache: tuple[Any, F64] | None = None
+        self._shaft_cache: tuple[Any, bool | None] | None = None
         self._la_reset()
         self.stats.boots += 1
         self._event(P.Boot(self._status(), P.PROTOCOL_VERSION, reset_cause, self.boot_id))
@@ -297,13 +298,16 @@ class SimBoard(SegmentExecution):
 
     def _shaft_touching_now(self, c: F64) -> bool:
         """Whether the stylus shaft touches the world now (``c``: the ball centre)."""
+        key = (self.pos.tobytes(), self.true_arm.lost.tobytes(), self.offset.tobytes())
+        known = self._shaft_cache
+        if known is not None and known[0] == key and known[1] is not None:
+            return known[1]  # the lookahead's answer at this segment end
         reach = self.shape.l_stylus + self.shape.r_stylus  # the shaft is within this of c
         cw = self.world.contact
         if all(float((c - p) @ n) > reach for p, n in cw.planes) and not (
             len(cw.triangles) and cw.candidates(c - reach, c + reach).size
         ):
             return False
-        key = (self.pos.tobytes(), self.true_arm.lost.tobytes(), self.offset.tobytes())
         if self._pose_cache is not None and self._pose_cache[0] == key:
             pose = self._pose_cache[1]
         else:

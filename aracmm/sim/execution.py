@@ -52,6 +52,7 @@ class QueuedSegment:
     tip0: F64 = field(default_factory=lambda: np.zeros(3))
     tip1: F64 = field(default_factory=lambda: np.zeros(3))
     pose1: F64 = field(default_factory=lambda: np.eye(4))  # the true tool pose at the end
+    shaft1: bool | None = None  # whether the stylus shaft touches there (None: not checked)
     #: (tick 0..n, code, detail): halt after ``tick`` steps of this segment
     event: tuple[int, Code, int] | None = None
     #: the part of the probe the event's contact is made with: "ball", "stylus" or "body"
@@ -110,6 +111,7 @@ class SegmentExecution:
     _active_cache: tuple[Any, bool] | None
     _tip_cache: tuple[Any, F64] | None
     _pose_cache: tuple[Any, F64] | None
+    _shaft_cache: tuple[Any, bool | None] | None
     # the lookahead's
     la_pos: I64
     la_dir: F64
@@ -271,6 +273,7 @@ class SegmentExecution:
             key = (self.pos.tobytes(), self.true_arm.lost.tobytes(), self.offset.tobytes())
             self._tip_cache = (key, seg.tip1)
             self._pose_cache = (key, seg.pose1)
+            self._shaft_cache = (key, seg.shaft1)
 
     def _overshoot(self, seg: QueuedSegment) -> None:
         if seg.run_dir is None:
@@ -469,9 +472,15 @@ class SegmentExecution:
         only after ``probe_rearm_ms`` free)."""
         last = len(poses) - 1 if ball is None else ball[0]
         out: tuple[int, Code, str] | None = None if ball is None else (ball[0], ball[1], "ball")
-        if getattr(self, "stuck_probe", False):
-            return out
         shaft, body = self.shape.touching(poses[: last + 1])
+        end = 0
+        for s in segs:  # the probe input at each segment's end, for probe_active
+            end += s.n_ticks
+            s.shaft1 = bool(shaft[end]) if end <= last else None
+        if getattr(self, "stuck_probe", False):  # the input never changes; the body still hits
+            shaft[:] = False
+        if not (shaft.any() or body.any()):
+            return out
         times = self._run_times(segs)
         rearm_us = (self.cfg.global_.probe_rearm_ms if self.cfg is not None else 20) * 1000.0
         if probe and shaft[0] and not cont:
