@@ -87,7 +87,8 @@ class Probe:
     #: written by ``aracmm qualify``: the ball centre in the flange frame as measured on a
     #: reference sphere at several J6 spins; None: nominal (``length_mm`` and ``offset_mm``)
     qualified_tool_mm: tuple[float, float, float] | None = None
-    #: the stylus shaft: diameter, and length from the ball centre back to the probe body (mm)
+    #: the stylus shaft: diameter, and length from the ball centre back to the probe body (mm;
+    #: absent from the file: these, cut to half the tip diameter and half ``length_mm``)
     stylus_diameter_mm: float = 2.0
     stylus_length_mm: float = 30.0
     #: the probe body: a cylinder of this diameter (mm) from the stylus end up to the flange

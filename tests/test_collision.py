@@ -279,6 +279,9 @@ def test_sweep_equals_the_limit_of_dense_sampling() -> None:
     tilt = rng.uniform(-30, 30, size=(n, 3))
     poses = tf.pose(start, np.radians(tilt + [180.0, 0.0, 0.0]))
     swept = C.sweep_clearance(mesh, poses, end, BODY)
+    cut = C.sweep_clearance(mesh, poses, end, BODY, cutoff=4.0)
+    near = swept <= 4.0
+    assert np.allclose(cut[near], swept[near]) and np.all(np.isinf(cut[~near]))
     s = np.linspace(0.0, 1.0, 801)
     for i in range(n):
         p = np.repeat(poses[i][None], len(s), axis=0)

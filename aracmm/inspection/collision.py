@@ -592,15 +592,18 @@ def sweep_clearance(
     start_poses: ArrayLike,
     end_centers: ArrayLike,
     body: ProbeBody,
+    *,
+    cutoff: float = np.inf,
 ) -> F64:
     """Clearance (mm) of each part over each straight move: ``(N, 3)``; move i takes the ball
     centre from ``start_poses[i]``'s origin to ``end_centers[i]`` at that pose's orientation.
-    Exact (module docstring): the smallest clearance at any instant of the move."""
+    Exact (module docstring): the smallest clearance at any instant of the move; ``inf`` where
+    nothing comes within ``cutoff`` mm (much faster for long moves)."""
     mi = _as_index(mesh)
     quad, _, _ = _sweep_shapes(body, start_poses, end_centers)
     n = len(quad)
     use = np.ones((n, 3), dtype=bool)
-    lim = np.full(3 * n, np.inf)
+    lim = np.tile(body.radii, n) + float(cutoff)
     dist, _, _, _ = _sweep_query(mi, quad, use, lim)
     return dist.reshape(n, 3) - body.radii
 
