@@ -2,8 +2,10 @@
 probe as the ball does, a body touch is a CRASH halt (docs/simulator.md, "The probe body").
 
 On the ``sim://`` port, in small worlds written here: a tall thin wall beside a straight move
-whose ball and stylus pass clear (and over a low post) but whose body does not; a shelf that
-the stylus shaft reaches before the ball does on a sideways search. The body test of the
+whose ball and stylus pass clear (and over a low post) but whose body does not; a post the ball
+passes over with the probe held level while the body, trailing at the ball's height, hits it
+(CRASH, the arm stopped at the contact, CLEAR recovers); a shelf that the stylus shaft reaches
+before the ball does on a sideways search (a trigger, recorded as the shaft's). The body test of the
 shapes themselves is against dense sampling of the triangles.
 """
 
@@ -212,3 +214,31 @@ def test_probe_shape_planes_and_triangles() -> None:
     )
     shaft, body = shape.touching(poses)
     assert shaft.tolist() == [True, False] and body.tolist() == [False, False]
+
+
+# the probe held level, pointing along +y: its body trails 30-80 mm behind the ball at the
+# ball's height, so it reaches lower than the ball (one body radius, 12.5 mm, below the axis)
+LOW_POST = ((6.0, 6.0, 35.0), (350.0, 0.0, 17.5))  # top at z = 35, the ball passes at 40
+
+
+def test_ball_passes_over_a_post_the_body_hits(tmp_path: Path) -> None:
+    url = _world(tmp_path, "lowpost", {"post": LOW_POST})
+    with open_arm(url, MODEL) as arm:
+        arm.enable()
+        arm.home()
+        board = arm.port.board  # type: ignore[attr-defined]
+        m = ArmMachine(arm, np.array([0.0, 1.0, 0.0]))
+        m.travel(np.array([350.0, -30.0, 40.0]), 60.0)
+        with pytest.raises(E.CrashError):
+            m.move(np.array([350.0, 40.0, 40.0]), 20.0)
+        assert board.contact_log == [(Code.CRASH, "body")]
+        # the ball went over the post (3 mm clear) and on; the body's flat front face, 30 mm
+        # behind the ball, met the post's near side at y = -3: the arm stopped at the first
+        # step state past that (one J1 step moves the body 0.14 mm here), not before it
+        stop = board.centers(board.pos[None])[0]
+        y_contact = -3.0 + MODEL.probe.stylus_length_mm
+        j1_step_mm = 351.0 * math.radians(MODEL.joints[0].deg_per_step)
+        assert y_contact - 0.02 <= stop[1] <= y_contact + j1_step_mm + 0.02
+        assert stop[0] == pytest.approx(350.0, abs=0.1) and stop[2] == pytest.approx(40.0, abs=0.1)
+        arm.clear()
+        assert arm.status().state is State.IDLE
