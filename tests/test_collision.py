@@ -259,6 +259,13 @@ def test_ball_left_out_at_the_end_of_an_approach() -> None:
     assert hit is not None and hit.part == "ball"
     mask = z > R_TIP + 1.0  # the ball checked except over the last millimetre
     assert C.first_collision(floor, poses, BODY, margin=0.5, ball=mask) is None
+    # the same per pose: the ball's margin 0.5 mm on the way, not checked over the last mm
+    bm = np.where(mask, 0.5, -np.inf)
+    assert C.first_collision(floor, poses, BODY, margin=0.5, ball_margin=bm) is None
+    bm[12] = 5.0  # a margin larger than the ball's 4 mm clearance at pose 12: found there
+    hit = C.first_collision(floor, poses, BODY, margin=0.5, ball_margin=bm)
+    assert hit is not None and hit.part == "ball" and hit.index == 12
+    assert hit.clearance_mm == pytest.approx(z[12] - R_TIP)
     # the stylus stands r_tip - r_stylus off the surface at the touch: a margin above it hits
     hit = C.first_collision(floor, poses, BODY, margin={"stylus": 1.5}, ball=False)
     assert hit is not None and hit.part == "stylus" and hit.index == 14
@@ -320,6 +327,8 @@ def test_bad_input_is_a_plan_error() -> None:
         C.first_collision(np.zeros((1, 3, 3)), np.eye(4), BODY, margin={"shank": 1.0})
     with pytest.raises(PlanError, match="one flag per pose"):
         C.first_collision(np.zeros((1, 3, 3)), np.eye(4), BODY, ball=[True, False])
+    with pytest.raises(PlanError, match="ball_margin"):
+        C.first_collision(np.zeros((1, 3, 3)), np.eye(4), BODY, ball_margin=[np.nan])
     with pytest.raises(PlanError, match="mesh"):
         C.MeshIndex(np.zeros((4, 3)))
 

@@ -496,19 +496,29 @@ def first_collision(
     *,
     margin: float | Mapping[str, float] = 0.0,
     ball: bool | ArrayLike = True,
+    ball_margin: ArrayLike | None = None,
 ) -> Collision | None:
     """The first pose (in order) at which a part's clearance is at most its margin (mm), or
-    None. ``ball``: check the ball (a bool, or ``(N,)``: per pose). At that pose the part with
-    the smallest clearance is reported."""
+    None. ``ball``: check the ball (a bool, or ``(N,)``: per pose); ``ball_margin``: ``(N,)``
+    the ball's margin per pose instead of ``margin``'s (mm; ``-inf``: not checked there, as
+    where a search goes into the surface). At that pose the part with the smallest clearance
+    is reported."""
     mi = _as_index(mesh)
     marg = _margins(margin)
     a, b = body.segments_at(tool_poses)
     n = len(a)
+    per = np.broadcast_to(marg, (n, 3)).copy()
     use = np.ones((n, 3), dtype=bool)
     use[:, 0] = _ball_mask(ball, n)
+    if ball_margin is not None:
+        bm = np.asarray(ball_margin, dtype=np.float64).reshape(-1)
+        if bm.shape != (n,) or np.any(np.isnan(bm)) or np.any(bm == np.inf):
+            raise PlanError(f"ball_margin: one finite margin (mm) or -inf per pose ({n})")
+        use[:, 0] &= np.isfinite(bm)
+        per[:, 0] = np.where(np.isfinite(bm), bm, 0.0)
     shapes = np.stack([a[use], b[use]], axis=1)
     radii = np.broadcast_to(body.radii, (n, 3))[use]
-    lim = radii + np.broadcast_to(marg, (n, 3))[use]
+    lim = radii + per[use]
     dist, tri, xs, xm = _query(mi, shapes, lim)
     return _first(mi, use, dist, radii, lim, tri, xs, xm, None)
 
