@@ -27,7 +27,8 @@ def _hole_distance(radius: float):
 
 
 @pytest.mark.parametrize(
-    ("dia", "standoff", "expect"), [(12.0, 5.0, 5.0), (12.0, 9.0, 7.0), (9.0, 5.0, 4.0), (8.0, 5.0, 3.0)]
+    ("dia", "standoff", "expect"),
+    [(12.0, 5.0, 5.0), (12.0, 9.0, 7.0), (9.0, 5.0, 4.0), (8.0, 5.0, 3.0)],
 )
 def test_the_standoff_in_a_hole_stops_short_of_the_far_wall(dia, standoff, expect):
     """Touching the wall of a hole of diameter D from inside, the ball centre backs out along
@@ -114,7 +115,7 @@ def test_a_point_out_of_reach_is_refused():
 
     check = P.ball_clearance(dist, 2.0)
     s = P.PathSettings(2.0, 5.0, 10.0, safe_z=50.0)
-    with pytest.raises(P.PathError, match="'far'.*reach"):
+    with pytest.raises(P.PathError, match=r"'far'.*reach"):
         P.plan_touch(
             "far", np.array([2000.0, 0.0, 0.0]), np.array([0, 0, 1.0]), s, KIN, check, dist
         )

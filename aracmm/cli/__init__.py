@@ -54,6 +54,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "aracmm.cli.kin",
         "Inverse kinematics: a probe-tip pose (mm, deg) to joint angles (deg).",
     ),
+    "inspect": (
+        "aracmm.cli.inspect",
+        "Inspect PART (its CAD model, STL or PLY, mm) along its surface normals.",
+    ),
     "jog": (
         "aracmm.cli.jog",
         "Jog the arm from the keyboard, with a live readout of the tip pose and the...",

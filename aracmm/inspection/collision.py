@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from aracmm.errors import PlanError
-from aracmm.geometry import closest_points_on_triangles, morton_order
+from aracmm.geometry import closest_points, closest_points_on_triangles, morton_order
 
 if TYPE_CHECKING:
     from aracmm.config import Probe
@@ -674,4 +674,84 @@ def brute_force_distances(
         rows = np.repeat(np.arange(s, e), len(tri))
         d, _, _ = segment_triangle_distance(a[rows], b[rows], np.tile(tri, (k, 1, 1)))
         out[s:e] = d.reshape(k, len(tri)).min(axis=1)
+    return out
+
+
+def cylinder_hits(a: F64, b: F64, r: float, tri: F64) -> NDArray[np.bool_]:
+    """Whether the solid flat-ended cylinders (axis ``a`` - ``b``, radius r; rows) meet the
+    triangles (rows): exact, for the probe body as it is (the simulator's truth, and the
+    planner's second look where the body's capsule comes too near).
+
+    Within the slab between the end planes the distance to the axis segment is the radial
+    distance, which is convex on the part of the triangle in the slab: its minimum is the
+    triangle's nearest point to the axis line if that lies in the slab, else on one of the two
+    cross-sections of the triangle by the end planes."""
+    axis = b - a
+    h = np.linalg.norm(axis, axis=1)
+    u = axis / h[:, None]
+    z = np.einsum("kvj,kj->kv", tri - a[:, None], u)  # (K, 3) heights of the vertices
+    best = np.full(len(a), np.inf)
+    # the axis line (a segment longer than the triangle's span) against the triangle
+    z_lo = np.minimum(z.min(axis=1), 0.0) - 1.0
+    z_hi = np.maximum(z.max(axis=1), h) + 1.0
+    d, _, on_t = segment_triangle_distance(a + z_lo[:, None] * u, a + z_hi[:, None] * u, tri)
+    zt = np.einsum("kj,kj->k", on_t - a, u)
+    inside = (zt >= 0.0) & (zt <= h)
+    best = np.where(inside, d, best)
+    # the cross-sections by the end planes
+    for c in (np.zeros(len(a)), h):
+        centre = a + c[:, None] * u
+        rel = z - c[:, None]
+        flat = np.all(np.abs(rel) <= 1e-12 * np.maximum(1.0, h[:, None]), axis=1)
+        if flat.any():  # the triangle lies in the end plane
+            q = closest_points(centre[flat], tri[flat])
+            best[flat] = np.minimum(best[flat], np.linalg.norm(centre[flat] - q, axis=1))
+        pts = np.zeros((len(a), 3, 3))
+        ok = np.zeros((len(a), 3), dtype=bool)
+        for e, (i, j) in enumerate(((0, 1), (1, 2), (2, 0))):
+            zi, zj = rel[:, i], rel[:, j]
+            cross = (zi * zj <= 0.0) & (zi != zj)
+            lam = np.where(cross, zi / np.where(cross, zi - zj, 1.0), 0.0)
+            pts[:, e] = tri[:, i] + lam[:, None] * (tri[:, j] - tri[:, i])
+            ok[:, e] = cross
+        for e0, e1 in ((0, 1), (1, 2), (2, 0)):
+            both = ok[:, e0] & ok[:, e1]
+            one0 = ok[:, e0] & ~ok[:, e1]
+            p0 = pts[:, e0]
+            p1 = np.where(both[:, None], pts[:, e1], p0)
+            seg = p1 - p0
+            ss = np.einsum("kj,kj->k", seg, seg)
+            lam = np.clip(
+                np.einsum("kj,kj->k", centre - p0, seg) / np.where(ss > 0, ss, 1.0), 0.0, 1.0
+            )
+            dd = np.linalg.norm(centre - (p0 + lam[:, None] * seg), axis=1)
+            best = np.where(both | one0, np.minimum(best, dd), best)
+    return np.asarray(best <= r)
+
+
+def body_cylinder_hits(
+    mesh: MeshIndex | ArrayLike, tool_poses: ArrayLike, body: ProbeBody, margin: float
+) -> NDArray[np.bool_]:
+    """``(N,)`` whether the probe body as a flat-ended cylinder (its capsule's axis and
+    radius), grown by ``margin`` (mm: the radius and both ends), meets the mesh at each pose.
+    The grown cylinder contains every point within ``margin`` of the body, so "no" is safe;
+    it is exact where the capsule (which stands out one radius below the body's flat end) is
+    too cautious, e.g. beside a wall the ball touches sideways."""
+    mi = _as_index(mesh)
+    a, b = body.segments_at(tool_poses)
+    a, b = a[:, 2], b[:, 2]
+    n = len(a)
+    out = np.zeros(n, dtype=bool)
+    if n == 0 or len(mi) == 0:
+        return out
+    u = (b - a) / np.linalg.norm(b - a, axis=1, keepdims=True)
+    a, b = a - margin * u, b + margin * u
+    r = body.body.radius + margin
+    lo, hi = np.minimum(a, b) - r, np.maximum(a, b) + r
+    ov = np.all((mi.hi[None] >= lo[:, None]) & (mi.lo[None] <= hi[:, None]), axis=2)
+    rows, tris = np.nonzero(ov)
+    for p0 in range(0, len(rows), _PAIRS):
+        rr, tt = rows[p0 : p0 + _PAIRS], tris[p0 : p0 + _PAIRS]
+        hit = cylinder_hits(a[rr], b[rr], r, mi.triangles[tt])
+        out[rr[hit]] = True
     return out

@@ -278,7 +278,8 @@ def summary(results: list[PointResult], rows: list[FeatureRow]) -> dict[str, Any
     out: dict[str, Any] = {s: sum(r.status == s for r in results) for s in STATUSES}
     devs = [abs(r.deviation) for r in results if r.deviation is not None]
     out["points"] = len(results)
-    out["max_abs_deviation_mm"] = max(devs) if devs else None
+    if devs:  # nothing measured: no largest deviation
+        out["max_abs_deviation_mm"] = max(devs)
     out["features_pass"] = sum(r.passed is True for r in rows)
     out["features_fail"] = sum(r.passed is False for r in rows)
     out["features_unmeasured"] = sum(r.measured is None for r in rows)

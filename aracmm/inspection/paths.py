@@ -201,7 +201,8 @@ def plan_touch(
         # the search is checked first: it does not depend on the entry
         c = clearance(_poses(search, rot), search_margin)
         if c is not None:
-            worst, worst_tilt = c, tilt
+            if worst is None:  # the first, at the least tilt, is the one to name
+                worst, worst_tilt = c, tilt
             continue
         if not K.ik(kin, _poses(np.array([start, contact, end]), rot), near=near).ok.all():
             unreachable += 1
@@ -217,7 +218,8 @@ def plan_touch(
             )
             c = clearance(_poses(way, rot), np.full(len(way), s.margin - 0.5 * s.spacing))
             if c is not None:
-                worst, worst_tilt = c, tilt
+                if worst is None:
+                    worst, worst_tilt = c, tilt
                 continue
             return TouchPath(name, rot, above, entry, start, contact, end, standoff, tilt)
     if worst is None:

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from aracmm.geometry import closest_points
+from aracmm.inspection.collision import cylinder_hits as _cylinder_hits
 from aracmm.inspection.collision import segment_triangle_distance
 
 if TYPE_CHECKING:
@@ -104,53 +104,3 @@ class ProbeShape:
 def _capsule_hits(a: F64, b: F64, r: float, tri: F64) -> B1:
     d, _, _ = segment_triangle_distance(a, b, tri)
     return np.asarray(d <= r)
-
-
-def _cylinder_hits(a: F64, b: F64, r: float, tri: F64) -> B1:
-    """Whether the solid cylinders (axis ``a`` - ``b``, radius r; rows) meet the triangles.
-
-    Within the slab between the end planes the distance to the axis segment is the radial
-    distance, which is convex on the part of the triangle in the slab: its minimum is the
-    triangle's nearest point to the axis line if that lies in the slab, else on one of the two
-    cross-sections of the triangle by the end planes."""
-    axis = b - a
-    h = np.linalg.norm(axis, axis=1)
-    u = axis / h[:, None]
-    z = np.einsum("kvj,kj->kv", tri - a[:, None], u)  # (K, 3) heights of the vertices
-    best = np.full(len(a), np.inf)
-    # the axis line (a segment longer than the triangle's span) against the triangle
-    z_lo = np.minimum(z.min(axis=1), 0.0) - 1.0
-    z_hi = np.maximum(z.max(axis=1), h) + 1.0
-    d, _, on_t = segment_triangle_distance(a + z_lo[:, None] * u, a + z_hi[:, None] * u, tri)
-    zt = np.einsum("kj,kj->k", on_t - a, u)
-    inside = (zt >= 0.0) & (zt <= h)
-    best = np.where(inside, d, best)
-    # the cross-sections by the end planes
-    for c in (np.zeros(len(a)), h):
-        centre = a + c[:, None] * u
-        rel = z - c[:, None]
-        flat = np.all(np.abs(rel) <= 1e-12 * np.maximum(1.0, h[:, None]), axis=1)
-        if flat.any():  # the triangle lies in the end plane
-            q = closest_points(centre[flat], tri[flat])
-            best[flat] = np.minimum(best[flat], np.linalg.norm(centre[flat] - q, axis=1))
-        pts = np.zeros((len(a), 3, 3))
-        ok = np.zeros((len(a), 3), dtype=bool)
-        for e, (i, j) in enumerate(((0, 1), (1, 2), (2, 0))):
-            zi, zj = rel[:, i], rel[:, j]
-            cross = (zi * zj <= 0.0) & (zi != zj)
-            lam = np.where(cross, zi / np.where(cross, zi - zj, 1.0), 0.0)
-            pts[:, e] = tri[:, i] + lam[:, None] * (tri[:, j] - tri[:, i])
-            ok[:, e] = cross
-        for e0, e1 in ((0, 1), (1, 2), (2, 0)):
-            both = ok[:, e0] & ok[:, e1]
-            one0 = ok[:, e0] & ~ok[:, e1]
-            p0 = pts[:, e0]
-            p1 = np.where(both[:, None], pts[:, e1], p0)
-            seg = p1 - p0
-            ss = np.einsum("kj,kj->k", seg, seg)
-            lam = np.clip(
-                np.einsum("kj,kj->k", centre - p0, seg) / np.where(ss > 0, ss, 1.0), 0.0, 1.0
-            )
-            dd = np.linalg.norm(centre - (p0 + lam[:, None] * seg), axis=1)
-            best = np.where(both | one0, np.minimum(best, dd), best)
-    return np.asarray(best <= r)
