@@ -42,6 +42,8 @@ def test_inspect_writes_the_report_and_meets_the_ideal_figures(frame, tmp_path):
     assert all(p.is_file() and p.stat().st_size > 0 for p in files.values())
     on_disk = json.loads(files["json"].read_text())
     assert on_disk["points"] == out["points"] and on_disk["summary"]["completed"] == "yes"
+    assert out["arm"]["world"] == "part" and "not calibrated" in out["arm"]["calibration"]
+    assert out["alignment"]["method"] == "3-2-1" and len(out["alignment"]["residuals_mm"]) == 6
     rows = {(f["name"], f["quantity"]): f for f in out["features"]}
     # through an alignment of the part (the frame 0.015 mm off at its corners)
     assert abs(rows["hole", "diameter"]["deviation"]) <= 0.05
@@ -95,3 +97,21 @@ def test_automatic_points(frame, tmp_path):
     assert len(out["points"]) == 12
     assert out["summary"]["ok"] + out["summary"]["out"] + out["summary"]["skipped"] == 12
     assert out["summary"]["ok"] >= 8
+
+
+def test_a_run_stopped_by_an_unknown_obstacle_keeps_its_files(frame, tmp_path):
+    """In the world part_obstacle a clamp stands where the plan's first point starts: the
+    board stops the arm (the probe meets the clamp on a move), the command says where and
+    exits 2, and the report's files say what was and was not measured."""
+    prefix = tmp_path / "stopped"
+    r = CliRunner().invoke(main_group, [
+        "inspect", PART, "--part-frame", str(frame), "--plan", PLAN, "-o", str(prefix),
+        "--port", "sim://?world=part_obstacle&errors=ideal",
+    ])  # fmt: skip
+    assert r.exit_code == 2, r.output
+    assert "stopped at point 'front'" in r.stderr and "PROBE_UNEXPECTED" in r.stderr
+    assert "Traceback" not in r.stderr
+    report = json.loads(prefix.with_suffix(".json").read_text())
+    assert report["summary"]["completed"] == "no (interrupted)"
+    assert {p["status"] for p in report["points"]} == {"skipped"}
+    assert prefix.with_suffix(".html").stat().st_size > 0

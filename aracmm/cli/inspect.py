@@ -130,14 +130,7 @@ def inspect_cmd(**o: Any) -> None:
             click.echo(f"  skipped {name}: {why}")
         return
     files = F.check_outputs(o["output"], o["force"])
-    arm = {
-        "port": o["port"],
-        "world": None,
-        "tip_diameter_mm": model.probe.tip_diameter_mm,
-        "effective_tip_diameter_mm": model.probe.effective_tip_diameter_mm,
-        "calibration": "calibrated" if model.calibration is not None else "nominal kinematics",
-        "elapsed_s": 0.0,
-    }
+    arm = F.arm_block(model, o["port"], o["config_path"])
     tty = sys.stderr.isatty() and not o["as_json"]
 
     def save(run: Any) -> None:

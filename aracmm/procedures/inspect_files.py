@@ -76,6 +76,32 @@ def load_alignment(path: str | Path) -> tuple[F64, dict[str, Any]]:
     return m, block
 
 
+def arm_block(model: Any, port: str, config_path: str | None) -> dict[str, Any]:
+    """The report's arm block: the port (and the simulator's world), the tip, the model's
+    calibration state."""
+    from urllib.parse import parse_qs, urlsplit
+
+    world = None
+    if port.startswith("sim://"):
+        world = parse_qs(urlsplit(port).query).get("world", ["table"])[0]
+    cal = model.calibration
+    if cal is None:
+        state = "nominal kinematics (not calibrated)"
+    else:
+        state = f"calibrated {cal.date or '(undated)'}"
+        if cal.heldout_rms_mm is not None:
+            state += f", held-out RMS {cal.heldout_rms_mm:.3f} mm"
+    state += f"; model {config_path or 'the default'}"
+    return {
+        "port": port,
+        "world": world,
+        "tip_diameter_mm": model.probe.tip_diameter_mm,
+        "effective_tip_diameter_mm": model.probe.effective_tip_diameter_mm,
+        "calibration": state,
+        "elapsed_s": 0.0,
+    }
+
+
 def outputs(prefix: str | Path) -> dict[str, Path]:
     """The report files: ``PREFIX.json``, ``PREFIX.csv`` and ``PREFIX.html``."""
     p = Path(prefix)
