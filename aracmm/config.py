@@ -344,6 +344,29 @@ class TomlTable:
             raise self.fail(name, f"each component must be finite and within +-{bound:g}")
         return tuple(float(x) for x in v)
 
+    def points3(self, name: str, least: int, bound: float, *, required: bool = True) -> np.ndarray:
+        """A list of ``[x, y, z]`` points (numbers, mm) as ``(n, 3)``, at least ``least``,
+        each coordinate finite and within ``+-bound``; absent and not ``required``: none."""
+        if name not in self.data:
+            if required:
+                raise self.fail(name, "missing (required)")
+            return np.zeros((0, 3))
+        v = self.data.pop(name)
+        ok = isinstance(v, list) and all(
+            isinstance(p, list)
+            and len(p) == 3
+            and all(not isinstance(x, bool) and isinstance(x, int | float) for x in p)
+            for p in v
+        )
+        if not ok:
+            raise self.fail(name, "must be a list of [x, y, z] points (numbers, mm)")
+        a = np.array(v, dtype=np.float64).reshape(-1, 3)
+        if not np.isfinite(a).all() or (np.abs(a) > bound).any():
+            raise self.fail(name, f"every coordinate must be finite and within +-{bound:g} mm")
+        if len(a) < least:
+            raise self.fail(name, f"needs at least {least} points, got {len(a)}")
+        return a
+
     def subtable(self, name: str) -> dict[str, Any]:
         v = self._raw(name, _REQUIRED)
         if not isinstance(v, dict):

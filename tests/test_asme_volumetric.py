@@ -97,16 +97,16 @@ def test_pausing_without_anyone_at_the_keyboard_stops_cleanly(tmp_path):
     """--pause waits for Enter before each position (to move the bar); end of input stops the
     test with one line, the positions measured so far kept."""
     out = tmp_path / "bar.csv"
-    two = tmp_path / "two.csv"
-    two.write_text("".join(POSITIONS.read_text().splitlines(True)[:3]))
+    # every position of the world (it holds them all at once: with fewer in the file, the
+    # travel height would not clear the others' balls, which the probe body then hits)
     r = CliRunner().invoke(
         main_group,
-        [*ARGS[:3], str(two), *ARGS[4:], "--mpe", "0.5", "--pause", "--output", str(out),
+        [*ARGS, "--mpe", "0.5", "--pause", "--output", str(out),
          "--port", "sim://?world=ballbar"],
         input="\n",  # Enter once: position 1 is measured, then the input ends
     )  # fmt: skip
     assert r.exit_code == 2 and "stopped before position 2" in r.stderr, r.stderr
-    assert "1 of 2 positions measured" in r.stderr
+    assert "1 of 20 positions measured" in r.stderr
     assert len(np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2)) == 1
 
 

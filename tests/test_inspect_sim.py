@@ -193,3 +193,19 @@ def test_an_obstacle_the_plan_does_not_know_stops_the_run_and_nothing_is_lost():
     assert run.current == "front" and not run.completed and len(seen) == 5
     assert [r.status for r in run.results] == ["ok"] * 5 + ["skipped"]
     assert all(abs(r.deviation) < 0.1 for r in run.results[:5])
+
+
+def test_the_vernier_touch_refines_every_inspected_point():
+    """With --vernier each measuring touch is located finer than a joint step: on the ideal
+    block the horizontal touches (quantized to +-0.07-0.14 mm otherwise) come within 0.02 mm,
+    except where the vernier keeps the ordinary contact (counted by the machine)."""
+    s = _settings(BLOCK_PLAN, vernier=True)
+    prep = I.prepare(s)
+    with machine_session("sim://?world=block&errors=ideal", MODEL) as machine:
+        run = I.run_inspect(machine, prep)
+        kept = machine.vernier_kept
+    far = [r.point.name for r in run.results if abs(r.deviation) > 0.02]
+    assert len(far) <= kept, (far, kept)
+    by_name = {r.point.name: r for r in run.results}
+    # the front face: 0.074 mm off without the vernier (the test above), a J1 step sideways
+    assert abs(by_name["front"].deviation) <= 0.02

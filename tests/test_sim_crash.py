@@ -103,6 +103,20 @@ def test_the_same_move_without_the_wall_runs(tmp_path: Path) -> None:
         assert np.allclose(m.position(), [330.0, 0.0, 40.0], atol=0.05)
 
 
+def test_body_off_models_the_ball_alone(tmp_path: Path) -> None:
+    """``sim://?body=0``: the same move past the wall runs (the ball is clear of it)."""
+    url = _world(tmp_path, "wall", {"wall": WALL, "post": POST}) + "&body=0"
+    with open_arm(url, MODEL) as arm:
+        arm.enable()
+        arm.home()
+        board = arm.port.board  # type: ignore[attr-defined]
+        m = ArmMachine(arm, DOWN)
+        m.travel(np.array([260.0, 0.0, 40.0]), 60.0)
+        m.move(np.array([330.0, 0.0, 40.0]), 20.0)
+        assert arm.status().state is State.IDLE
+        assert board.stats.crashes == 0 and board.contact_log == []
+
+
 # a shelf whose underside is 2 mm above the ball's top: a search along +x at z = 20 passes the
 # ball under it, but the stylus shaft meets its face at x = 310
 SHELF = ((20.0, 30.0, 16.0), (320.0, 0.0, 20.0 + R_TIP + 2.0 + 8.0))  # z 24..40

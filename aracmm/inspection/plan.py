@@ -124,26 +124,6 @@ def _point3(t: TomlTable, name: str) -> F64:
     return np.array(t.vector3(name, BOUND_MM, (0.0, 0.0, 0.0)))
 
 
-def _points(t: TomlTable, name: str, least: int) -> F64:
-    if name not in t.data:
-        raise t.fail(name, "missing (required)")
-    v = t.data.pop(name)
-    ok = isinstance(v, list) and all(
-        isinstance(p, list)
-        and len(p) == 3
-        and all(not isinstance(x, bool) and isinstance(x, int | float) for x in p)
-        for p in v
-    )
-    if not ok:
-        raise t.fail(name, "must be a list of [x, y, z] points (numbers, mm)")
-    a = np.array(v, dtype=np.float64).reshape(-1, 3)
-    if not np.isfinite(a).all() or (np.abs(a) > BOUND_MM).any():
-        raise t.fail(name, f"every coordinate must be finite and within +-{BOUND_MM:g} mm")
-    if len(a) < least:
-        raise t.fail(name, f"needs at least {least} points, got {len(a)}")
-    return a
-
-
 def _finite_number(x: Any) -> bool:
     return not isinstance(x, bool) and isinstance(x, int | float) and math.isfinite(x)
 
@@ -282,7 +262,7 @@ def parse_plan(
         kind = t.string("type", FITTED + RELATIONS)
         tol = _tolerance(t, "tolerance_mm", default_tol)
         if kind == "plane":
-            pts = _points(t, "points", 3)
+            pts = np.asarray(t.points3("points", 3, BOUND_MM), dtype=float)
             normal = _unit(t, "normal")
             lim = _limit(t, "flatness_tol_mm")
             t.finish()

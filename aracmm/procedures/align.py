@@ -97,25 +97,7 @@ class AlignPlan:
 
 
 def _vectors(t: TomlTable, name: str, least: int, required: bool = True) -> F64:
-    if name not in t.data:
-        if required:
-            raise t.fail(name, "missing (required)")
-        return np.zeros((0, 3))
-    v = t.data.pop(name)
-    ok = isinstance(v, list) and all(
-        isinstance(p, list)
-        and len(p) == 3
-        and all(not isinstance(x, bool) and isinstance(x, int | float) for x in p)
-        for p in v
-    )
-    if not ok:
-        raise t.fail(name, "must be a list of [x, y, z] points (numbers, mm)")
-    a = np.array(v, dtype=np.float64).reshape(-1, 3)
-    if not np.isfinite(a).all() or (np.abs(a) > BOUND_MM).any():
-        raise t.fail(name, f"every coordinate must be finite and within +-{BOUND_MM:g} mm")
-    if len(a) < least:
-        raise t.fail(name, f"needs at least {least} points, got {len(a)}")
-    return a
+    return np.asarray(t.points3(name, least, BOUND_MM, required=required), dtype=np.float64)
 
 
 def _direction(t: TomlTable, name: str) -> F64:

@@ -98,7 +98,8 @@ def measure_point(
 ) -> PointResult:
     """A scan point: search towards ``end`` along ``approach`` (unit), then ``cycle.repeats``
     measuring touches (each backing off from the first contact; with a single touch the first
-    one is the first measurement); their spread along ``-approach`` within
+    one is the first measurement; with ``cycle.vernier`` each refined, :func:`refine`); their
+    spread along ``-approach`` within
     ``cycle.spread_tol``, or the point again, up to ``cycle.retries`` times; the centre is the
     cycle's statistic of the touches. A miss or an early trigger is recovered from and
     returned as a status; ``note`` is kept unless the miss gives one."""
@@ -129,9 +130,9 @@ def measure_point(
                 except ProbeMissed:
                     machine.recover()
                     continue  # the surface moved away: this repeat is lost
-                touches.append(c)
+                touches.append(refine(machine, c, cycle))
             else:
-                touches.append(first)
+                touches.append(refine(machine, first, cycle))
         if not touches:
             continue
         arr = np.array(touches)

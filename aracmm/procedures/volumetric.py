@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from aracmm import kinematics as K
 from aracmm import transforms as tf
 from aracmm.errors import AracmmError
-from aracmm.machine import DOWN, Machine, ProbeMissed, check_reachable
+from aracmm.machine import DOWN, TRAVEL_SPEED_MM_S, Machine, ProbeMissed, check_reachable
 from aracmm.metrology import (
     METHOD_NOTE,
     VolumetricResult,
@@ -239,7 +239,13 @@ def run_volumetric(
             before_position(k, n, a, b)
         pair, touched = [], []
         for c in (a, b):
-            travel_over(machine, np.array([c[0], c[1], safe_z]), only_up=True)
+            # over the ball at the travel height, or higher if the arm is (e.g. at rest):
+            # then straight down, so that the joint move never sweeps down through the
+            # volume, where balls of other positions (and their stands) may be
+            z = max(safe_z, float(machine.position()[2]))
+            travel_over(machine, np.array([c[0], c[1], z]), only_up=True)
+            if z > safe_z:
+                machine.move(np.array([c[0], c[1], safe_z]), TRAVEL_SPEED_MM_S)
             try:
                 centre, balls_touched = locate_sphere(
                     machine, c, d, r, touch_speed=s.touch_speed_mm_s, find=s.find

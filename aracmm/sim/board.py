@@ -123,6 +123,7 @@ class SimBoard(SegmentExecution):
         stuck_probe: bool = False,
         board_config: P.BoardConfig | None = None,
         estop: bool = False,
+        probe_body: bool = True,
     ) -> None:
         if not 1 <= queue_size <= 255:
             raise ValueError("queue_size must be 1..255")
@@ -139,6 +140,9 @@ class SimBoard(SegmentExecution):
         self.true_arm = TrueArm(physical, world.errors, world.seed, homing_seed)
         self.r_tip = float(model.probe.tip_radius_mm)
         self.shape = ProbeShape(world.contact, model.probe)
+        #: whether the stylus shaft and the probe body are modelled (``sim://?body=0``: the
+        #: ball alone, as before the body was modelled)
+        self.probe_body = probe_body
         #: (code, part) of every contact event executed: part "ball", "stylus" or "body" (what
         #: the simulator knows and a real board cannot report)
         self.contact_log: list[tuple[Code, str]] = []
@@ -298,6 +302,8 @@ class SimBoard(SegmentExecution):
 
     def _shaft_touching_now(self, c: F64) -> bool:
         """Whether the stylus shaft touches the world now (``c``: the ball centre)."""
+        if not self.probe_body:
+            return False
         key = (self.pos.tobytes(), self.true_arm.lost.tobytes(), self.offset.tobytes())
         known = self._shaft_cache
         if known is not None and known[0] == key and known[1] is not None:

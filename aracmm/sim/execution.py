@@ -472,6 +472,10 @@ class SegmentExecution:
         only after ``probe_rearm_ms`` free)."""
         last = len(poses) - 1 if ball is None else ball[0]
         out: tuple[int, Code, str] | None = None if ball is None else (ball[0], ball[1], "ball")
+        if not getattr(self, "probe_body", True):  # the ball alone (sim://?body=0)
+            for s in segs:
+                s.shaft1 = False
+            return out
         shaft, body = self.shape.touching(poses[: last + 1])
         end = 0
         for s in segs:  # the probe input at each segment's end, for probe_active

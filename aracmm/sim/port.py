@@ -21,6 +21,8 @@ URL parameters (all optional)::
     broken_switch=J3  a limit switch that never triggers (HOMING_FAILED); stuck_switch=J3 one
                       that is always active; several joints: J2,J5
     stuck_probe=1     the probe input reads active all the time (stuck stylus, unwired probe)
+    body=0            model the ball alone: no stylus shaft trigger, no CRASH of the probe body
+                      (for worlds whose artefacts of several placements are all present at once)
     estop=1           the E-stop input is active from the start
     board_config=PATH the board starts configured for this arm model (as if an earlier session
                       with another model had configured it): a config mismatch
@@ -240,6 +242,7 @@ class SimOptions:
     stuck_switches: int = 0
     stuck_probe: bool = False
     estop: bool = False
+    body: bool = True
     board_config: str | None = None
     faults: Faults = field(default_factory=Faults)
 
@@ -301,7 +304,7 @@ def parse_sim_url(url: str) -> SimOptions:
             opts.broken_switches = _joint_mask(v, key)
         elif key == "stuck_switch":
             opts.stuck_switches = _joint_mask(v, key)
-        elif key in ("stuck_probe", "estop"):
+        elif key in ("stuck_probe", "estop", "body"):
             setattr(opts, key, bool(integer(0, 1)))
         elif key == "board_config":
             opts.board_config = v
@@ -319,7 +322,7 @@ def parse_sim_url(url: str) -> SimOptions:
             raise SimPortError(
                 f"sim:// has no parameter {key!r}; known: world, errors, seed, homing_seed, config,"
                 " queue, rx_window, per_frame, broken_switch, stuck_switch, stuck_probe, estop,"
-                " board_config, drop, corrupt,"
+                " body, board_config, drop, corrupt,"
                 " delay_ms, reset_after_s, lose_after_s, fault_seed"
             )
     opts.faults = Faults(**fault_kw)  # type: ignore[arg-type]
@@ -352,6 +355,7 @@ def make_link(opts: SimOptions) -> SimLink:
         homing_seed=opts.homing_seed,
         stuck_probe=opts.stuck_probe,
         estop=opts.estop,
+        probe_body=opts.body,
         board_config=None
         if opts.board_config is None
         else BoardConfig.from_model(load_model(opts.board_config)),
