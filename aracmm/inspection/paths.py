@@ -145,7 +145,8 @@ def free_standoff(distance: Callable[[F64], F64], contact: F64, normal: F64, r: 
     return float(s[bad[0] - 1]) if bad[0] > 0 else 0.0
 
 
-def _poses(points: F64, rotation: F64) -> F64:
+def poses_at(points: F64, rotation: F64) -> F64:
+    """Tool poses ``(N, 4, 4)`` at ball centres ``(N, 3)``, all at ``rotation``."""
     return tf.oriented_poses(points, rotation)
 
 
@@ -199,24 +200,24 @@ def plan_touch(
     for tilt, axis in tool_axes(approach):
         rot = tf.approach_poses(start[None], axis[None])[0, :3, :3]
         # the search is checked first: it does not depend on the entry
-        c = clearance(_poses(search, rot), search_margin)
+        c = clearance(poses_at(search, rot), search_margin)
         if c is not None:
             if worst is None:  # the first, at the least tilt, is the one to name
                 worst, worst_tilt = c, tilt
             continue
-        if not K.ik(kin, _poses(np.array([start, contact, end]), rot), near=near).ok.all():
+        if not K.ik(kin, poses_at(np.array([start, contact, end]), rot), near=near).ok.all():
             unreachable += 1
             continue
         for off in entry_offsets(n):
             entry = start + off
             above = np.array([entry[0], entry[1], s.safe_z])
-            if not K.ik(kin, _poses(np.array([above, entry]), rot), near=near).ok.all():
+            if not K.ik(kin, poses_at(np.array([above, entry]), rot), near=near).ok.all():
                 unreachable += 1
                 continue
             way = np.vstack(
                 [sample_line(above, entry, s.spacing), sample_line(entry, start, s.spacing)]
             )
-            c = clearance(_poses(way, rot), np.full(len(way), s.margin - 0.5 * s.spacing))
+            c = clearance(poses_at(way, rot), np.full(len(way), s.margin - 0.5 * s.spacing))
             if c is not None:
                 if worst is None:
                     worst, worst_tilt = c, tilt

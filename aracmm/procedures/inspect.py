@@ -196,9 +196,9 @@ def prepare(
                 raise
             out.paths.append(None)
             out.skipped[p.name] = str(exc)
-            continue
-        out.paths.append(path)
-        q = _joints_at(kin, path.above, path.rotation, q)
+        else:
+            out.paths.append(path)
+            q = _joints_at(kin, path.above, path.rotation, q)
         if progress is not None:
             progress(k + 1, len(pts))
     if all(x is None for x in out.paths):
@@ -210,12 +210,11 @@ def prepare(
 
 
 def _body_radius(s: InspectSettings) -> float:
-    d = getattr(s.model.probe, "body_diameter_mm", None)
-    return 0.5 * float(d) if d is not None else 0.0
+    return 0.5 * float(s.model.probe.body_diameter_mm)
 
 
 def _joints_at(kin: K.Kinematics, p: F64, rot: F64, near: F64 | None) -> F64 | None:
-    pose = P._poses(p[None], rot)
+    pose = P.poses_at(p[None], rot)
     res = K.ik(kin, pose, near=near)
     return res.joints[0] if res.ok[0] else near
 
@@ -239,7 +238,7 @@ def _check_transitions(prep: Prepared, check: P.Clearance) -> None:
             continue
         q = _joints_at(kin, path.above, path.rotation, q_prev)
         if prev is not None and np.allclose(prev.rotation, path.rotation):
-            poses = P._poses(P.sample_line(prev.above, path.above, 1.0), path.rotation)
+            poses = P.poses_at(P.sample_line(prev.above, path.above, 1.0), path.rotation)
             hit = P.check_transit(poses, check, 0.0)
             if hit is not None:
                 raise _transit_error(prev, path, hit)
