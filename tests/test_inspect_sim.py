@@ -3,6 +3,8 @@ quantization bound, tilted and sideways touches, plans refused before motion."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from quantization import touch_bound
@@ -209,3 +211,34 @@ def test_the_vernier_touch_refines_every_inspected_point():
     by_name = {r.point.name: r for r in run.results}
     # the front face: 0.074 mm off without the vernier (the test above), a J1 step sideways
     assert abs(by_name["front"].deviation) <= 0.02
+
+
+def test_the_probe_body_meeting_an_unknown_post_is_a_crash_and_nothing_is_lost(tmp_path):
+    """A post on the part's top 10 mm beside the hole, 20 mm high, that the plan does not
+    know: the ball and the stylus pass it (the ring's touches are down the hole, the travel
+    over the top), but going down to the hole's deeper ring the probe body meets it: the
+    board halts with CRASH, and the upper ring's touches are kept."""
+    from aracmm.io import write_stl
+    from aracmm.link.errors import CrashError
+    from aracmm.shapes import box_mesh
+
+    world = tmp_path / "post.toml"
+    base_T_part = D.invert(_part_settings().part_T_base)
+    post = box_mesh((8.0, 8.0, 20.0), (14.0, 48.0, 40.0))  # part frame: z 30..50
+    write_stl(tmp_path / "post.stl", D.apply(base_T_part, post.vertices)[post.faces])
+    part = Path(__file__).resolve().parent.parent / "configs/sim/meshes/inspection_part.stl"
+    world.write_text(
+        'name = "post"\ntable_z_mm = 0.0\nerrors = "ideal"\nseed = 1\n\n'
+        f'[[object]]\nname = "part"\nmesh = "{part}"\nposition_mm = [275.0, -45.0, 0.0]\n'
+        'rotation_deg = [0.0, 0.0, 12.0]\n\n[[object]]\nname = "post"\nmesh = "post.stl"\n',
+        encoding="utf-8",
+    )
+    s = _part_settings()
+    hole = [p for p in s.plan.points if p.feature == "hole"]
+    prep = I.prepare(s, hole)
+    run = I.InspectRun(prep, I.initial_results(prep))
+    with pytest.raises(CrashError):
+        with machine_session(f"sim://?world={world}", MODEL) as machine:
+            I.run_inspect(machine, prep, run=run)
+    assert run.current == "hole-9" and not run.completed
+    assert [r.status for r in run.results] == ["ok"] * 8 + ["skipped"] * 8
