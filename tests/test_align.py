@@ -3,6 +3,7 @@ the simulated block, the part-frame file and ``aracmm align``."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -299,3 +300,29 @@ def test_part_frame_on_probe_point_scan_and_chamfer(tmp_path: Path) -> None:
         "0,0,0,0,0,0",
     )  # fmt: skip
     assert code == 2 and "not both" in err and err.count("\n") == 1
+
+
+def test_probe_down_touches_low_side_faces_a_level_probe_cannot():
+    """The wing's best fit touches its end face 6-7 mm above the table: with the probe level
+    (along the touch) its body, 25 mm across, would meet the table (the simulator halts with
+    CRASH); with ``probe_down = true`` the touches are made sideways and the frame is found
+    (within 0.3 mm at the wing's corners, the best fit's own accuracy on that part)."""
+    import itertools
+
+    from aracmm import io
+    from aracmm.link.errors import CrashError
+    from aracmm.sim.world import load_world
+
+    model = load_model()
+    plan = A.load_plan(ROOT / "examples" / "align" / "wing_bestfit.toml")
+    assert plan.probe_down
+    tip = model.probe.effective_tip_radius_mm
+    level = dataclasses.replace(plan, probe_down=False)
+    with pytest.raises(CrashError), machine_session("sim://?world=wing_turned", model) as m:
+        A.run_align(m, model, level, tip)
+    with machine_session("sim://?world=wing_turned", model) as m:
+        res = A.run_align(m, model, plan, tip)
+    truth = D.invert(load_world(ROOT / "configs/sim/wing_turned.toml").objects[0].base_T_object)
+    v = io.read_mesh(ROOT / "examples/wing/naca6409.stl").vertices
+    corners = np.array(list(itertools.product(*zip(v.min(0), v.max(0), strict=True))))
+    assert D.pose_error(res.fit.part_T_base, truth, corners).max() < 0.3

@@ -25,20 +25,22 @@ from click.testing import CliRunner
 
 from aracmm.cli import main_group
 
-#: (port, corner, rows, cols) -> sha256 of the outputs, recorded on 211c05c (before the speed work).
+#: (port, corner, rows, cols) -> sha256 of the outputs, recorded on 211c05c (before the speed
+#: work); re-recorded on 783f2bc, whose outputs were 211c05c's, when the config's digest was
+#: left out (the same figures from the code of 783f2bc and of the probe body's model).
 RECORDED = {
     (
         "sim://?world=wing&errors=ideal",
         (263, -72, 40),
         4,
         5,
-    ): "7a2ef8abcb9e713323142f349b8dfb608c5cc229dcb22709257e153abdfdd527",
+    ): "3008dfc032eb701766b72d550d832be7c188df49a6ddf2eb8612d88105d4c6fb",
     (
         "sim://?world=sphere&errors=ideal",
         (290, -10, 80),
         3,
         3,
-    ): "8f29fcd26908d235a2753182ec2261cc943f524610fb1c7c8ef82d02b067ff56",
+    ): "7140596bf77bbddb4cfc7cfbbe8728e73020d602e3d4de95529b1b00a8ba0ab4",
 }
 
 #: Report and journal fields that are wall-clock or machine-specific. The arm's clock is among
@@ -48,6 +50,9 @@ RECORDED = {
 #: waits). The segment counts stay, under "moves".
 UNREPEATABLE = {
     "config",
+    # the default config file's digest: it changes when the file does (e.g. the probe's
+    # stylus and body keys), which changes no result
+    "config_sha256",
     "wall_time_s",
     "link",
     "time_s",

@@ -73,7 +73,7 @@ def test_the_increment_plan_repeats_back_then_forward_with_the_probe_armed() -> 
 
 @pytest.mark.parametrize(
     ("at", "direction", "normal_axis"),
-    [((300.0, -10.0, 40.0), (0.0, 0.0, -1.0), 2), ((330.0, -26.0, 10.0), (0.0, 1.0, 0.0), None)],
+    [((300.0, -10.0, 40.0), (0.0, 0.0, -1.0), 2), ((330.0, -26.0, 15.0), (0.0, 1.0, 0.0), None)],
 )
 def test_a_vernier_touch_on_the_ideal_block_is_within_half_its_advance(
     at: tuple[float, float, float], direction: tuple[float, float, float], normal_axis: int | None
@@ -81,7 +81,9 @@ def test_a_vernier_touch_on_the_ideal_block_is_within_half_its_advance(
     """The simulated block (configs/sim/block.toml: its top at z = 40, its long side the plane
     through (280, -40) turned 15 deg about z): the refined ball centre lies within half the
     largest advance an increment may have (0.02 mm) of the face offset by the tip radius, where
-    the ordinary contact is off by up to half a joint step (0.03 mm at both places here)."""
+    the ordinary contact is off by up to half a joint step (0.03 mm at both places here). The
+    side is touched 15 mm up: the probe is level there, and its body (25 mm across) lower
+    would meet the table."""
     model = load_model()
     r = model.probe.effective_tip_radius_mm
     block = tf.pose(np.array([280.0, -40.0, 0.0]), np.radians([0.0, 0.0, 15.0]))[0]

@@ -91,6 +91,10 @@ class AlignPlan:
     repeat: int = 1
     clearance_mm: float = 30.0
     vernier: bool = False
+    #: the probe pointing down for every touch (a horizontal touch made sideways, as the
+    #: sphere test's), instead of along the touch: for low side faces, where a level probe's
+    #: body would meet the table
+    probe_down: bool = False
 
 
 # ------------------------------------------------------------------------------- the plan
@@ -123,6 +127,7 @@ def parse_plan(text: str, source: str = "<memory>") -> AlignPlan:
         "speed_mm_s": top.number("speed_mm_s", 0.0, 1000.0, lo_open=True, default=5.0),
         "single_touch": top.boolean("single_touch", False),
         "vernier": top.boolean("vernier", False),
+        "probe_down": top.boolean("probe_down", False),
         "repeat": int(top.number("repeat", 1, 100, default=1)),
         "clearance_mm": top.number("clearance_mm", 0.0, 500.0, lo_open=True, default=30.0),
     }
@@ -278,15 +283,19 @@ def check_plan(model: Any, plan: AlignPlan, tip: float) -> None:
     z = safe_height(plan, tip)
     for t in planned_touches(plan):
         s = _probe_settings(model, plan, t, tip)
-        check_probe_point(s)
+        axis = _axis(plan, t)
+        check_probe_point(s, axis)
         start, _ = s.ends()
         above = np.array([start[0], start[1], z])
-        check_reachable(
-            model, above[None], f"{t.feature}: the way in from above", approach=t.direction
-        )
+        check_reachable(model, above[None], f"{t.feature}: the way in from above", approach=axis)
     if plan.method == "spheres":
         for c in plan.rough:
             check_sphere(_sphere_settings(model, plan, c, tip))
+
+
+def _axis(plan: AlignPlan, t: Touch) -> F64:
+    """The probe's axis for touch ``t``: along the touch, or straight down (``probe_down``)."""
+    return np.array([0.0, 0.0, -1.0]) if plan.probe_down else t.direction
 
 
 def _sphere_settings(model: Any, plan: AlignPlan, centre: F64, tip: float) -> SphereSettings:
@@ -351,13 +360,13 @@ def _touch(machine: Machine, model: Any, plan: AlignPlan, t: Touch, tip: float, 
     """One touch from the safe height and back up to it: the mean ball centre ``(3,)``."""
     s = _probe_settings(model, plan, t, tip)
     start, _ = s.ends()
-    machine.set_orientation(tf.approach_poses(start[None], t.direction[None])[0, :3, :3])
+    machine.set_orientation(tf.approach_poses(start[None], _axis(plan, t)[None])[0, :3, :3])
     machine.travel(np.array([start[0], start[1], z]), TRAVEL_SPEED_MM_S)
     try:  # straight down to the start: a joint move could swing into the part
         machine.move(start, TRAVEL_SPEED_MM_S)
     except MoveRefusedError:
         pass  # run_probe_point's joint move gets there
-    res = run_probe_point(machine, s)
+    res = run_probe_point(machine, s, _axis(plan, t))
     _rise(machine, z)
     return np.asarray(res.centres.mean(axis=0), dtype=np.float64)
 

@@ -63,9 +63,10 @@ class ProbePointSettings:
         return at - (self.standoff_mm + r) * d, at + (self.max_travel_mm - r) * d
 
 
-def check_probe_point(s: ProbePointSettings) -> None:
+def check_probe_point(s: ProbePointSettings, approach: Any = None) -> None:
     """A valid direction, repeats and lengths, the start and the end reachable with the probe
-    along the direction; or an error, before any motion."""
+    along the direction (or along ``approach``, e.g. straight down for a touch made
+    sideways); or an error, before any motion."""
     d = s.direction_unit
     if s.repeat < 1:
         raise AracmmError(f"--repeat must be at least 1, got {s.repeat}")
@@ -85,7 +86,8 @@ def check_probe_point(s: ProbePointSettings) -> None:
             f" (at least {MIN_PROBE_SPEED_MM_S:g} mm/s)"
         )
     for where, p in zip(("start", "end"), s.ends(), strict=True):
-        check_reachable(s.model, p[None], f"the approach {where}", approach=d,
+        check_reachable(s.model, p[None], f"the approach {where}",
+                        approach=d if approach is None else approach,
                         template="unreachable: {what} {why}")  # fmt: skip
 
 
@@ -117,11 +119,13 @@ class ProbePointResult:
         return out
 
 
-def run_probe_point(machine: Machine, s: ProbePointSettings) -> ProbePointResult:
+def run_probe_point(
+    machine: Machine, s: ProbePointSettings, approach: Any = None
+) -> ProbePointResult:
     """Travel to the start, then ``repeat`` cycles, each back to the standoff after its
     touch (checked first: :func:`check_probe_point`). ``machine``: the probe along the
     direction (``ArmMachine(arm, s.direction_unit)``)."""
-    check_probe_point(s)
+    check_probe_point(s, approach)
     d = s.direction_unit
     start, end = s.ends()
     cycle = ProbeCycle(double_touch=not s.single_touch, touch_speed=s.speed_mm_s, vernier=s.vernier)
