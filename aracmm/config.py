@@ -96,11 +96,23 @@ class Probe:
     #: (``length_mm`` from the ball centre); rigid, no switch (the collision model,
     #: :mod:`aracmm.inspection.collision`, and the simulator's crash)
     body_diameter_mm: float = 25.0
+    #: written by ``aracmm qualify --lag-speeds``: the trigger lag (s), how much farther a
+    #: touch goes per mm/s of speed before the probe reports it (:mod:`aracmm.trigger`), and
+    #: the speed (mm/s) the effective diameter was qualified at; each touch is moved back along
+    #: its approach by ``trigger_lag_s * (speed - lag_reference_speed_mm_s)``
+    trigger_lag_s: float = 0.0
+    lag_reference_speed_mm_s: float = 0.0
 
     @property
     def tip_radius_mm(self) -> float:
         """The ball's physical radius (what the simulator's ball has)."""
         return self.tip_diameter_mm / 2.0
+
+    @property
+    def lag_qualified(self) -> bool:
+        """Whether ``aracmm qualify`` measured the trigger lag (it writes the reference speed,
+        which is positive, with it)."""
+        return self.lag_reference_speed_mm_s > 0.0
 
     @property
     def effective_tip_radius_mm(self) -> float:
@@ -323,6 +335,8 @@ def _parse_probe(data: dict[str, Any], path: str) -> Probe:
         default=min(d.stylus_length_mm, length / 2) if length > 0 else d.stylus_length_mm,
     )
     body_d = t.number("body_diameter_mm", 0.0, 500.0, lo_open=True, default=d.body_diameter_mm)
+    lag = t.number("trigger_lag_s", 0.0, 0.05, default=0.0)
+    lag_ref = t.number("lag_reference_speed_mm_s", 0.0, 1000.0, default=0.0)
     t.finish()
     if stylus_d >= tip:
         raise ConfigError(
@@ -334,7 +348,7 @@ def _parse_probe(data: dict[str, Any], path: str) -> Probe:
             f"{path}: probe.stylus_length_mm: must be shorter than length_mm ({length:g}: the"
             f" probe body runs from the stylus end to the flange), got {stylus_l:g}"
         )
-    return Probe(length, tip, offset, eff, qual, stylus_d, stylus_l, body_d)
+    return Probe(length, tip, offset, eff, qual, stylus_d, stylus_l, body_d, lag, lag_ref)
 
 
 def _parse_motion(data: Any, path: str) -> MotionLimits:
@@ -653,11 +667,12 @@ def write_probe_qualification(
     effective_tip_diameter_mm: float | None = None,
     *,
     tool_mm: ArrayLike | None = None,
+    trigger_lag: tuple[float, float] | None = None,
 ) -> Path:
     """Write the results of ``aracmm qualify`` into the ``[probe]`` table of a config file:
     ``effective_tip_diameter_mm`` and/or ``qualified_tool_mm`` (the ball centre in the flange
-    frame). The rest of the file (comments included) stays as it is; returns the backup of the
-    old file.
+    frame) and/or ``trigger_lag`` (``trigger_lag_s``, ``lag_reference_speed_mm_s``). The rest
+    of the file (comments included) stays as it is; returns the backup of the old file.
 
     The new file is written atomically and checked by loading it; if it does not load, the old
     file is put back.
@@ -670,6 +685,9 @@ def write_probe_qualification(
     if tool_mm is not None:
         v = np.asarray(tool_mm, dtype=float).reshape(3)
         values["qualified_tool_mm"] = "[" + ", ".join(f"{x:.6f}" for x in v) + "]"
+    if trigger_lag is not None:
+        values["trigger_lag_s"] = f"{trigger_lag[0]:.7f}"
+        values["lag_reference_speed_mm_s"] = f"{trigger_lag[1]:.3f}"
     if not values:
         raise ValueError("nothing to write")
     p = Path(path)

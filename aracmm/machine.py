@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from aracmm import kinematics as K
-from aracmm import motion
+from aracmm import motion, trigger
 from aracmm import transforms as tf
 from aracmm.errors import AracmmError, UnreachableError
 from aracmm.motion import vernier
@@ -349,6 +349,13 @@ class ArmMachine:
         self._contact_dirs = np.zeros(6)
         #: the last contact: latched steps, the untriggered state before them, the way (unit)
         self._touch: tuple[Any, Any, F64] | None = None
+        #: the probe's trigger lag (s) and the speed its diameter was qualified at (mm/s):
+        #: each search's contact is moved back along its way by the lag's extra travel
+        #: (:mod:`aracmm.trigger`); the tip speed at the last contact, and that shift (mm)
+        probe_ = arm.model.probe
+        self._lag = (probe_.trigger_lag_s, probe_.lag_reference_speed_mm_s)
+        self.contact_speed_mm_s = math.nan
+        self._lag_shift = np.zeros(3)
 
     def joints(self) -> F64:
         """The joints (rad) the arm's step counters say (after a probe: the latched stop)."""
@@ -529,7 +536,24 @@ class ArmMachine:
             raise
         before = previous_step_state(plan, contact.steps)
         start = K.fk(self.kin, K.steps_to_angles(self.kin, plan.start_steps[None]))[0, :3, 3]
-        return self._commit(plan, contact.steps, before, np.asarray(target) - start)
+        ball = self._commit(plan, contact.steps, before, np.asarray(target) - start)
+        v = trigger.contact_speed_mm_s(self.kin, plan, contact.steps)
+        self.contact_speed_mm_s = speed if math.isnan(v) else v
+        lag = trigger.lag_correction_mm(self._lag[0], self.contact_speed_mm_s, self._lag[1])
+        self._lag_shift = lag * self._touch[2] if self._touch is not None else np.zeros(3)
+        return ball - self._lag_shift
+
+    def contact_bracket(self) -> tuple[F64, F64, F64]:
+        """The last search's contact as the board latched it: the ball centre (mm, the
+        measurement model, no lag correction) at the untriggered state before the latch, at
+        the latched state, and the search's way (unit). The trigger lies between the first
+        two."""
+        if self._touch is None or self._touch[1] is None:
+            raise MachineProbeError("no contact with a state before it")
+        latched, before, way = self._touch
+        q = K.steps_to_angles(self.kin, np.stack([np.asarray(before), np.asarray(latched)]))
+        balls = measured_balls(self.arm.model, q, self._contact_dirs)
+        return balls[0], balls[1], way
 
     def _commit(self, plan: motion.SegmentPlan, latched: Any, before: Any, way: F64) -> F64:
         """Take the contact latched at ``latched`` on ``plan`` as half way between it and the
@@ -557,6 +581,7 @@ class ArmMachine:
             raise MachineProbeError("no contact to refine")
         latched, before, way = self._touch
         kept = measured_balls(self.arm.model, self._contact_q[None], self._contact_dirs)[0]
+        kept = kept - self._lag_shift  # the search's contact, as probe() gave it
         # back, then forward again to the untriggered state, so that every joint is driven the
         # way it was at the contact (its play taken up as it was there);
         # a joint the increments turn round has its play turned over in the first of them,

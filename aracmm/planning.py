@@ -239,3 +239,26 @@ def iter_points(grid: ScanGrid, done: set[tuple[int, int]]) -> Iterator[tuple[in
     for p in grid.order():
         if p not in done:
             yield p
+
+
+#: How a scan touches its points: ``auto`` (the default), ``single`` or ``double``.
+TOUCH_MODES = ("auto", "single", "double")
+
+
+def choose_cycle(mode: str, lag_qualified: bool, **kw: object) -> ProbeCycle:
+    """The scan's probe cycle for ``mode`` (:data:`TOUCH_MODES`); ``kw``: the other fields of
+    :class:`ProbeCycle` (``fast_speed``, ``touch_speed``, ...).
+
+    ``double``: fast search, back-off, slow measuring touch. ``single``: one touch at
+    ``touch_speed``. ``auto``: where the probe's trigger lag is qualified (``aracmm qualify``
+    with ``--lag-speeds``), one touch at ``fast_speed``, which the lag correction brings to the
+    slow touch's result (:mod:`aracmm.trigger`) in about two thirds of the double touch's arm
+    time; else the double touch, since a fast touch without the correction lands ``speed *
+    lag`` (about 0.015 mm at 30 mm/s) too deep."""
+    if mode not in TOUCH_MODES:
+        raise PlanError(f"the touch mode must be one of {', '.join(TOUCH_MODES)}, got {mode!r}")
+    if mode == "double" or (mode == "auto" and not lag_qualified):
+        return ProbeCycle(double_touch=True, **kw)  # type: ignore[arg-type]
+    if mode == "auto":
+        kw = {**kw, "touch_speed": kw.get("fast_speed", ProbeCycle.fast_speed)}
+    return ProbeCycle(double_touch=False, **kw)  # type: ignore[arg-type]

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -40,7 +41,7 @@ import numpy as np
 from click.testing import CliRunner
 
 from aracmm.cli import main_group
-from aracmm.config import load_model
+from aracmm.config import data_path, load_model
 from aracmm.machine import ArmMachine, open_arm
 from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid
 from aracmm.procedures.scan import (
@@ -93,6 +94,55 @@ def refine_vs_grid(latest: dict, t_grid: float, tol: float, budget: int) -> dict
     }
 
 
+SPHERE_REAL = "sim://?world=sphere&errors=realistic&seed={seed}&homing_seed={h}"
+WING_REAL = "sim://?world=wing&errors=realistic&seed={seed}&homing_seed={h}"
+GRID = ["--corner", "263", "-72", "40", "--rows", "20", "--cols", "25", "--pitch", "6",
+        "--max-travel", "40"]  # fmt: skip
+
+
+def surface_error_mm(csv_path: Path) -> float:
+    """Mean |distance| (mm) of a scan's compensated points (its CSV, status ok) from the true
+    wing where the simulator's world puts it (the benchmark may ask the world; aracmm never
+    does)."""
+    from aracmm.compare.index import MeshIndex
+    from aracmm.shapes import Mesh, weld
+    from aracmm.sim.world import load_world
+
+    world = load_world(str(data_path("sim", "wing.toml")))
+    v, f = weld(world.objects[0].triangles)
+    rows = np.genfromtxt(csv_path, delimiter=",", names=True, dtype=None, encoding="utf-8")
+    ok = rows["status"] == "ok"
+    pts = np.column_stack([rows["x"][ok], rows["y"][ok], rows["z"][ok]]).astype(float)
+    return float(np.mean(MeshIndex(Mesh(v, f.reshape(-1, 3))).closest(pts).distance))
+
+
+def compensated_vs_double(seed: int) -> dict:
+    """Realistic arm ``seed``: qualify the probe with the trigger lag on the sphere world (its
+    own homing), then the README grid on the wing world (another homing) with the default
+    cycle (the lag-compensated single touch), with --double-touch, and with the single touch
+    at the same speed uncompensated (a config qualified without the lag); arm time and mean
+    surface error of each."""
+    out: dict = {}
+    with tempfile.TemporaryDirectory() as d:
+        for name, lag in (("lag", "5,30"), ("nolag", "none")):
+            cfg = Path(d) / f"{name}.toml"
+            shutil.copy(load_model().source, cfg)
+            cli("qualify", "--center", "300", "0", "60", "--diameter", "25", "--spins", "none",
+                "--lag-speeds", lag, "--config", str(cfg),
+                "--port", SPHERE_REAL.format(seed=seed, h=101))  # fmt: skip
+        runs = {
+            "default": ("lag", []),
+            "double": ("lag", ["--double-touch"]),
+            "uncompensated": ("nolag", ["--single-touch", "--touch-speed", "30"]),
+        }
+        for key, (cfg, extra) in runs.items():
+            r = cli("scan", *GRID, *extra, "-o", f"{d}/{key}.stl", "--config", f"{d}/{cfg}.toml",
+                    "--port", WING_REAL.format(seed=seed, h=202))  # fmt: skip
+            out[f"arm_s_{key}"] = r["arm_time_s"]
+            out[f"surface_err_mm_{key}"] = round(surface_error_mm(Path(d) / f"{key}.csv"), 5)
+    return out
+
+
 def scan(settings: ScanSettings) -> tuple[float, float, dict]:
     model = load_model()
     with (
@@ -115,6 +165,8 @@ def main() -> None:
     ap.add_argument("--cols", type=int, default=25)
     ap.add_argument("--refine-tol", type=float, default=0.03, help="mm")
     ap.add_argument("--refine-budget", type=int, default=150, help="points")
+    ap.add_argument("--seed", type=int, default=1, help="the realistic arm of the comparison")
+    ap.add_argument("--no-compensated", action="store_true", help="skip the realistic runs")
     args = ap.parse_args()
     model = load_model()
     grid = ScanGrid((263.0, -72.0, 40.0), args.rows, args.cols, 6.0, 6.0, max_travel=40.0)
@@ -146,6 +198,17 @@ def main() -> None:
         f" {t_lb:8.1f} s (no acceleration limit: {t_lb_loose:.1f} s)"
     )
     print(f"naive / default: {t_naive / t_def:.2f}x   default / lower bound: {t_def / t_lb:.2f}x")
+    comp: dict = {}
+    if (args.rows, args.cols) == (20, 25) and not args.no_compensated:
+        comp = compensated_vs_double(args.seed)
+        print(
+            f"realistic seed {args.seed}, qualified with the trigger lag: default"
+            f" (compensated single touch) arm {comp['arm_s_default']:.1f} s, mean |error|"
+            f" {comp['surface_err_mm_default']:.4f} mm; --double-touch arm"
+            f" {comp['arm_s_double']:.1f} s, {comp['surface_err_mm_double']:.4f} mm; single"
+            f" touch uncompensated {comp['arm_s_uncompensated']:.1f} s,"
+            f" {comp['surface_err_mm_uncompensated']:.4f} mm"
+        )
     refined: dict = {}
     if (args.rows, args.cols) == (20, 25):
         refined = refine_vs_grid(latest, t_def, args.refine_tol, args.refine_budget)
@@ -169,6 +232,17 @@ def main() -> None:
                 "wall_s_default": round(w_def, 2),
                 "wall_s_naive": round(w_naive, 2),
                 "points": len(pts),
+                **(
+                    {
+                        "scan_sim_s_compensated": comp["arm_s_default"],
+                        "surface_err_mm_default": comp["surface_err_mm_default"],
+                        "surface_err_mm_double": comp["surface_err_mm_double"],
+                        "surface_err_mm_uncompensated": comp["surface_err_mm_uncompensated"],
+                        "scan_sim_s_double_realistic": comp["arm_s_double"],
+                    }
+                    if comp
+                    else {}
+                ),
                 **refined,
             }
         )

@@ -23,6 +23,7 @@ PURE = (
     "aracmm.motion",
     "aracmm.planning",
     "aracmm.metrology",
+    "aracmm.trigger",
     "aracmm.compare",
     "aracmm.calibration",
     "aracmm.inspection",

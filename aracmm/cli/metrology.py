@@ -16,6 +16,7 @@ from aracmm.config import load_model
 from aracmm.errors import AracmmError
 from aracmm.machine import machine_session
 from aracmm.metrology import METHOD_NOTE
+from aracmm.procedures import lag as LAG
 from aracmm.procedures import point as PT
 from aracmm.procedures import qualify as Q
 from aracmm.procedures import sphere as SP
@@ -128,7 +129,30 @@ def asme_sphere_cmd(**o: Any) -> None:
     type=FINITE,
     default=SP.TOUCH_SPEED_MM_S,
     show_default=True,
-    help="Measuring touch speed (mm/s): qualify at the speed you will measure at.",
+    help="Measuring touch speed (mm/s): the diameter is the one at this speed; touches at"
+    " other speeds are corrected to it by the trigger lag.",
+)
+@click.option(
+    "--lag-speeds",
+    default="5,30",
+    show_default=True,
+    help="Search speeds (mm/s, 2 or more, 5 mm/s apart or more) at which the trigger lag is"
+    " measured: how much farther a faster touch goes before the probe reports it (the scan's"
+    " fast single touch is corrected by it); 'none' measures no lag.",
+)
+@click.option(
+    "--lag-places",
+    type=int,
+    default=6,
+    show_default=True,
+    help="Places on the sphere's cap the lag is measured at.",
+)
+@click.option(
+    "--lag-touches",
+    type=int,
+    default=10,
+    show_default=True,
+    help="Searches per speed at each place (from starts a fraction of a step apart).",
 )
 @click.option(
     "--spins",
@@ -151,16 +175,22 @@ def qualify_cmd(**o: Any) -> None:
     sphere's centre (5 touches) with the probe spun about its axis to each of --spins: a ball
     off the J6 axis moves the centre with the spin, which gives the ball's position in the
     flange frame across the axis (along the axis, with the probe pointing down, it shifts every
-    measurement alike and is left as it is). Writes effective_tip_diameter_mm and
-    qualified_tool_mm into the config's [probe] table, keeping a timestamped backup.
+    measurement alike and is left as it is). Then, unless --lag-speeds none, the trigger lag: at
+    a few places on the sphere's cap it searches at each speed from starts a fraction of a step
+    apart; the step states around each trigger bound how far past the contact it came, which
+    gives how much farther a faster touch goes (docs/metrology.md, "Trigger lag"). Writes
+    effective_tip_diameter_mm, qualified_tool_mm, trigger_lag_s and lag_reference_speed_mm_s
+    into the config's [probe] table, keeping a timestamped backup.
 
     Example: aracmm qualify --center 300 0 60 --diameter 25 --port "sim://?world=sphere"
     """
     from aracmm.config import default_config_path
 
     path = o["config_path"] or str(default_config_path())
-    model = load_model(path)
+    model = Q.without_lag(load_model(path))  # raw touches: the lag is measured here
     spins = Q.parse_spins(o["spins"])
+    speeds = LAG.parse_speeds(o["lag_speeds"])
+    lag = LAG.LagSettings(speeds, o["lag_places"], o["lag_touches"]) if speeds else None
     if spins and len({round(v % 360.0, 6) for v in spins}) < 2:
         raise usage_error(
             f"--spins {o['spins']}: needs 2 or more different angles (the same spin twice"
@@ -170,7 +200,7 @@ def qualify_cmd(**o: Any) -> None:
         model, o["center"], o["diameter"], model.probe.tip_radius_mm, o["pattern"], 0.0,
         o["touch_speed"], o["find"],
     )  # fmt: skip
-    settings = Q.QualifySettings(sphere, spins, path, write=not o["no_write"])
+    settings = Q.QualifySettings(sphere, spins, path, write=not o["no_write"], lag=lag)
     Q.check_qualify(settings)
     with machine_session(o["port"], model) as machine:
         result = Q.run_qualify(machine, settings)
@@ -178,22 +208,8 @@ def qualify_cmd(**o: Any) -> None:
     if o["as_json"]:
         echo_json(out)
         return
-    r_eff, r_nom = result.effective_tip_radius_mm, sphere.tip_radius_mm
-    click.echo(
-        f"effective tip diameter {2 * r_eff:.4f} mm (nominal {2 * r_nom:g} mm), from"
-        f" {result.n_points} touches at {o['touch_speed']:g} mm/s; form {result.form_mm:.4f} mm"
-    )
-    tq, tool = result.tool, result.tool_mm
-    if tq is not None and tool is not None:
-        axes = ", ".join(out["tool_axes_qualified"])
-        click.echo(
-            f"tool (ball centre in the flange frame) {tool[0]:.4f} {tool[1]:.4f} {tool[2]:.4f} mm:"
-            f" moved {tq.delta[0]:+.4f} {tq.delta[1]:+.4f} {tq.delta[2]:+.4f} mm (qualified"
-            f" along {axes}; {len(spins)} spins, centres agree to"
-            f" {out['tool_residual_mm']:.4f} mm after)"
-        )
-    if result.backup:
-        click.echo(f"written to {path} (backup {result.backup})")
+    for line in result.lines_of_text():
+        click.echo(line)
 
 
 # ----------------------------------------------------------------------- single-point test

@@ -16,7 +16,7 @@ from aracmm.cli.link import port_option
 from aracmm.config import load_model
 from aracmm.errors import AracmmError
 from aracmm.machine import TRAVEL_SPEED_MM_S, machine_session
-from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid
+from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid, choose_cycle
 from aracmm.procedures import align as A
 from aracmm.procedures import scan as S
 from aracmm.procedures import scan_report as R
@@ -86,7 +86,13 @@ class _Progress:
 @click.option(
     "--single-touch",
     is_flag=True,
-    help="One touch per point at --touch-speed (default: fast touch, back off, slow touch).",
+    help="One touch per point at --touch-speed. Default: one touch at --fast-speed where the"
+    " probe's trigger lag is qualified (aracmm qualify), which corrects it, else --double-touch.",
+)
+@click.option(
+    "--double-touch",
+    is_flag=True,
+    help="Fast touch, back off, slow measuring touch at --touch-speed.",
 )
 @click.option(
     "--fast-speed",
@@ -244,7 +250,7 @@ def scan_cmd(**o: Any) -> None:
             outputs_only=o["outputs_only"], world_digest=_world_digest,
         )  # fmt: skip
     else:
-        settings = _settings_from_options(o)
+        settings = _settings_from_options(o, model.probe.lag_qualified)
         job = S.new_job(
             model, settings, o["output"], o["port"], o["ascii_stl"], overwrite=o["force"],
             world_sha256=_world_digest(o["port"]), dry_run=o["dry_run"], refine=o["refine"],
@@ -349,7 +355,7 @@ def _run(model: Any, job: S.ScanJob, as_json: bool) -> S.ScanResult:
         job.close()
 
 
-def _settings_from_options(o: dict[str, Any]) -> S.ScanSettings:
+def _settings_from_options(o: dict[str, Any], lag_qualified: bool) -> S.ScanSettings:
     if o["corner"] is None or o["rows"] is None or o["cols"] is None:
         raise usage_error("scan needs --corner X Y Z, --rows and --cols (or --resume JOURNAL)")
     pr = o["pitch_row"] if o["pitch_row"] is not None else o["pitch"]
@@ -361,8 +367,11 @@ def _settings_from_options(o: dict[str, Any]) -> S.ScanSettings:
         approach=tuple(o["approach"]), serpentine=not o["raster"],
     )  # fmt: skip
     spread = o["spread_tol"] if o["spread_tol"] is not None else math.inf
-    cycle = ProbeCycle(
-        double_touch=not o["single_touch"], fast_speed=o["fast_speed"],
+    if o["single_touch"] and o["double_touch"]:
+        raise usage_error("--single-touch and --double-touch exclude each other")
+    mode = "single" if o["single_touch"] else "double" if o["double_touch"] else "auto"
+    cycle = choose_cycle(
+        mode, lag_qualified, fast_speed=o["fast_speed"],
         touch_speed=o["touch_speed"], backoff=o["backoff"], repeats=o["repeat"],
         statistic=o["stat"], spread_tol=spread,
         retries=o["retries"] if o["spread_tol"] is not None else 0,
@@ -383,15 +392,5 @@ def _dry_run(model: Any, job: S.ScanJob, expect_z: float | None, as_json: bool) 
     if as_json:
         echo_json(est.to_dict())
         return
-    grid, h, t = job.settings.grid, est.part_height_mm, est.arm_time_s
-    click.echo(
-        f"plan: {grid.rows} x {grid.cols} = {grid.n_points} points, every approach start and"
-        f" search end reachable"
-    )
-    click.echo(
-        f"estimate (a flat part at height {h:g} mm): arm time {t:.1f} s"
-        f" ({t / 60:.1f} min), travel {est.travel_mm / 1000:.2f} m, {est.lines} lines"
-    )
-    if job.refine is not None:
-        click.echo("the refinement's added points are not in the estimate")
-    click.echo("dry run: nothing moved")
+    for line in est.lines_of_text(job.refine is not None):
+        click.echo(line)

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -31,7 +30,7 @@ from aracmm import __version__
 from aracmm import kinematics as K
 from aracmm import transforms as tf
 from aracmm.errors import AracmmError
-from aracmm.machine import TRAVEL_SPEED_MM_S, EstimatingMachine, Machine, ProbeUnexpected
+from aracmm.machine import TRAVEL_SPEED_MM_S, Machine, ProbeUnexpected
 from aracmm.motion import MoveRefusedError
 from aracmm.planning import ProbeCycle, RetractPolicy, ScanGrid, iter_points, next_approach_height
 from aracmm.procedures.cycle import measure_point
@@ -408,6 +407,9 @@ class ScanJob:
     world_sha256: str | None = None
     overwrite: bool = False
     refine: RefineSettings | None = None
+    #: the probe's trigger lag (s) and its reference speed (mm/s) the touches are corrected
+    #: with (:mod:`aracmm.trigger`); None: the config has none
+    trigger_lag: tuple[float, float] | None = None
 
     @property
     def planned_points(self) -> int:
@@ -482,9 +484,11 @@ def new_job(
             f"{j}: a journal already exists: resume it with aracmm scan --resume {j}"
             " (--port to use another port), or remove it to start over"
         )
+    pr = model.probe
+    lag = (pr.trigger_lag_s, pr.lag_reference_speed_mm_s) if pr.lag_qualified else None
     return ScanJob(
-        settings, str(output), port, ascii_stl, model.probe.effective_tip_radius_mm,
-        str(model.source), None, file_digest(model.source), world_sha256, overwrite, ref,
+        settings, str(output), port, ascii_stl, pr.effective_tip_radius_mm, str(model.source),
+        None, file_digest(model.source), world_sha256, overwrite, ref, lag,
     )  # fmt: skip
 
 
@@ -627,6 +631,8 @@ def create_journal(job: ScanJob) -> ScanJob:
     }
     if job.refine is not None:
         extra["refine"] = job.refine.to_params()
+    if job.trigger_lag is not None:  # only then: a journal without it reads as before
+        extra["trigger_lag_s"], extra["lag_reference_speed_mm_s"] = job.trigger_lag
     journal = Journal.create(paths["journal"], journal_params(job.settings, extra), lock=True)
     return replace(job, journal=journal)
 
@@ -751,50 +757,5 @@ def write_results(job: ScanJob, run: ScanRun) -> ScanResult:
     return ScanResult(points, counts, len(surf.faces), run.arm_time_s, written, report)
 
 
-# -------------------------------------------------------------------------------- dry run
-
-
-@dataclass(frozen=True)
-class DryRunResult:
-    """The dry run's estimate: a flat part at ``part_height_mm``; arm time (s), travel (mm),
-    lines planned, the points the estimate missed."""
-
-    settings: ScanSettings
-    part_height_mm: float
-    arm_time_s: float
-    travel_mm: float
-    lines: int
-    missing: int
-
-    def to_dict(self) -> dict[str, Any]:
-        grid = self.settings.grid
-        return {
-            "points": grid.n_points,
-            "reachable": True,
-            "estimated_arm_time_s": round(self.arm_time_s, 2),
-            "travel_distance_mm": round(self.travel_mm, 1),
-            "lines": self.lines,
-            "assumed_part_height_mm": float(self.part_height_mm),
-            "corner_height_mm": float(grid.corner_height),
-            "search_end_height_mm": float(grid.corner_height - grid.max_travel),
-            "missing_in_estimate": self.missing,
-            "double_touch": self.settings.cycle.double_touch,
-        }
-
-
-def dry_run(
-    model: Any, settings: ScanSettings, tip_radius: float, expect_z: float | None
-) -> DryRunResult:
-    """Run the scan on an :class:`~aracmm.machine.EstimatingMachine` over a flat part at
-    ``expect_z`` (mm; default half the search below the corner), journal in a temporary
-    folder: every move planned and timed, nothing moved, nothing written."""
-    grid = settings.grid
-    h = (grid.corner_height - grid.max_travel / 2) if expect_z is None else expect_z
-    start = grid.starts()[0, 0]
-    q0 = K.ik(model.kinematics, tf.approach_poses(start[None], grid.approach_unit)).joints[0]
-    est = EstimatingMachine(model, grid.approach_unit, q0, h, tip_radius)
-    with tempfile.TemporaryDirectory() as d:
-        j = Journal.create(Path(d) / "dry.journal.jsonl", journal_params(settings, {}))
-        latest = run_scan(est, settings, j, tip_radius)
-    missing = sum(r.status != "ok" for r in latest.values())
-    return DryRunResult(settings, h, est.clock, est.travel_mm, est.lines, missing)
+# the dry run lives in scan_estimate.py (re-exported here)
+from aracmm.procedures.scan_estimate import DryRunResult, dry_run  # noqa: E402
