@@ -402,24 +402,24 @@ class SegmentExecution:
                 nd = float(np.linalg.norm(d))
                 run_dir = d / nd if nd > 1e-12 else np.array([0.0, 0.0, -1.0])
                 q0 = self.true_arm.joint_angles(self.motor(start[None]))[0]
-                # the cruise speed of the run sets how far the arm goes during the trigger delay
-                speed = max(
-                    float(np.linalg.norm(sg.tip1 - sg.tip0)) / max(sg.dur_us * 1e-6, 1e-9)
-                    for sg in segs
-                )
-                radius = self.true_arm.trigger_radius(self.r_tip, q0, run_dir, speed)
+                # the ball of the switch (pre-travel, yield, noise); the trigger delay's travel
+                # is taken off per segment below, at the speed the arm goes there
+                radius = self.true_arm.trigger_radius(self.r_tip, q0, run_dir, 0.0)
                 self._r_active = radius
                 self._active_cache = None
             for s in segs:
                 s.run_dir = run_dir
             self.la_run = (True, radius, run_dir, segs[-1].chain)
-            with np.errstate(invalid="ignore"):
-                hit = contact.first_contact(centers, radius)
-            if hit is None:
-                return None
-            if hit.already_touching and not cont:
-                return 0, Code.PROBE_ALREADY_TRIGGERED
-            return hit.piece + 1, Code.PROBE_CONTACT
+            delay = self.true_arm.errors.trigger_delay_s
+            if delay == 0.0:
+                with np.errstate(invalid="ignore"):
+                    hit = contact.first_contact(centers, radius)
+                if hit is None:
+                    return None
+                if hit.already_touching and not cont:
+                    return 0, Code.PROBE_ALREADY_TRIGGERED
+                return hit.piece + 1, Code.PROBE_CONTACT
+            return self._delayed_contact(segs, centers, radius, delay, cont)
         # non-probe run: a touch is a collision, unless the stylus was already deflected
         self.la_run = (False, self.r_tip, None, segs[-1].chain)
         r = self.r_tip
@@ -452,6 +452,38 @@ class SegmentExecution:
             base = k  # chatter within probe_rearm_ms: ignored, still deflected
             touching = True
         return None  # pragma: no cover
+
+    def _delayed_contact(
+        self, segs: list[QueuedSegment], centers: F64, radius: float, delay: float, cont: bool
+    ) -> tuple[int, Code] | None:
+        """The first event of a probe run whose probe reports ``delay`` s late: the arm goes
+        ``v * delay`` past the switch's contact (``radius``: the switch's ball), ``v`` the
+        speed of the segment it is in when the switch opens (a touch during the acceleration
+        comes slower than the run's cruise). That is the first contact of a ball smaller by
+        ``v * delay``, piece by piece; found from the largest ball's contact (no smaller one
+        touches earlier) onwards."""
+        contact = self.world.contact
+        speed = np.array(
+            [float(np.linalg.norm(sg.tip1 - sg.tip0)) / max(sg.dur_us * 1e-6, 1e-9) for sg in segs]
+        )
+        owner = np.repeat(np.arange(len(segs)), [sg.n_ticks for sg in segs])
+        radii = np.maximum(radius - speed[owner] * delay, 1e-6)  # piece k ends at state k + 1
+        if not len(radii):
+            return None
+        with np.errstate(invalid="ignore"):
+            first = contact.first_contact(centers, float(radii.max()))
+            if first is None:
+                return None
+            if first.already_touching and first.piece == 0 and not cont:
+                if contact.first_contact(centers[:2], float(radii[0])) is not None:
+                    self._r_active = float(radii[0])
+                    return 0, Code.PROBE_ALREADY_TRIGGERED
+            for k in range(first.piece, len(radii)):
+                hit = contact.first_contact(centers[k : k + 2], float(radii[k]))
+                if hit is not None:  # on piece k, or at its start (a bigger ball there)
+                    self._r_active = float(radii[k])
+                    return (k if hit.already_touching and k else k + 1), Code.PROBE_CONTACT
+        return None
 
     def _check_body(
         self,
