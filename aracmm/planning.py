@@ -241,8 +241,8 @@ def iter_points(grid: ScanGrid, done: set[tuple[int, int]]) -> Iterator[tuple[in
             yield p
 
 
-#: How a scan touches its points: ``auto`` (the default), ``single`` or ``double``.
-TOUCH_MODES = ("auto", "single", "double")
+#: How a scan touches its points: ``double`` (the default), ``single`` or ``fast``.
+TOUCH_MODES = ("double", "single", "fast")
 
 
 def choose_cycle(mode: str, lag_qualified: bool, **kw: object) -> ProbeCycle:
@@ -250,15 +250,23 @@ def choose_cycle(mode: str, lag_qualified: bool, **kw: object) -> ProbeCycle:
     :class:`ProbeCycle` (``fast_speed``, ``touch_speed``, ...).
 
     ``double``: fast search, back-off, slow measuring touch. ``single``: one touch at
-    ``touch_speed``. ``auto``: where the probe's trigger lag is qualified (``aracmm qualify``
-    with ``--lag-speeds``), one touch at ``fast_speed``, which the lag correction brings to the
-    slow touch's result (:mod:`aracmm.trigger`) in about two thirds of the double touch's arm
-    time; else the double touch, since a fast touch without the correction lands ``speed *
-    lag`` (about 0.015 mm at 30 mm/s) too deep."""
+    ``touch_speed``. ``fast``: one touch at ``fast_speed``, which the probe's trigger lag
+    correction (:mod:`aracmm.trigger`) brings to the slow touch's depth, in about three
+    quarters of the double touch's arm time; it needs the lag measured (``aracmm qualify``),
+    since without the correction a touch at 30 mm/s lands 0.01-0.02 mm deep. Not the default:
+    on the realistic simulated arm it still lands 0.007 mm above the double touch (the joints'
+    play under the trigger force, which follows the touch's history: a hop before it, or the
+    double touch's back-off; docs/scanning.md)."""
     if mode not in TOUCH_MODES:
         raise PlanError(f"the touch mode must be one of {', '.join(TOUCH_MODES)}, got {mode!r}")
-    if mode == "double" or (mode == "auto" and not lag_qualified):
+    if mode == "double":
         return ProbeCycle(double_touch=True, **kw)  # type: ignore[arg-type]
-    if mode == "auto":
+    if mode == "fast":
+        if not lag_qualified:
+            raise PlanError(
+                "--fast-touch needs the probe's trigger lag: measure it with aracmm qualify"
+                " (its --lag-speeds), or use --single-touch --touch-speed for an uncorrected"
+                " touch"
+            )
         kw = {**kw, "touch_speed": kw.get("fast_speed", ProbeCycle.fast_speed)}
     return ProbeCycle(double_touch=False, **kw)  # type: ignore[arg-type]

@@ -118,10 +118,10 @@ def surface_error_mm(csv_path: Path) -> float:
 
 def compensated_vs_double(seed: int) -> dict:
     """Realistic arm ``seed``: qualify the probe with the trigger lag on the sphere world (its
-    own homing), then the README grid on the wing world (another homing) with the default
-    cycle (the lag-compensated single touch), with --double-touch, and with the single touch
-    at the same speed uncompensated (a config qualified without the lag); arm time and mean
-    surface error of each."""
+    own homing), then the README grid on the wing world (another homing) with the fast touch
+    corrected by the lag (--fast-touch), with the default double touch, and with the single
+    touch at the same speed uncorrected (a config qualified without the lag); arm time, mean
+    surface error and height bias against the double touch of each."""
     out: dict = {}
     with tempfile.TemporaryDirectory() as d:
         for name, lag in (("lag", "5,30"), ("nolag", "none")):
@@ -131,8 +131,8 @@ def compensated_vs_double(seed: int) -> dict:
                 "--lag-speeds", lag, "--config", str(cfg),
                 "--port", SPHERE_REAL.format(seed=seed, h=101))  # fmt: skip
         runs = {
-            "default": ("lag", []),
-            "double": ("lag", ["--double-touch"]),
+            "compensated": ("lag", ["--fast-touch"]),
+            "double": ("lag", []),
             "uncompensated": ("nolag", ["--single-touch", "--touch-speed", "30"]),
         }
         for key, (cfg, extra) in runs.items():
@@ -140,7 +140,18 @@ def compensated_vs_double(seed: int) -> dict:
                     "--port", WING_REAL.format(seed=seed, h=202))  # fmt: skip
             out[f"arm_s_{key}"] = r["arm_time_s"]
             out[f"surface_err_mm_{key}"] = round(surface_error_mm(Path(d) / f"{key}.csv"), 5)
+        for key in ("compensated", "uncompensated"):  # the bias against the double touch
+            out[f"bias_mm_{key}"] = round(height_bias_mm(Path(d), key, "double"), 5)
     return out
+
+
+def height_bias_mm(d: Path, key: str, ref: str) -> float:
+    """Mean height difference (mm) of the ball centres of scan ``key`` and ``ref`` at the
+    points both measured (the same arm, the same homing: what differs is the cycle)."""
+    a, b = (np.genfromtxt(d / f"{k}.csv", delimiter=",", names=True, dtype=None,
+                          encoding="utf-8") for k in (key, ref))  # fmt: skip
+    ok = (a["status"] == "ok") & (b["status"] == "ok")
+    return float(np.mean(a["centre_z"][ok].astype(float) - b["centre_z"][ok].astype(float)))
 
 
 def scan(settings: ScanSettings) -> tuple[float, float, dict]:
@@ -202,12 +213,13 @@ def main() -> None:
     if (args.rows, args.cols) == (20, 25) and not args.no_compensated:
         comp = compensated_vs_double(args.seed)
         print(
-            f"realistic seed {args.seed}, qualified with the trigger lag: default"
-            f" (compensated single touch) arm {comp['arm_s_default']:.1f} s, mean |error|"
-            f" {comp['surface_err_mm_default']:.4f} mm; --double-touch arm"
-            f" {comp['arm_s_double']:.1f} s, {comp['surface_err_mm_double']:.4f} mm; single"
-            f" touch uncompensated {comp['arm_s_uncompensated']:.1f} s,"
-            f" {comp['surface_err_mm_uncompensated']:.4f} mm"
+            f"realistic seed {args.seed}, qualified with the trigger lag: --fast-touch arm"
+            f" {comp['arm_s_compensated']:.1f} s, mean |error|"
+            f" {comp['surface_err_mm_compensated']:.4f} mm, {comp['bias_mm_compensated']:+.4f}"
+            f" mm against the default double touch (arm {comp['arm_s_double']:.1f} s,"
+            f" {comp['surface_err_mm_double']:.4f} mm); the fast touch uncorrected"
+            f" {comp['arm_s_uncompensated']:.1f} s, {comp['surface_err_mm_uncompensated']:.4f}"
+            f" mm, {comp['bias_mm_uncompensated']:+.4f} mm"
         )
     refined: dict = {}
     if (args.rows, args.cols) == (20, 25):
@@ -234,10 +246,13 @@ def main() -> None:
                 "points": len(pts),
                 **(
                     {
-                        "scan_sim_s_compensated": comp["arm_s_default"],
-                        "surface_err_mm_default": comp["surface_err_mm_default"],
+                        "scan_sim_s_compensated": comp["arm_s_compensated"],
+                        "surface_err_mm_compensated": comp["surface_err_mm_compensated"],
+                        "surface_err_mm_default": comp["surface_err_mm_double"],
                         "surface_err_mm_double": comp["surface_err_mm_double"],
                         "surface_err_mm_uncompensated": comp["surface_err_mm_uncompensated"],
+                        "bias_mm_compensated": comp["bias_mm_compensated"],
+                        "bias_mm_uncompensated": comp["bias_mm_uncompensated"],
                         "scan_sim_s_double_realistic": comp["arm_s_double"],
                     }
                     if comp

@@ -1,6 +1,7 @@
 """The trigger lag on the simulator: qualification measures the lag the simulated probe has
 (a test may ask the simulator; aracmm never does), the machine corrects each touch by it
-exactly, and a scan's fast single touch then lands where the slow double touch does."""
+exactly, and a scan's fast single touch (--fast-touch) then lands where the slow double touch
+does."""
 
 from __future__ import annotations
 
@@ -78,24 +79,29 @@ def test_qualification_writes_the_lag_and_the_scan_then_touches_once(tmp_path):
     grid = ["--corner", "300", "-15", "60", "--rows", "2", "--cols", "2", "--pitch", "5",
             "--max-travel", "40", "--port", world(tmp_path, "block")]  # fmt: skip
     out = tmp_path / "s.stl"
-    run("scan", *grid, "-o", str(out), "--config", str(cfg))
+    run("scan", *grid, "-o", str(out), "--config", str(cfg), "--fast-touch")
     head = json.loads(out.with_suffix(".journal.jsonl").read_text().splitlines()[0])
     params = head.get("params", head)
     assert params["cycle"]["double_touch"] is False
     assert params["cycle"]["touch_speed"] == params["cycle"]["fast_speed"] == 30.0
     assert params["trigger_lag_s"] == pytest.approx(probe.trigger_lag_s)
-    # without the lag the default stays the double touch, and the journal says nothing of it
+    # the default stays the double touch; without the lag the journal says nothing of it
     plain = tmp_path / "p.stl"
     run("scan", *grid, "-o", str(plain))
     head = json.loads(plain.with_suffix(".journal.jsonl").read_text().splitlines()[0])
     params = head.get("params", head)
     assert params["cycle"]["double_touch"] is True and "trigger_lag_s" not in params
+    # --fast-touch without a measured lag is refused before anything moves
+    r = CliRunner().invoke(main_group, ["scan", *grid, "-o", str(tmp_path / "f.stl"),
+                                        "--fast-touch"])  # fmt: skip
+    assert r.exit_code == 2 and "trigger lag" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "f.journal.jsonl").exists()
 
 
 def test_both_touch_flags_at_once_are_one_line(tmp_path):
     r = CliRunner().invoke(main_group, [
         "scan", "--corner", "300", "-15", "60", "--rows", "2", "--cols", "2", "--pitch", "5",
-        "--single-touch", "--double-touch", "-o", str(tmp_path / "s.stl"),
+        "--single-touch", "--fast-touch", "-o", str(tmp_path / "s.stl"),
     ])  # fmt: skip
     assert r.exit_code == 2 and "exclude each other" in r.output
     assert "Traceback" not in r.output
@@ -135,7 +141,8 @@ def test_the_machine_moves_each_contact_back_by_the_lag_exactly(tmp_path):
 
 def test_a_compensated_fast_touch_lands_where_the_slow_one_does(tmp_path):
     """On the block's flat top with a large trigger delay: the fast single touch without the
-    lag lands ``25 mm/s * delay`` too deep, with it where the double touch's slow one does."""
+    lag lands ``25 mm/s * delay`` too deep, with it (--fast-touch) where the double touch's
+    slow one does."""
     port = world(tmp_path, "block")
     cfg = tmp_path / "lag.toml"
     text = (ROOT / "configs" / "ar3.toml").read_text()
@@ -147,8 +154,8 @@ def test_a_compensated_fast_touch_lands_where_the_slow_one_does(tmp_path):
             "--max-travel", "40", "--port", port]  # fmt: skip
     z = {}
     for key, extra in (
-        ("default", ["--config", str(cfg)]),
-        ("double", ["--config", str(cfg), "--double-touch"]),
+        ("default", ["--config", str(cfg), "--fast-touch"]),
+        ("double", ["--config", str(cfg)]),
         ("uncompensated", ["--single-touch", "--touch-speed", "30"]),
     ):
         out = tmp_path / f"{key}.stl"

@@ -367,9 +367,9 @@ def _settings_from_options(o: dict[str, Any], lag_qualified: bool) -> S.ScanSett
         approach=tuple(o["approach"]), serpentine=not o["raster"],
     )  # fmt: skip
     spread = o["spread_tol"] if o["spread_tol"] is not None else math.inf
-    if o["single_touch"] and o["double_touch"]:
-        raise usage_error("--single-touch and --double-touch exclude each other")
-    mode = "single" if o["single_touch"] else "double" if o["double_touch"] else "auto"
+    if o["single_touch"] and o["fast_touch"]:
+        raise usage_error("--single-touch and --fast-touch exclude each other")
+    mode = "single" if o["single_touch"] else "fast" if o["fast_touch"] else "double"
     cycle = choose_cycle(
         mode, lag_qualified, fast_speed=o["fast_speed"],
         touch_speed=o["touch_speed"], backoff=o["backoff"], repeats=o["repeat"],
