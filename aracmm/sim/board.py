@@ -152,6 +152,10 @@ class SimBoard(SegmentExecution):
         self.dedup_window = dedup_window
         self.broken_switches = broken_switches
         self.stuck_switches = stuck_switches
+        #: ((stuck, broken), stuck mask, not-broken mask) of :meth:`_switch_active`
+        self._switch_masks: tuple[tuple[int, int], NDArray[np.bool_], NDArray[np.bool_]] | None = (
+            None
+        )
         self.stuck_probe = bool(stuck_probe)
         self.max_steps = np.array([j.steps_over_range for j in model.joints], dtype=np.int64)
         self.home_max = np.array([j.home == "max" for j in model.joints])
@@ -332,9 +336,14 @@ class SimBoard(SegmentExecution):
 
     def _switch_active(self, phys: I64) -> NDArray[np.bool_]:
         act = np.where(self.home_max, phys >= self.max_steps, phys <= 0)
-        stuck = np.array([(self.stuck_switches >> j) & 1 for j in range(6)], dtype=bool)
-        broken = np.array([(self.broken_switches >> j) & 1 for j in range(6)], dtype=bool)
-        return (act | stuck) & ~broken
+        key = (self.stuck_switches, self.broken_switches)
+        masks = self._switch_masks
+        if masks is None or masks[0] != key:  # the masks as arrays, built once per setting
+            bits = np.arange(6)
+            stuck = ((self.stuck_switches >> bits) & 1).astype(bool)
+            broken = ((self.broken_switches >> bits) & 1).astype(bool)
+            masks = self._switch_masks = (key, stuck, ~broken)
+        return (act | masks[1]) & masks[2]
 
     def limits_mask(self) -> int:
         a = self._switch_active(self.phys(self.pos))
@@ -355,8 +364,7 @@ class SimBoard(SegmentExecution):
             return self._active_cache[1]
         c = self.tip_now()
         with np.errstate(invalid="ignore"):
-            hit = self.world.contact.first_contact(c[None], self._r_active)
-        active = hit is not None
+            active = self.world.contact.touches(c, self._r_active)
         if not active:  # a deflected shaft opens the seat as the ball does
             active = self._shaft_touching_now(c)
         self._active_cache = (key, active)

@@ -117,6 +117,25 @@ class ContactWorld:
                 best = self._contact_at(c, radius, *hit_t)
         return best
 
+    def touches(self, center: ArrayLike, radius: float) -> bool:
+        """Whether a ball of ``radius`` at ``center`` ``(3,)`` touches the world: the same
+        answer as ``first_contact(center[None], radius) is not None``, bit for bit (a path of
+        one point reduces that query to the planes' heights and the closest points of the
+        candidate triangles), without the sweep's face, edge and vertex roots."""
+        c = np.asarray(center, dtype=float).reshape(1, 3)
+        c2 = np.vstack([c, c])  # as first_contact pads a one-point path
+        for p, nn in self.planes:
+            if ((c2 - p) @ nn - radius <= 0.0).any():
+                return True
+        if not len(self.triangles):
+            return False
+        cand = self.candidates(c2.min(axis=0) - radius, c2.max(axis=0) + radius)
+        if cand.size == 0:
+            return False
+        a = c2[np.zeros(cand.size, dtype=np.intp)]
+        q = closest_points(a, self.triangles[cand])
+        return bool((np.sum((a - q) ** 2, axis=1) <= radius * radius).any())
+
     def candidates(self, lo: F64, hi: F64) -> NDArray[np.intp]:
         """Indices of the stored triangles whose boxes meet the box ``[lo, hi]`` (exact)."""
         blocks = np.all((self.block_hi >= lo) & (self.block_lo <= hi), axis=1)

@@ -576,11 +576,16 @@ def _touching(contact: Any, centers: F64, r: float) -> NDArray[np.bool_]:
         lo = centers.min(axis=0) - r
         hi = centers.max(axis=0) + r
         cand = contact.candidates(lo, hi)
-        if cand.size:
-            tri = contact.triangles[cand]
-            for i in np.nonzero(~out)[0]:
-                q = _closest_points(np.broadcast_to(centers[i], (len(tri), 3)), tri)
-                out[i] = bool(np.min(np.sum((q - centers[i]) ** 2, axis=1)) <= r * r)
+        todo = np.nonzero(~out)[0]
+        if cand.size and todo.size:
+            # every (centre, candidate) pair at once; row by row the same arithmetic as one
+            # centre against its candidates
+            m = cand.size
+            tri = np.tile(contact.triangles[cand], (todo.size, 1, 1))
+            pts = np.repeat(centers[todo], m, axis=0)
+            q = _closest_points(pts, tri)
+            d2 = np.sum((q - pts) ** 2, axis=1).reshape(todo.size, m)
+            out[todo] = d2.min(axis=1) <= r * r
     return out
 
 
