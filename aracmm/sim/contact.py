@@ -136,6 +136,37 @@ class ContactWorld:
         q = closest_points(a, self.triangles[cand])
         return bool((np.sum((a - q) ** 2, axis=1) <= radius * radius).any())
 
+    def touches_many(self, centers: ArrayLike, radius: float) -> NDArray[np.bool_]:
+        """:meth:`touches` for each of ``(K, 3)`` centres, the same answers: the planes centre
+        by centre with the same expression; one broad-phase query for all of them, then each
+        centre's own candidates (the same set as :meth:`candidates` of its box) and one batch
+        of closest points over every (centre, candidate) pair."""
+        c = np.asarray(centers, dtype=float).reshape(-1, 3)
+        out = np.zeros(len(c), dtype=bool)
+        for i in range(len(c)):
+            c2 = np.vstack([c[i : i + 1], c[i : i + 1]])
+            out[i] = any(((c2 - p) @ nn - radius <= 0.0).any() for p, nn in self.planes)
+        todo = np.flatnonzero(~out)
+        if not len(self.triangles) or not todo.size:
+            return out
+        ct = c[todo]
+        lo_c, hi_c = ct - radius, ct + radius
+        cand = self.candidates(lo_c.min(axis=0), hi_c.max(axis=0))
+        if cand.size == 0:
+            return out
+        own = np.all(
+            (self.hi[cand][None] >= lo_c[:, None]) & (self.lo[cand][None] <= hi_c[:, None]),
+            axis=2,
+        )  # (centres, candidates): each centre's candidates, in stored order
+        ci, ti = np.nonzero(own)
+        if ci.size == 0:
+            return out
+        a = ct[ci]
+        q = closest_points(a, self.triangles[cand[ti]])
+        hit = np.sum((a - q) ** 2, axis=1) <= radius * radius
+        out[todo[np.unique(ci[hit])]] = True
+        return out
+
     def candidates(self, lo: F64, hi: F64) -> NDArray[np.intp]:
         """Indices of the stored triangles whose boxes meet the box ``[lo, hi]`` (exact)."""
         blocks = np.all((self.block_hi >= lo) & (self.block_lo <= hi), axis=1)

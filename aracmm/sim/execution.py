@@ -53,6 +53,8 @@ class QueuedSegment:
     tip1: F64 = field(default_factory=lambda: np.zeros(3))
     pose1: F64 = field(default_factory=lambda: np.eye(4))  # the true tool pose at the end
     shaft1: bool | None = None  # whether the stylus shaft touches there (None: not checked)
+    #: (radius, whether the ball of that radius touches at the end; None: not checked)
+    ball1: tuple[float, bool] | None = None
     #: (tick 0..n, code, detail): halt after ``tick`` steps of this segment
     event: tuple[int, Code, int] | None = None
     #: the part of the probe the event's contact is made with: "ball", "stylus" or "body"
@@ -274,6 +276,12 @@ class SegmentExecution:
             self._tip_cache = (key, seg.tip1)
             self._pose_cache = (key, seg.pose1)
             self._shaft_cache = (key, seg.shaft1)
+            if seg.ball1 is not None:  # and the probe input there, if it is known
+                r1, ball = seg.ball1
+                body = getattr(self, "probe_body", True)
+                act = True if ball else (seg.shaft1 if body else False)
+                if act is not None:
+                    self._active_cache = ((*key, r1), act)
 
     def _overshoot(self, seg: QueuedSegment) -> None:
         if seg.run_dir is None:
@@ -380,6 +388,19 @@ class SegmentExecution:
             tick = 0 if code is Code.PROBE_ALREADY_TRIGGERED else idx - int(offs[seg_i])
             segs[seg_i].event = (tick, code, 0)
             segs[seg_i].event_part = part
+        # the probe input's ball at the end of each segment that will be reached, in one
+        # query (probe_active asks for it at nearly every segment end, in the status blocks)
+        last = len(segs) if best is None else best[1] + 1
+        for s in segs:
+            if s.event is not None:
+                last = min(last, segs.index(s) + 1)
+                break
+        if not getattr(self, "stuck_probe", False) and last:
+            r_act = self._r_active
+            with np.errstate(invalid="ignore"):
+                balls = self.world.contact.touches_many(centers[offs[1 : last + 1]], r_act)
+            for s, ball in zip(segs[:last], balls, strict=True):
+                s.ball1 = (r_act, bool(ball))
         self.la_pos = states[-1].copy() if len(states) else self.la_pos
         if dirs is not None:
             self.la_dir = all_dirs[-1].copy()
