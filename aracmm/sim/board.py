@@ -152,6 +152,8 @@ class SimBoard(SegmentExecution):
         self.dedup_window = dedup_window
         self.broken_switches = broken_switches
         self.stuck_switches = stuck_switches
+        #: (the state it depends on, the mask) of :meth:`limits_mask`'s last answer
+        self._limits_cache: tuple[Any, int] | None = None
         #: ((stuck, broken), stuck mask, not-broken mask) of :meth:`_switch_active`
         self._switch_masks: tuple[tuple[int, int], NDArray[np.bool_], NDArray[np.bool_]] | None = (
             None
@@ -346,8 +348,20 @@ class SimBoard(SegmentExecution):
         return (act | masks[1]) & masks[2]
 
     def limits_mask(self) -> int:
+        key = (
+            self.pos.tobytes(),
+            self.offset.tobytes(),
+            self.true_arm.lost.tobytes(),
+            self.stuck_switches,
+            self.broken_switches,
+        )
+        known = self._limits_cache
+        if known is not None and known[0] == key:
+            return known[1]
         a = self._switch_active(self.phys(self.pos))
-        return int(sum(1 << j for j in range(6) if a[j]))
+        mask = int(sum(1 << j for j in range(6) if a[j]))
+        self._limits_cache = (key, mask)
+        return mask
 
     def probe_active(self) -> bool:
         """The probe input: the ball of the current trigger radius touches something (always,

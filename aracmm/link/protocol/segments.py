@@ -249,22 +249,28 @@ def validate_segments(
     pos = np.asarray(planned, dtype=np.int64).copy()
     mx = np.asarray(max_steps, dtype=np.int64)
     rate = np.asarray(max_rate, dtype=np.int64)
-    active = np.array([(active_limits >> j) & 1 for j in range(len(pos))], dtype=bool)
+    active = ((active_limits >> np.arange(len(pos))) & 1).astype(bool)
     to_max = np.asarray(home_to_max, dtype=bool)
-    for k, rec in enumerate(records):
-        dur = int(rec["duration_us"])
-        if int(rec["flags"]) & SEG_RESERVED or dur == 0:
-            return Code.BAD_ARGUMENT, (k << 4) | 0x0F, pos
-        d = rec["steps"].astype(np.int64)
-        fast = np.abs(d) * 1_000_000 > rate * dur
-        if fast.any():
-            return Code.TOO_FAST, (k << 4) | int(np.argmax(fast)), pos
-        end = pos + d
-        out = (end < 0) | (end > mx)
-        if out.any():
-            return Code.SOFT_LIMIT, (k << 4) | int(np.argmax(out)), pos
-        toward = active & (d != 0) & ((d > 0) == to_max)
-        if toward.any():
-            return Code.LIMIT_ACTIVE, (k << 4) | int(np.argmax(toward)), pos
-        pos = end
-    return Code.OK, 0, pos
+    if len(records) == 0:
+        return Code.OK, 0, pos
+    # every segment's checks at once (integers: exact); the first failing segment, and in it
+    # the first failing check, is the answer segment by segment would give
+    dur = records["duration_us"].astype(np.int64)
+    d = records["steps"].astype(np.int64).reshape(len(records), -1)
+    ends = pos + np.cumsum(d, axis=0)
+    checks = (
+        (Code.BAD_ARGUMENT, ((records["flags"].astype(np.int64) & SEG_RESERVED) != 0) | (dur == 0)),
+        (Code.TOO_FAST, np.abs(d) * 1_000_000 > rate * dur[:, None]),
+        (Code.SOFT_LIMIT, (ends < 0) | (ends > mx)),
+        (Code.LIMIT_ACTIVE, active & (d != 0) & ((d > 0) == to_max)),
+    )
+    fails = np.column_stack([c if c.ndim == 1 else c.any(axis=1) for _, c in checks])
+    bad = fails.any(axis=1)
+    if not bad.any():
+        return Code.OK, 0, ends[-1].copy()
+    k = int(np.argmax(bad))
+    before = pos if k == 0 else ends[k - 1].copy()
+    which = int(np.argmax(fails[k]))
+    code, c = checks[which]
+    j = 0x0F if c.ndim == 1 else int(np.argmax(c[k]))
+    return code, (k << 4) | j, before
