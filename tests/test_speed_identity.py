@@ -43,6 +43,18 @@ RECORDED = {
     ): "7140596bf77bbddb4cfc7cfbbe8728e73020d602e3d4de95529b1b00a8ba0ab4",
 }
 
+#: The README's scan, 20 x 25 points over the wing: recorded on 73b0e1c, an untouched checkout,
+#: before the simulator and host speed work of issue 20 part 3 (which it exercises: the
+#: lookahead's probe input, the contact queries, the segment checks, over 500 points).
+RECORDED_BIG = {
+    (
+        "sim://?world=wing&errors=ideal",
+        (263, -72, 40),
+        20,
+        25,
+    ): "4d51c8b205a8805bdfcfb4c7b4ad9cc49235ac0b08d78b359fc1391470a29848",
+}
+
 #: Report and journal fields that are wall-clock or machine-specific. The arm's clock is among
 #: them: the simulated board's clock runs on while the host is busy between commands (as a real
 #: board's does), so it differs by milliseconds from run to run, and a faster host shortens it;
@@ -104,3 +116,10 @@ def test_scan_outputs_are_those_of_the_code_before(
     key: tuple[str, tuple[float, float, float], int, int], tmp_path: Path
 ) -> None:
     assert scan_digest(*key, tmp_path) == RECORDED[key]
+
+
+@pytest.mark.parametrize("key", list(RECORDED_BIG), ids=["wing_20x25"])
+def test_readme_scan_outputs_are_those_of_the_code_before(
+    key: tuple[str, tuple[float, float, float], int, int], tmp_path: Path
+) -> None:
+    assert scan_digest(*key, tmp_path) == RECORDED_BIG[key]

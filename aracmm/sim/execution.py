@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -69,8 +70,8 @@ class QueuedSegment:
     def chain(self) -> bool:
         return bool(self.flags & SegFlags.CHAIN)
 
-    @property
-    def n_ticks(self) -> int:
+    @cached_property
+    def n_ticks(self) -> int:  # the delta of a queued segment never changes
         return int(np.abs(self.delta).max())
 
 

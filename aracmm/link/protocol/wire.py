@@ -183,6 +183,13 @@ class Decoder:
         stats = self.stats
         data = bytes(data)
         stats.bytes_in += len(data)
+        if not self._esc and b"\x18" not in data and b"\x7d" not in data:
+            return self._feed_plain(data, out)
+        return self._feed_bytes(data, out)
+
+    def _feed_bytes(self, data: bytes, out: list[Item]) -> list[Item]:
+        """:meth:`feed`, byte by byte (any chunk)."""
+        stats = self.stats
         buf = self._buf
         is_open, raw, esc, bad = self._open, self._raw, self._esc, self._bad
         max_payload = self.max_payload
@@ -228,6 +235,43 @@ class Decoder:
                     bad = True  # more bytes than LEN announces
         stats.dropped_bytes += dropped
         self._open, self._raw, self._esc, self._bad = is_open, raw, esc, bad
+        return out
+
+    def _feed_plain(self, data: bytes, out: list[Item]) -> list[Item]:
+        """:meth:`feed` for a chunk without STOP and ESC bytes, outside an escape: the same
+        frames, counters and state, a FLAG-delimited piece at a time instead of byte by byte."""
+        stats = self.stats
+        buf = self._buf
+        limit = self.max_payload
+        pieces = data.split(b"\x7e")
+        for i, piece in enumerate(pieces):
+            if i:  # a FLAG: ends the candidate, starts the next
+                if self._open and (self._raw or self._bad):
+                    if not self._bad:
+                        frame = self._check(buf, self._raw)
+                        if frame is not None:
+                            out.append(frame)
+                    else:
+                        stats.frame_errors += 1
+                        stats.dropped_bytes += self._raw
+                self._open = True
+                buf.clear()
+                self._raw = 0
+                self._bad = False
+            if not piece:
+                continue
+            if not self._open:
+                stats.dropped_bytes += len(piece)
+                continue
+            self._raw += len(piece)
+            if self._bad:
+                continue
+            if not buf and piece[0] > limit:
+                self._bad = True  # LEN above the limit (the bytes after it are not kept)
+                continue
+            buf += piece
+            if len(buf) > buf[0] + HEADER_SIZE + CRC_SIZE:
+                self._bad = True  # more bytes than LEN announces
         return out
 
     def _check(self, buf: bytearray, raw: int) -> Frame | None:
