@@ -6,6 +6,8 @@ choose between branches).
   ``first_contact(centre[None], r) is not None`` (what the board's probe input asked before);
 - ``execution._touching`` (vectorised over centre x candidate pairs) against the loop it
   replaced;
+- ``ContactWorld._triangles_first`` (pairs farther than r from a triangle's plane left out
+  before the sweep) against the sweep of every pair whose boxes meet;
 - :func:`validate_segments` (a frame's checks at once) against the segment-by-segment loop;
 - the :class:`Decoder`'s piece-wise path for chunks without STOP and ESC bytes against its
   byte-by-byte path (frames, counters and the state carried to the next chunk).
@@ -23,7 +25,7 @@ from aracmm.link import protocol as P
 from aracmm.link.protocol import Code
 from aracmm.link.protocol.segments import SEG_RESERVED
 from aracmm.link.protocol.wire import Decoder
-from aracmm.sim.contact import ContactWorld
+from aracmm.sim.contact import ContactWorld, _sweep_sphere_triangles
 from aracmm.sim.execution import _touching
 from aracmm.sim.port import world_path
 from aracmm.sim.world import load_world
@@ -72,6 +74,32 @@ def validate_reference(records, planned, max_steps, max_rate, active_limits=0, t
     return Code.OK, 0, pos
 
 
+def triangles_first_reference(
+    contact: ContactWorld, c: np.ndarray, r: float
+) -> tuple[int, float, int] | None:
+    """``ContactWorld._triangles_first`` as it was: every (piece, triangle) pair whose boxes
+    meet is swept, without the plane-distance filter."""
+    cand = contact.candidates(c.min(axis=0) - r, c.max(axis=0) + r)
+    if cand.size == 0:
+        return None
+    lo_t, hi_t = contact.lo[cand], contact.hi[cand]
+    for s in range(0, len(c) - 1, 256):
+        e = min(len(c) - 1, s + 256)
+        a, b = c[s:e], c[s + 1 : e + 1]
+        plo, phi = np.minimum(a, b) - r, np.maximum(a, b) + r
+        overlap = np.all((hi_t[None] >= plo[:, None]) & (lo_t[None] <= phi[:, None]), axis=2)
+        pi, ti = np.nonzero(overlap)
+        if pi.size == 0:
+            continue
+        tri = contact.triangles[cand[ti]]
+        t = _sweep_sphere_triangles(a[pi], b[pi] - a[pi], r, tri, contact.normals[cand[ti]])
+        ok = np.isfinite(t)
+        if ok.any():
+            j = int(np.argmin(np.where(ok, pi + t, np.inf)))
+            return s + int(pi[j]), float(t[j]), int(cand[ti[j]])
+    return None
+
+
 class ByteDecoder(Decoder):
     """The decoder with its byte-by-byte path only (as it was)."""
 
@@ -111,6 +139,30 @@ def test_touches_is_the_one_point_sweep(wing: ContactWorld) -> None:
     assert np.array_equal(one, ref)
     assert np.array_equal(many, ref)
     assert wing.touches_many(np.zeros((0, 3)), r).shape == (0,)
+
+
+def test_first_contact_plane_filter_keeps_every_first_touch(wing: ContactWorld) -> None:
+    """Probing paths (straight, stepped, towards the surface from 0-3 mm off, some ending
+    inside it, some grazing it) and wandering ones: the same first touch, bit for bit."""
+    rng = np.random.default_rng(23)
+    hits = 0
+    for k in range(150):
+        target = _centres_near(wing, rng, 1, 0.0)[0]
+        d = rng.normal(0.0, 1.0, 3)
+        d /= np.linalg.norm(d)
+        start = target + d * rng.uniform(0.0, 3.0)
+        end = target - d * rng.uniform(-2.5, 1.5)
+        n = int(rng.integers(2, 600))
+        path = start + np.linspace(0.0, 1.0, n)[:, None] * (end - start)
+        if k % 3 == 0:
+            path = path + np.cumsum(rng.normal(0.0, 0.01, path.shape), axis=0)
+        for r in (0.5, 1.0):
+            with np.errstate(invalid="ignore"):
+                got = wing._triangles_first(path, r)
+                ref = triangles_first_reference(wing, path, r)
+            assert got == ref
+            hits += got is not None
+    assert 50 < hits < 280
 
 
 def test_touches_on_a_world_without_triangles() -> None:

@@ -194,6 +194,18 @@ class ContactWorld:
             pi, ti = np.nonzero(overlap)
             if pi.size == 0:
                 continue
+            # a piece that stays farther than r from a triangle's plane, on one side, cannot
+            # touch it (the plane distance bounds the distance to the triangle from below; a
+            # margin of 1e-9 keeps every pair the sweep could find, whatever its rounding)
+            n_t = self.normals[cand[ti]]
+            p_t = self.triangles[cand[ti], 0]
+            h0 = np.einsum("ij,ij->i", a[pi] - p_t, n_t)
+            h1 = np.einsum("ij,ij->i", b[pi] - p_t, n_t)
+            m = r * (1.0 + 1e-9) + 1e-9
+            near = ~(((h0 > m) & (h1 > m)) | ((h0 < -m) & (h1 < -m)))
+            pi, ti = pi[near], ti[near]
+            if pi.size == 0:
+                continue
             tri = self.triangles[cand[ti]]
             t = _sweep_sphere_triangles(a[pi], b[pi] - a[pi], r, tri, self.normals[cand[ti]])
             ok = np.isfinite(t)
