@@ -8,6 +8,8 @@ choose between branches).
   replaced;
 - ``ContactWorld._triangles_first`` (pairs farther than r from a triangle's plane left out
   before the sweep) against the sweep of every pair whose boxes meet;
+- ``execution._step_states`` (every queued segment's Bresenham states at once) against
+  :func:`bresenham_offsets` segment by segment;
 - :func:`validate_segments` (a frame's checks at once) against the segment-by-segment loop;
 - the :class:`Decoder`'s piece-wise path for chunks without STOP and ESC bytes against its
   byte-by-byte path (frames, counters and the state carried to the next chunk).
@@ -26,7 +28,7 @@ from aracmm.link.protocol import Code
 from aracmm.link.protocol.segments import SEG_RESERVED
 from aracmm.link.protocol.wire import Decoder
 from aracmm.sim.contact import ContactWorld, _sweep_sphere_triangles
-from aracmm.sim.execution import _touching
+from aracmm.sim.execution import _step_states, _touching
 from aracmm.sim.port import world_path
 from aracmm.sim.world import load_world
 
@@ -248,3 +250,22 @@ def test_decoder_piecewise_is_bytewise(seed: int) -> None:
             slow._open, slow._raw, slow._esc, slow._bad
         )  # fmt: skip
     assert plain > 5 and fast.stats.frames > 10
+
+
+def test_step_states_at_once_are_bresenham_segment_by_segment() -> None:
+    rng = np.random.default_rng(24)
+    for _ in range(200):
+        n_seg = int(rng.integers(1, 12))
+        deltas = rng.integers(-40, 41, (n_seg, 6)) * (rng.random((n_seg, 1)) < 0.85)
+        start = rng.integers(0, 10_000, 6)
+        ticks = np.abs(deltas).max(axis=1)
+        blocks, pos = [], start
+        for d, n in zip(deltas, ticks, strict=True):
+            if n:
+                st = pos + P.bresenham_offsets(d, np.arange(1, n + 1))
+                blocks.append(st)
+                pos = st[-1]
+        ref = np.concatenate(blocks) if blocks else np.zeros((0, 6), np.int64)
+        got = _step_states(start, deltas, ticks)
+        assert got.dtype == np.int64
+        assert np.array_equal(got, ref)

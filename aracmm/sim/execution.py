@@ -309,17 +309,8 @@ class SegmentExecution:
         segs = [s for s in self.queue if not s.checked]
         if not segs:
             return
-        blocks = []
-        start = self.la_pos
-        owner = []
-        for s in segs:
-            n = s.n_ticks
-            if n:
-                st = start + P.bresenham_offsets(s.delta, np.arange(1, n + 1))
-                blocks.append(st)
-                start = st[-1]
-            owner.append(n)
-        states = np.concatenate(blocks) if blocks else np.zeros((0, 6), np.int64)
+        owner = [s.n_ticks for s in segs]
+        states = _step_states(self.la_pos, np.array([s.delta for s in segs]), np.array(owner))
         prev = np.vstack([self.la_pos[None], states])  # index 0 = before the batch
         dirs: F64 | None = None
         all_dirs = np.zeros((len(states), 6))
@@ -565,6 +556,25 @@ class SegmentExecution:
 
 
 # ------------------------------------------------------------------------------ helpers
+
+
+def _step_states(start: I64, deltas: I64, ticks: I64) -> I64:
+    """The step states ``(sum(ticks), 6)`` of segments ``deltas`` ``(S, 6)`` run one after the
+    other from the counters ``start``: each segment's
+    :func:`~aracmm.link.protocol.bresenham_offsets` at ticks 1..n (``ticks`` ``(S,)``, n =
+    max |delta|) from where the one before ended (its start plus its delta: the schedule ends
+    on it exactly), all segments at once (integers: exact)."""
+    total = int(ticks.sum())
+    if total == 0:
+        return np.zeros((0, 6), np.int64)
+    deltas = deltas.astype(np.int64)
+    seg = np.repeat(np.arange(len(ticks)), ticks)
+    tick = np.arange(1, total + 1) - np.repeat(np.cumsum(ticks) - ticks, ticks)
+    d = deltas[seg]
+    n = ticks[seg].astype(np.int64)[:, None]
+    offsets = np.sign(d) * ((tick[:, None] * np.abs(d) + n // 2) // n)
+    starts = start + np.cumsum(deltas, axis=0) - deltas
+    return starts[seg] + offsets
 
 
 def _ffill(raw: F64, initial: F64) -> F64:
