@@ -117,6 +117,56 @@ class ContactWorld:
                 best = self._contact_at(c, radius, *hit_t)
         return best
 
+    def touches(self, center: ArrayLike, radius: float) -> bool:
+        """Whether a ball of ``radius`` at ``center`` ``(3,)`` touches the world: the same
+        answer as ``first_contact(center[None], radius) is not None``, bit for bit (a path of
+        one point reduces that query to the planes' heights and the closest points of the
+        candidate triangles), without the sweep's face, edge and vertex roots."""
+        c = np.asarray(center, dtype=float).reshape(1, 3)
+        c2 = np.vstack([c, c])  # as first_contact pads a one-point path
+        for p, nn in self.planes:
+            if ((c2 - p) @ nn - radius <= 0.0).any():
+                return True
+        if not len(self.triangles):
+            return False
+        cand = self.candidates(c2.min(axis=0) - radius, c2.max(axis=0) + radius)
+        if cand.size == 0:
+            return False
+        a = c2[np.zeros(cand.size, dtype=np.intp)]
+        q = closest_points(a, self.triangles[cand])
+        return bool((np.sum((a - q) ** 2, axis=1) <= radius * radius).any())
+
+    def touches_many(self, centers: ArrayLike, radius: float) -> NDArray[np.bool_]:
+        """:meth:`touches` for each of ``(K, 3)`` centres, the same answers: the planes centre
+        by centre with the same expression; one broad-phase query for all of them, then each
+        centre's own candidates (the same set as :meth:`candidates` of its box) and one batch
+        of closest points over every (centre, candidate) pair."""
+        c = np.asarray(centers, dtype=float).reshape(-1, 3)
+        out = np.zeros(len(c), dtype=bool)
+        for i in range(len(c)):
+            c2 = np.vstack([c[i : i + 1], c[i : i + 1]])
+            out[i] = any(((c2 - p) @ nn - radius <= 0.0).any() for p, nn in self.planes)
+        todo = np.flatnonzero(~out)
+        if not len(self.triangles) or not todo.size:
+            return out
+        ct = c[todo]
+        lo_c, hi_c = ct - radius, ct + radius
+        cand = self.candidates(lo_c.min(axis=0), hi_c.max(axis=0))
+        if cand.size == 0:
+            return out
+        own = np.all(
+            (self.hi[cand][None] >= lo_c[:, None]) & (self.lo[cand][None] <= hi_c[:, None]),
+            axis=2,
+        )  # (centres, candidates): each centre's candidates, in stored order
+        ci, ti = np.nonzero(own)
+        if ci.size == 0:
+            return out
+        a = ct[ci]
+        q = closest_points(a, self.triangles[cand[ti]])
+        hit = np.sum((a - q) ** 2, axis=1) <= radius * radius
+        out[todo[np.unique(ci[hit])]] = True
+        return out
+
     def candidates(self, lo: F64, hi: F64) -> NDArray[np.intp]:
         """Indices of the stored triangles whose boxes meet the box ``[lo, hi]`` (exact)."""
         blocks = np.all((self.block_hi >= lo) & (self.block_lo <= hi), axis=1)
@@ -142,6 +192,18 @@ class ContactWorld:
                 (hi_t[None] >= plo[:, None]) & (lo_t[None] <= phi[:, None]), axis=2
             )  # (pieces, candidates)
             pi, ti = np.nonzero(overlap)
+            if pi.size == 0:
+                continue
+            # a piece that stays farther than r from a triangle's plane, on one side, cannot
+            # touch it (the plane distance bounds the distance to the triangle from below; a
+            # margin of 1e-9 keeps every pair the sweep could find, whatever its rounding)
+            n_t = self.normals[cand[ti]]
+            p_t = self.triangles[cand[ti], 0]
+            h0 = np.einsum("ij,ij->i", a[pi] - p_t, n_t)
+            h1 = np.einsum("ij,ij->i", b[pi] - p_t, n_t)
+            m = r * (1.0 + 1e-9) + 1e-9
+            near = ~(((h0 > m) & (h1 > m)) | ((h0 < -m) & (h1 < -m)))
+            pi, ti = pi[near], ti[near]
             if pi.size == 0:
                 continue
             tri = self.triangles[cand[ti]]

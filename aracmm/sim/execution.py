@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -53,6 +54,8 @@ class QueuedSegment:
     tip1: F64 = field(default_factory=lambda: np.zeros(3))
     pose1: F64 = field(default_factory=lambda: np.eye(4))  # the true tool pose at the end
     shaft1: bool | None = None  # whether the stylus shaft touches there (None: not checked)
+    #: (radius, whether the ball of that radius touches at the end; None: not checked)
+    ball1: tuple[float, bool] | None = None
     #: (tick 0..n, code, detail): halt after ``tick`` steps of this segment
     event: tuple[int, Code, int] | None = None
     #: the part of the probe the event's contact is made with: "ball", "stylus" or "body"
@@ -67,8 +70,8 @@ class QueuedSegment:
     def chain(self) -> bool:
         return bool(self.flags & SegFlags.CHAIN)
 
-    @property
-    def n_ticks(self) -> int:
+    @cached_property
+    def n_ticks(self) -> int:  # the delta of a queued segment never changes
         return int(np.abs(self.delta).max())
 
 
@@ -274,6 +277,12 @@ class SegmentExecution:
             self._tip_cache = (key, seg.tip1)
             self._pose_cache = (key, seg.pose1)
             self._shaft_cache = (key, seg.shaft1)
+            if seg.ball1 is not None:  # and the probe input there, if it is known
+                r1, ball = seg.ball1
+                body = getattr(self, "probe_body", True)
+                act = True if ball else (seg.shaft1 if body else False)
+                if act is not None:
+                    self._active_cache = ((*key, r1), act)
 
     def _overshoot(self, seg: QueuedSegment) -> None:
         if seg.run_dir is None:
@@ -300,17 +309,8 @@ class SegmentExecution:
         segs = [s for s in self.queue if not s.checked]
         if not segs:
             return
-        blocks = []
-        start = self.la_pos
-        owner = []
-        for s in segs:
-            n = s.n_ticks
-            if n:
-                st = start + P.bresenham_offsets(s.delta, np.arange(1, n + 1))
-                blocks.append(st)
-                start = st[-1]
-            owner.append(n)
-        states = np.concatenate(blocks) if blocks else np.zeros((0, 6), np.int64)
+        owner = [s.n_ticks for s in segs]
+        states = _step_states(self.la_pos, np.array([s.delta for s in segs]), np.array(owner))
         prev = np.vstack([self.la_pos[None], states])  # index 0 = before the batch
         dirs: F64 | None = None
         all_dirs = np.zeros((len(states), 6))
@@ -380,6 +380,19 @@ class SegmentExecution:
             tick = 0 if code is Code.PROBE_ALREADY_TRIGGERED else idx - int(offs[seg_i])
             segs[seg_i].event = (tick, code, 0)
             segs[seg_i].event_part = part
+        # the probe input's ball at the end of each segment that will be reached, in one
+        # query (probe_active asks for it at nearly every segment end, in the status blocks)
+        last = len(segs) if best is None else best[1] + 1
+        for s in segs:
+            if s.event is not None:
+                last = min(last, segs.index(s) + 1)
+                break
+        if not getattr(self, "stuck_probe", False) and last:
+            r_act = self._r_active
+            with np.errstate(invalid="ignore"):
+                balls = self.world.contact.touches_many(centers[offs[1 : last + 1]], r_act)
+            for s, ball in zip(segs[:last], balls, strict=True):
+                s.ball1 = (r_act, bool(ball))
         self.la_pos = states[-1].copy() if len(states) else self.la_pos
         if dirs is not None:
             self.la_dir = all_dirs[-1].copy()
@@ -577,6 +590,25 @@ class SegmentExecution:
 # ------------------------------------------------------------------------------ helpers
 
 
+def _step_states(start: I64, deltas: I64, ticks: I64) -> I64:
+    """The step states ``(sum(ticks), 6)`` of segments ``deltas`` ``(S, 6)`` run one after the
+    other from the counters ``start``: each segment's
+    :func:`~aracmm.link.protocol.bresenham_offsets` at ticks 1..n (``ticks`` ``(S,)``, n =
+    max |delta|) from where the one before ended (its start plus its delta: the schedule ends
+    on it exactly), all segments at once (integers: exact)."""
+    total = int(ticks.sum())
+    if total == 0:
+        return np.zeros((0, 6), np.int64)
+    deltas = deltas.astype(np.int64)
+    seg = np.repeat(np.arange(len(ticks)), ticks)
+    tick = np.arange(1, total + 1) - np.repeat(np.cumsum(ticks) - ticks, ticks)
+    d = deltas[seg]
+    n = ticks[seg].astype(np.int64)[:, None]
+    offsets = np.sign(d) * ((tick[:, None] * np.abs(d) + n // 2) // n)
+    starts = start + np.cumsum(deltas, axis=0) - deltas
+    return starts[seg] + offsets
+
+
 def _ffill(raw: F64, initial: F64) -> F64:
     """Replace zeros (joint not moving) by the last non-zero direction before them."""
     k = raw.shape[0]
@@ -608,11 +640,16 @@ def _touching(contact: Any, centers: F64, r: float) -> NDArray[np.bool_]:
         lo = centers.min(axis=0) - r
         hi = centers.max(axis=0) + r
         cand = contact.candidates(lo, hi)
-        if cand.size:
-            tri = contact.triangles[cand]
-            for i in np.nonzero(~out)[0]:
-                q = _closest_points(np.broadcast_to(centers[i], (len(tri), 3)), tri)
-                out[i] = bool(np.min(np.sum((q - centers[i]) ** 2, axis=1)) <= r * r)
+        todo = np.nonzero(~out)[0]
+        if cand.size and todo.size:
+            # every (centre, candidate) pair at once; row by row the same arithmetic as one
+            # centre against its candidates
+            m = cand.size
+            tri = np.tile(contact.triangles[cand], (todo.size, 1, 1))
+            pts = np.repeat(centers[todo], m, axis=0)
+            q = _closest_points(pts, tri)
+            d2 = np.sum((q - pts) ** 2, axis=1).reshape(todo.size, m)
+            out[todo] = d2.min(axis=1) <= r * r
     return out
 
 
