@@ -86,13 +86,13 @@ class _Progress:
 @click.option(
     "--single-touch",
     is_flag=True,
-    help="One touch per point at --touch-speed. Default: one touch at --fast-speed where the"
-    " probe's trigger lag is qualified (aracmm qualify), which corrects it, else --double-touch.",
+    help="One touch per point at --touch-speed (default: fast touch, back off, slow touch).",
 )
 @click.option(
-    "--double-touch",
+    "--fast-touch",
     is_flag=True,
-    help="Fast touch, back off, slow measuring touch at --touch-speed.",
+    help="One touch per point at --fast-speed, corrected by the probe's trigger lag (measured"
+    " by aracmm qualify): a quarter less arm time.",
 )
 @click.option(
     "--fast-speed",
