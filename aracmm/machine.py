@@ -634,6 +634,20 @@ class ArmMachine:
             raise MachineProbeError("no contact yet")
         return self._contact_dirs.copy()
 
+    def contact_bracket_mm(self) -> float:
+        """How far apart along the approach (mm, nominal model) the two step states are that
+        bracket the last contact: the latched one and the untriggered one before it (after a
+        vernier touch, its increment's); the contact lies between them. NaN when the state
+        before is not known."""
+        if self._touch is None:
+            raise MachineProbeError("no contact yet")
+        latched, before, way = self._touch
+        if before is None:
+            return math.nan
+        states = np.stack([np.asarray(before), np.asarray(latched)]).astype(np.int64)
+        x = K.fk(self.kin, K.steps_to_angles(self.kin, states))[:, :3, 3]
+        return abs(float(np.asarray(way) @ (x[1] - x[0])))
+
     def recover(self) -> None:
         self.arm.clear()
 

@@ -98,9 +98,10 @@ def calibrate(port: str, model_path: Path, plan_path: Path) -> tuple[C.Calibrati
     s = C.CalibrateSettings(model, load_plan(plan_path), model.probe.effective_tip_radius_mm)
     planned = C.plan_calibration(s)
     with machine_session(port, model) as m:
-        q, dirs, arm_time = C.measure_poses(m, s, planned)
+        got = C.measure_touches(m, s, planned)
         true_arm = m.arm.transport.serial_port.board.true_arm  # the truth: benchmark only
-    return C.identify_calibration(s, planned, q, arm_time, dirs), true_arm
+    run = C.identify_calibration(s, planned, got.q, got.arm_time_s, got.dirs, got.bracket_mm)
+    return run, true_arm
 
 
 def ballbar_max_e(port: str, config: Path) -> float:

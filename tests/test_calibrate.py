@@ -488,3 +488,27 @@ def test_the_journal_keeps_the_drive_directions(tmp_path: Path) -> None:
     path.write_text("\n".join([lines[0], json.dumps(bad), lines[1]]) + "\n")
     with pytest.raises(AracmmError, match="directions"):
         C.CalibrationJournal(path, "digest")
+
+
+def test_the_journal_keeps_the_touches_brackets(tmp_path: Path) -> None:
+    """A resumed calibration gets back each contact's bracket (mm; a bracket not known, NaN,
+    round trips as null); a journal written before they were kept reads as not known (NaN),
+    and a negative one is refused."""
+    path = tmp_path / "cal.journal.jsonl"
+    rng = np.random.default_rng(6)
+    q = rng.uniform(-1.0, 1.0, (5, 6))
+    b = np.array([0.012, 0.15, np.nan, 0.0, 0.2])
+    j = C.CalibrationJournal(path, "digest")
+    j.add(0, q, 3.0, np.ones((5, 6)), b)
+    back = C.CalibrationJournal(path, "digest").records[0]["bracket_mm"]
+    assert np.array_equal(np.isnan(back), np.isnan(b))
+    assert np.allclose(back[~np.isnan(b)], b[~np.isnan(b)], atol=1e-6)
+    lines = path.read_text().splitlines()
+    old = json.loads(lines[1])
+    del old["bracket_mm"]
+    path.write_text("\n".join([lines[0], json.dumps({**old, "pose": 1})]) + "\n")
+    assert np.isnan(C.CalibrationJournal(path, "digest").records[1]["bracket_mm"]).all()
+    bad = {**old, "pose": 2, "bracket_mm": [0.1, -0.1, 0.1, 0.1, 0.1]}
+    path.write_text("\n".join([lines[0], json.dumps(bad), lines[1]]) + "\n")
+    with pytest.raises(AracmmError, match="brackets"):
+        C.CalibrationJournal(path, "digest")

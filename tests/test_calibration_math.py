@@ -545,3 +545,81 @@ def test_pose_normals_and_the_calibrated_volume(layout):
     up = centres[np.argmax(centres[:, 2])] + (0, 0, 31.0)
     assert not vol.contains(up)[0]
     assert vol.to_dict()["z_mm"][1] == round(float(centres[:, 2].max()) + 30.0, 1)
+
+
+# --------------------------------------------------------------------------------------------
+# touches weighted by their own brackets
+
+
+def test_a_touchs_sigma_is_its_brackets_uniform_spread_and_the_probe_noise():
+    """Against a Monte Carlo draw: a contact anywhere in a bracket b (uniform) plus the probe's
+    normal noise."""
+    rng = np.random.default_rng(4)
+    b = np.array([0.0, 0.01, 0.08, 0.2])
+    noise = 0.002
+    draws = rng.uniform(-0.5, 0.5, (200_000, 4)) * b + rng.normal(0.0, noise, (200_000, 4))
+    got = I.touch_sigma_mm(b, noise, 0.03)
+    assert np.allclose(got, draws.std(axis=0), rtol=0.01)
+    assert got[0] == noise  # no bracket: the probe alone
+    assert I.touch_sigma_mm([np.nan, 0.1], noise, 0.03)[0] == 0.03  # not known
+    with pytest.raises(ValueError):
+        I.touch_sigma_mm([-0.1], noise, 0.03)
+    with pytest.raises(ValueError):
+        I.Touches(np.zeros(2, dtype=np.int64), np.zeros((2, 6)), None, np.array([0.01, 0.0]))
+
+
+def _bracketed_touches(true, poses, seed):
+    """Touches of the TRUE arm whose contacts lie anywhere in a bracket of their own: three
+    quarters narrow (a vernier touch, 0.005-0.015 mm), a quarter a whole step event wide
+    (0.05-0.2 mm), plus 0.002 mm of probe noise; and those brackets."""
+    rng = np.random.default_rng(seed)
+    n = poses.normals.reshape(-1, 3).shape[0]
+    wide = rng.random(n) < 0.25
+    b = np.where(wide, rng.uniform(0.05, 0.2, n), rng.uniform(0.005, 0.015, n))
+    err = rng.uniform(-0.5, 0.5, n) * b + rng.normal(0.0, 0.002, n)
+    targets = poses.ball_poses.reshape(-1, 4, 4).copy()
+    targets[:, :3, 3] += err[:, None] * poses.normals.reshape(-1, 3)
+    r = M.refine_ik(KIN, true, targets, poses.joints.reshape(-1, 6))
+    assert r.ok.all()
+    return r.joints, b, wide
+
+
+def test_touches_weighted_by_their_brackets_meet_the_target(layout, selection):
+    """Wide and narrow brackets mixed: weighted by their own spread the fit keeps every wide
+    touch and meets the held-out target; alike, the wide ones read as outliers (refused) or
+    cost accuracy."""
+    centres, bars, cands = layout
+    poses = cands.take(selection.index)
+    true = true_params(1)
+    q, b, wide = _bracketed_touches(true, poses, 101)
+    arts = I.Artefacts(np.full(len(centres), R_SPHERE), centres, bars)
+    kw = {"probe_radius_mm": R_PROBE, "noise_mm": 0.03, "prior_mm": 0.5}
+    sg = I.touch_sigma_mm(b, 0.002, 0.03)
+    res = I.identify(KIN, I.Touches(poses.touch_artefacts(), q, None, sg), arts, **kw)
+    assert not wide[res.outliers].any()
+    rms, mx = heldout(true, res.params)
+    assert rms <= 0.03 and mx <= 0.08, (rms, mx)
+    try:
+        alike = I.identify(KIN, I.Touches(poses.touch_artefacts(), q), arts, **kw)
+    except I.CalibrationError as exc:
+        assert "outliers" in str(exc)
+    else:
+        assert heldout(true, alike.params)[0] > 1.5 * rms
+    # the residuals are reported in mm, not weighted: recomputed from the result
+    t = I.Touches(poses.touch_artefacts(), q)
+    d = np.linalg.norm(M.ball(KIN, res.params, t.q) - res.centres_mm[t.artefact], axis=1)
+    assert np.allclose(res.residuals_mm, d - (R_SPHERE + res.probe_radius_mm), atol=1e-9)
+
+
+def test_touches_whose_sigma_is_the_noise_fit_as_unweighted(layout, selection):
+    """Every sigma equal to ``noise_mm``: weights of one, the very same fit as without."""
+    centres, bars, cands = layout
+    poses = cands.take(selection.index)
+    touches = make_touches(true_params(2), poses, 7, noise_mm=0.004)
+    arts = I.Artefacts(np.full(len(centres), R_SPHERE), centres, bars)
+    kw = {"probe_radius_mm": R_PROBE, "noise_mm": 0.004}
+    plain = I.identify(KIN, touches, arts, **kw)
+    sg = np.full(len(touches), 0.004)
+    same = I.identify(KIN, I.Touches(touches.artefact, touches.q, None, sg), arts, **kw)
+    assert np.array_equal(same.estimate, plain.estimate)
+    assert same.condition == plain.condition

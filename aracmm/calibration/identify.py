@@ -67,11 +67,15 @@ class Touches:
     """Probe triggers: ``artefact`` ``(M,)`` int (index into the artefacts), ``q`` ``(M, 6)``
     the joint angles at each trigger (rad, from the latched step counts) and ``dirs``
     ``(M, 6)`` the direction each joint was last driven in then (+1, -1, 0 unknown; None: all
-    unknown), which tells the joints' play from their zeros (:mod:`aracmm.calibration.model`)."""
+    unknown), which tells the joints' play from their zeros (:mod:`aracmm.calibration.model`).
+    ``sigma_mm`` ``(M,)`` each touch's own standard deviation along the normal (mm; None: all
+    the same, :func:`identify`'s ``noise_mm``): a touch is weighted by ``noise_mm / sigma``
+    (:func:`touch_sigma_mm` makes it from the step states bracketing each contact)."""
 
     artefact: NDArray[np.int64]
     q: F64
     dirs: F64 | None = None
+    sigma_mm: F64 | None = None
 
     def __post_init__(self) -> None:
         a = np.asarray(self.artefact, dtype=np.int64).reshape(-1)
@@ -85,6 +89,11 @@ class Touches:
         object.__setattr__(self, "artefact", a)
         object.__setattr__(self, "q", q)
         object.__setattr__(self, "dirs", d)
+        if self.sigma_mm is not None:
+            sg = np.asarray(self.sigma_mm, dtype=float).reshape(-1)
+            if sg.shape[0] != q.shape[0] or not np.all(np.isfinite(sg) & (sg > 0)):
+                raise ValueError(f"sigma_mm must be {q.shape[0]} positive finite values (mm)")
+            object.__setattr__(self, "sigma_mm", sg)
 
     def __len__(self) -> int:
         return int(self.artefact.shape[0])
@@ -93,7 +102,65 @@ class Touches:
         """The touches selected by ``keep`` (a mask or indices)."""
         k = np.asarray(keep)
         assert self.dirs is not None
-        return Touches(self.artefact[k], self.q[k], self.dirs[k])
+        sg = None if self.sigma_mm is None else self.sigma_mm[k]
+        return Touches(self.artefact[k], self.q[k], self.dirs[k], sg)
+
+    def alike(self) -> Touches:
+        """These touches without their own standard deviations (every one weighted alike)."""
+        return Touches(self.artefact, self.q, self.dirs)
+
+    def weights(self, noise_mm: float) -> F64:
+        """``(M,)`` each touch's weight in the fit: ``noise_mm / sigma_mm`` (all 1 without
+        ``sigma_mm``)."""
+        if self.sigma_mm is None:
+            return np.ones(len(self))
+        return np.asarray(noise_mm / self.sigma_mm, dtype=float)
+
+
+def fit_floor_mm(
+    residuals_mm: ArrayLike, bracket_mm: ArrayLike, lo_mm: float, hi_mm: float
+) -> float:
+    """The scatter ``s`` (mm, within ``[lo_mm, hi_mm]``) that touches keep beyond their
+    brackets: the ``s`` at which the residuals normalised by :func:`touch_sigma_mm`
+    (``r / sqrt(b^2 / 12 + s^2)``) have a robust scale (1.4826 median ``|.|``) of one. It is
+    the probe's repeatability where the model describes the arm, more where it does not (an
+    arm that yields under the trigger force, a probe with lobing): the weights of the narrow
+    brackets follow what is really left of them. Brackets not known (NaN) are left out."""
+    r = np.abs(np.asarray(residuals_mm, dtype=float).reshape(-1))
+    b = np.asarray(bracket_mm, dtype=float).reshape(-1)
+    if r.shape != b.shape or not 0 < lo_mm <= hi_mm:
+        raise ValueError("one bracket per residual, and 0 < lo_mm <= hi_mm")
+    known = np.isfinite(b)
+    if not known.any():
+        return float(hi_mm)
+    r, v = r[known], b[known] ** 2 / 12.0
+
+    def scale(s: float) -> float:  # decreasing in s
+        return 1.4826 * float(np.median(r / np.sqrt(v + s * s)))
+
+    if scale(lo_mm) <= 1.0:
+        return float(lo_mm)
+    if scale(hi_mm) >= 1.0:
+        return float(hi_mm)
+    a, c = math.log(lo_mm), math.log(hi_mm)
+    for _ in range(50):  # bisection in log s: 1e-13 relative
+        m = 0.5 * (a + c)
+        a, c = (m, c) if scale(math.exp(m)) > 1.0 else (a, m)
+    return float(math.exp(0.5 * (a + c)))
+
+
+def touch_sigma_mm(bracket_mm: ArrayLike, probe_noise_mm: float, unknown_mm: float) -> F64:
+    """Each touch's standard deviation along the normal (mm): the contact lies anywhere
+    between the two step states that bracket it, ``bracket_mm`` apart along the approach (a
+    uniform distribution: ``b / sqrt(12)``), plus the probe's own noise ``probe_noise_mm``
+    (independent: added in quadrature). A touch whose bracket is not known (NaN) gets
+    ``unknown_mm``."""
+    b = np.asarray(bracket_mm, dtype=float).reshape(-1)
+    known = np.isfinite(b)
+    if probe_noise_mm <= 0 or unknown_mm <= 0 or np.any(b[known] < 0):
+        raise ValueError("brackets must be >= 0, the probe noise and unknown_mm > 0 (mm)")
+    sg = np.sqrt(np.where(known, b, 0.0) ** 2 / 12.0 + probe_noise_mm**2)
+    return np.asarray(np.where(known, sg, unknown_mm), dtype=float)
 
 
 @dataclass(frozen=True)
@@ -329,6 +396,7 @@ class _Problem:
         p = M.ball(self.kin, params, self.touches.q, self.touches.dirs)
         a = self.touches.artefact
         d = np.linalg.norm(p - centres[a], axis=1) - (self.artefacts.radius_mm[a] + r)
+        d = d * self.touches.weights(self.noise_mm)
         bars = [
             self.bar_weight * (np.linalg.norm(centres[i] - centres[j]) - length)
             for i, j, length in self.artefacts.bars
@@ -351,6 +419,7 @@ class _Problem:
             out[np.arange(m), k + 3 * a + c] = -u[:, c]
         if self.fit_radius:
             out[:m, k + 3 * n_k] = -1.0
+        out[:m] *= self.touches.weights(self.noise_mm)[:, None]
         for b, (i, j, _) in enumerate(self.artefacts.bars):
             w = centres[i] - centres[j]
             w = w / np.linalg.norm(w)
@@ -367,6 +436,12 @@ class _Problem:
         if self.fit_radius:
             s.append(np.ones(1))
         return np.concatenate(s)
+
+
+def _condition(prob: _Problem, x: F64, scales: F64) -> float:
+    """The condition number of ``prob``'s column-scaled Jacobian at ``x``."""
+    sv = np.linalg.svd(prob.jacobian(x) * scales, compute_uv=False)
+    return float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
 
 
 def _start_centres(kin: K.Kinematics, params: M.CalibrationParams, t: Touches, n: int) -> F64:
@@ -480,9 +555,9 @@ def identify(
         )
     x0 = np.concatenate([np.zeros(len(names)), c0.ravel(), x0[k_all + 3 * n_k :]])
     scales = prob.scales()
-    jac_s = prob.jacobian(x0) * scales
-    sv = np.linalg.svd(jac_s, compute_uv=False)
-    cond0 = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+    # the condition of the poses themselves, every touch alike (the weights would multiply it
+    # by up to their own spread, which says nothing about the poses)
+    cond0 = _condition(replace(prob, touches=touches.alike()), x0, scales)
     if cond0 > max_condition:
         raise CalibrationError(
             f"ill-conditioned calibration (condition number {cond0:.3g} > {max_condition:g}):"
@@ -541,7 +616,7 @@ def identify(
     sigma = float(np.sqrt(np.sum(res_in**2) / dof))
     js = prob_in.jacobian(x) * scales
     _, s_, vt = np.linalg.svd(js, full_matrices=False)
-    cond = float(s_[0] / s_[-1])
+    cond = _condition(replace(prob_in, touches=prob_in.touches.alike()), x, scales)
     cov_s = (vt.T / s_**2) @ vt * sigma**2
     cov = cov_s * np.outer(scales, scales)
     std = np.sqrt(np.diag(cov))
@@ -573,7 +648,7 @@ def identify(
         centre_std_mm=std[k : k + 3 * n_k].reshape(-1, 3),
         probe_radius_mm=radius,
         probe_radius_std_mm=float(std[-1]) if fit_probe_radius else 0.0,
-        residuals_mm=prob.residuals(x)[: len(touches)],
+        residuals_mm=prob.residuals(x)[: len(touches)] / touches.weights(noise_mm),
         outliers=outliers.astype(np.int64),
         condition=cond,
         sigma_mm=sigma,

@@ -131,14 +131,14 @@ def calibrate_cmd(**o: Any) -> None:
             err=True,
         )
     with machine_session(o["port"], model) as machine:
-        q, dirs, arm_time = C.measure_poses(
+        got = C.measure_touches(
             machine, settings, planned, journal, _progress(sys.stderr.isatty() and not o["as_json"])
         )
     if o["check"]:
-        check = C.check_calibration(settings, planned, q, arm_time, dirs)
+        check = C.check_calibration(settings, planned, got.q, got.arm_time_s, got.dirs)
         echo_json(check.to_dict()) if o["as_json"] else click.echo(check.summary())
         return
-    run = C.identify_calibration(settings, planned, q, arm_time, dirs)
+    run = C.identify_calibration(settings, planned, got.q, got.arm_time_s, got.dirs, got.bracket_mm)
     backup = write_calibration(config, run.calibration) if o["write"] else None
     if o["as_json"]:
         echo_json({**run.to_dict(), "written": str(config) if backup else None})

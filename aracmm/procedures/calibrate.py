@@ -14,10 +14,9 @@ Lengths in mm, speeds in mm/s, angles in rad inside (degrees in the reports).
 
 from __future__ import annotations
 
-import time
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,12 +27,11 @@ from aracmm.calibration import model as CM
 from aracmm.calibration.plan import (
     TOUCHES_PER_POSE,
     Poses,
-    calibrated_volume,
     candidate_poses,
     select_poses,
 )
 from aracmm.calibration.planfile import CalibrationPlan
-from aracmm.config import ArmModel, Calibration
+from aracmm.config import ArmModel
 from aracmm.errors import AracmmError
 from aracmm.machine import (
     TRAVEL_SPEED_MM_S,
@@ -43,6 +41,16 @@ from aracmm.machine import (
     check_reachable,
 )
 from aracmm.planning import ProbeCycle
+from aracmm.procedures.calibrate_fit import (
+    PRIOR_MM,
+    TOUCH_NOISE_MM,
+    CalibrationCheck,
+    CalibrationRun,
+    HeldOut,
+    _fit_centres,
+    check_calibration,
+    identify_calibration,
+)
 from aracmm.procedures.calibration_journal import CalibrationJournal, plan_digest
 from aracmm.procedures.cycle import leave, touch
 
@@ -65,20 +73,12 @@ SAFE_CLEARANCE_MM = 40.0
 #: them (up this far at both ends) where the direct move would not.
 HOP_CLEARANCE_MM = 4.0
 LIFT_MM = 80.0
-#: The prior on every parameter (mm at the tip; an angle's at the characteristic length): a
-#: hand-assembled AR3 is off by up to about a millimetre. Parameters the touches see only
-#: weakly (J5's offsets are seen only through the ball's fraction of a millimetre off the J6
-#: axis) stay near nominal instead of wandering by degrees on the touches' noise.
-PRIOR_MM = 0.5
 #: Every joint of a pose's route stays this far inside its limits on the nominal model (deg).
 ROUTE_MARGIN_DEG = 3.0
 #: Poses of a re-reference (``--rezero``), and the joint zeros it re-identifies (J6's cannot be
 #: seen with the ball on its axis).
 REZERO_POSES = 6
 REZERO_NAMES = tuple(f"J{j}.dtheta" for j in range(1, 6))
-#: The expected scatter of one touch along the normal (mm): probe repeatability and the
-#: distance the tip covers between two step events at the touch speed (tests/quantization.py).
-TOUCH_NOISE_MM = 0.03
 
 ProgressFn = Callable[[int, int, str], None]
 
@@ -95,7 +95,7 @@ class CalibrateSettings:
     model: ArmModel
     plan: CalibrationPlan
     tip_radius_mm: float
-    cycle: ProbeCycle = field(default_factory=lambda: ProbeCycle(backoff=BACKOFF_MM))
+    cycle: ProbeCycle = field(default_factory=lambda: ProbeCycle(backoff=BACKOFF_MM, vernier=True))
     #: find every sphere first (long searches, probe down): for an arm millimetres off
     find: bool = False
 
@@ -306,10 +306,12 @@ def measure_pose(
     p: PlannedPose,
     shift: F64 | None = None,
     margin: float = 0.0,
-) -> tuple[F64, F64, F64]:
+) -> tuple[F64, F64, F64, F64]:
     """The five touches of a pose: ``(5, 6)`` joints (rad) at each measuring trigger, the
     ``(5, 6)`` directions the joints were last driven in there (+1 / -1; 0 unknown: for their
-    play) and the ``(5, 3)`` ball centres there. A joint move takes the ball, turned to the
+    play), the ``(5, 3)`` ball centres there and the ``(5,)`` brackets of the contacts (mm,
+    :meth:`aracmm.machine.ArmMachine.contact_bracket_mm`; NaN: a machine without them).
+    A joint move takes the ball, turned to the
     pose, to its point well outside the sphere on the pole; it goes in to the pole's waiting
     point, and touches each point along its normal from there (straight chords, outside the
     sphere).
@@ -337,7 +339,7 @@ def measure_pose(
 
 def _measure_pose(
     machine: Machine, s: CalibrateSettings, p: PlannedPose, shift: F64 | None, margin: float
-) -> tuple[F64, F64, F64]:
+) -> tuple[F64, F64, F64, F64]:
     safe, pole, starts, ends = _route(s, p, shift, margin)
     if p.lift_mm:
         up = np.array([0.0, 0.0, p.lift_mm])
@@ -349,7 +351,8 @@ def _measure_pose(
         machine.set_orientation(p.rotation, p.branch)
         machine.travel(safe, TRAVEL_SPEED_MM_S)
     machine.move(pole, TRAVEL_SPEED_MM_S)
-    qs, dirs, balls = [], [], []
+    qs, dirs, balls, brackets = [], [], [], []
+    bracket = getattr(machine, "contact_bracket_mm", None)
     for n, start, end in zip(p.normals, starts, ends, strict=True):
         machine.move(start, TRAVEL_SPEED_MM_S)
         try:
@@ -366,10 +369,11 @@ def _measure_pose(
             start = start + FIND_MARGIN_MM * n
         qs.append(machine.contact_joints())
         dirs.append(machine.contact_directions())
+        brackets.append(math.nan if bracket is None else float(bracket()))
         leave(machine, start, TRAVEL_SPEED_MM_S)
         machine.move(pole, TRAVEL_SPEED_MM_S)
     machine.move(safe, TRAVEL_SPEED_MM_S)
-    return np.array(qs), np.array(dirs), np.array(balls)
+    return np.array(qs), np.array(dirs), np.array(balls), np.array(brackets)
 
 
 def _find(machine: Machine, s: CalibrateSettings, p: PlannedPose) -> tuple[F64, F64, F64]:
@@ -380,7 +384,7 @@ def _find(machine: Machine, s: CalibrateSettings, p: PlannedPose) -> tuple[F64, 
     measured around what was found."""
     a = s.plan.artefacts[p.artefact]
     c = np.asarray(a.center_mm, dtype=float)
-    qs, dirs, balls = measure_pose(machine, s, p, margin=FIND_MARGIN_MM)
+    qs, dirs, balls, _ = measure_pose(machine, s, p, margin=FIND_MARGIN_MM)
     r = np.full(1, a.diameter_mm / 2.0)
     found = _fit_centres(balls, np.zeros(len(balls), dtype=np.int64), r, s.tip_radius_mm, 1)[0]
     return np.asarray(found - c, dtype=float), qs, dirs
@@ -454,20 +458,34 @@ class _Aim:
         return offset - (self._error(res.joints[:1]) - self._error(q_found))
 
 
-def measure_poses(
+@dataclass(frozen=True)
+class Measured:
+    """What :func:`measure_touches` measured: per pose and touch the joints ``q``
+    ``(P, 5, 6)`` (rad), the directions the joints were last driven in ``dirs`` ``(P, 5, 6)``
+    (+1 / -1; 0 unknown), ``bracket_mm`` ``(P, 5)`` how far apart along the approach the two
+    step states bracketing each contact were (mm; NaN: not known, e.g. from an older journal),
+    and the arm time (s)."""
+
+    q: F64
+    dirs: F64
+    bracket_mm: F64
+    arm_time_s: float
+
+
+def measure_touches(
     machine: Machine,
     s: CalibrateSettings,
     planned: CalibrationPlanned,
     journal: CalibrationJournal | None = None,
     progress: ProgressFn | None = None,
-) -> tuple[F64, F64, float]:
-    """Every planned pose not in the journal: ``(joints (P, 5, 6) rad, their directions
-    (P, 5, 6), arm time s)``. The arm time is the journal's (its last pose's, to the
-    millisecond it keeps) plus what the poses measured now took until the last of them: a
-    run resumed from a complete journal reports exactly the first run's."""
+) -> Measured:
+    """Every planned pose not in the journal. The arm time is the journal's (its last pose's,
+    to the millisecond it keeps) plus what the poses measured now took until the last of
+    them: a run resumed from a complete journal reports exactly the first run's."""
     t0 = machine.elapsed_s()
     out = np.zeros((len(planned.poses), TOUCHES_PER_POSE, 6))
     dirs = np.zeros_like(out)
+    brackets = np.full(out.shape[:2], np.nan)
     records = journal.records if journal is not None else {}
     spent = max((float(r["elapsed_s"]) for r in records.values()), default=0.0)
     last: float | None = None  # the arm time after the last pose measured now
@@ -476,6 +494,7 @@ def measure_poses(
         if i in records:
             out[i] = records[i]["q"]
             dirs[i] = records[i]["dirs"]
+            brackets[i] = records[i]["bracket_mm"]
             if aim is not None:
                 aim.add(p.artefact, out[i], dirs[i])
             continue
@@ -487,241 +506,28 @@ def measure_poses(
                 aim.add(p.artefact, q_found, d_found)
                 aim.refit()
             shift = aim.shift(p)
-        out[i], dirs[i], _ = measure_pose(machine, s, p, shift)
+        out[i], dirs[i], _, brackets[i] = measure_pose(machine, s, p, shift)
         if aim is not None:
             aim.add(p.artefact, out[i], dirs[i])
         last = round(spent + machine.elapsed_s() - t0, 3)
         if journal is not None:
-            journal.add(i, out[i], last, dirs[i])
+            journal.add(i, out[i], last, dirs[i], brackets[i])
         if progress is not None:
             progress(i + 1, len(planned.poses), s.plan.artefacts[p.artefact].name)
-    return out, dirs, spent if last is None else last
+    return Measured(out, dirs, brackets, spent if last is None else last)
 
 
-# ------------------------------------------------------------------------------ identifying
-
-
-@dataclass(frozen=True)
-class HeldOut:
-    """Residuals of the held-out touches (``|p - c| - (R + r)``, mm) with a model, the
-    centres being the identification's (fitted anew for the nominal model)."""
-
-    rms_mm: float
-    max_mm: float
-    touches: int
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"rms_mm": self.rms_mm, "max_mm": self.max_mm, "touches": self.touches}
-
-
-@dataclass(frozen=True)
-class CalibrationRun:
-    """:func:`run_calibration`'s answer: the identification, the held-out residuals before
-    (nominal model) and after, the arm time, and the ``[calibration]`` table to write."""
-
-    identification: ident.CalibrationResult
-    before: HeldOut
-    after: HeldOut
-    identification_before: HeldOut
-    arm_time_s: float
-    poses: int
-    heldout_poses: int
-    calibration: Calibration
-    planned: CalibrationPlanned
-
-    def summary(self) -> str:
-        """The human-readable report."""
-        r = self.identification
-        lines = [
-            f"{self.poses} poses + {self.heldout_poses} held out, {r.residuals_mm.shape[0]}"
-            f" touches used, {self.arm_time_s / 60:.1f} min of arm time",
-            f"identified {len(r.identified)} parameters (condition {r.condition:.3g}); left at"
-            f" nominal: {len(r.dropped)}",
-            f"touch residuals, identification poses: {self.identification_before.rms_mm:.4f}"
-            f" -> {r.rms_mm:.4f} mm RMS (max {self.identification_before.max_mm:.4f} ->"
-            f" {r.max_mm:.4f})",
-            f"touch residuals, held-out poses:       {self.before.rms_mm:.4f} ->"
-            f" {self.after.rms_mm:.4f} mm RMS (max {self.before.max_mm:.4f} ->"
-            f" {self.after.max_mm:.4f})",
-        ]
-        if np.isfinite(r.datum_rms_mm):
-            lines.append(
-                f"artefact centres against the plan's positions: {r.datum_rms_mm:.4f} mm RMS"
-            )
-        if r.bar_errors_mm.size:
-            lines.append(
-                f"ball bar lengths: max |error| {float(np.abs(r.bar_errors_mm).max()):.4f} mm"
-            )
-        lines.append(f"effective probe radius {r.probe_radius_mm:.4f} mm")
-        v = calibrated_volume(r.centres_mm).to_dict()
-        lines.append(
-            f"calibrated volume (measure inside it): azimuth {v['azimuth_deg'][0]:g} to"
-            f" {v['azimuth_deg'][1]:g} deg, {v['radius_mm'][0]:g} to {v['radius_mm'][1]:g} mm"
-            f" from the J1 axis, z {v['z_mm'][0]:g} to {v['z_mm'][1]:g} mm"
-        )
-        return "\n".join(lines)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "poses": self.poses,
-            "heldout_poses": self.heldout_poses,
-            "calibrated_volume": calibrated_volume(self.identification.centres_mm).to_dict(),
-            "arm_time_s": round(self.arm_time_s, 1),
-            "observability_o1": self.planned.o1,
-            "identification": self.identification.to_dict(),
-            "residuals_identification_nominal": self.identification_before.to_dict(),
-            "residuals_identification_calibrated": {
-                "rms_mm": self.identification.rms_mm,
-                "max_mm": self.identification.max_mm,
-                "touches": int(self.identification.residuals_mm.shape[0]),
-            },
-            "heldout_nominal": self.before.to_dict(),
-            "heldout_calibrated": self.after.to_dict(),
-        }
-
-
-def _touches(planned: CalibrationPlanned, q: F64, dirs: F64 | None, *kinds: str) -> ident.Touches:
-    """The touches of the poses of ``kinds`` (``dirs``: their joints' directions, or None)."""
-    sel = [i for i, p in enumerate(planned.poses) if p.kind in kinds]
-    art = np.repeat([planned.poses[i].artefact for i in sel], TOUCHES_PER_POSE)
-    d = None if dirs is None else dirs[sel].reshape(-1, 6)
-    return ident.Touches(art, q[sel].reshape(-1, 6), d)
-
-
-def _residuals(
-    kin: K.Kinematics,
-    params: CM.CalibrationParams,
-    t: ident.Touches,
-    centres: F64,
-    radii: F64,
-    r: float,
-) -> HeldOut:
-    d = np.linalg.norm(CM.ball(kin, params, t.q, t.dirs) - centres[t.artefact], axis=1)
-    res = d - (radii[t.artefact] + r)
-    return HeldOut(float(np.sqrt(np.mean(res**2))), float(np.max(np.abs(res))), len(t))
-
-
-def _fit_centres(p: F64, artefact: NDArray[np.int64], radii: F64, r: float, n: int) -> F64:
-    """Each sphere's centre fitted (its radius known) to ball centres ``p`` ``(M, 3)``."""
-    from scipy.optimize import least_squares
-
-    from aracmm.fitting import FitError, fit_sphere
-
-    out = np.full((n, 3), np.nan)
-    for k in range(n):
-        pk = p[artefact == k]
-        if len(pk) < 4:
-            continue
-        rr = radii[k] + r
-        try:  # start from the free fit: the touches cover only a cap of the sphere
-            c0 = fit_sphere(pk).center
-        except FitError:
-            continue
-        sol = least_squares(lambda c, pk=pk, rr=rr: np.linalg.norm(pk - c, axis=1) - rr, c0)
-        out[k] = sol.x
-    return out
-
-
-def identify_calibration(
+def measure_poses(
+    machine: Machine,
     s: CalibrateSettings,
     planned: CalibrationPlanned,
-    q: F64,
-    arm_time_s: float,
-    dirs: F64 | None = None,
-) -> CalibrationRun:
-    """Identify on the identification poses, validate on the held-out ones (pure). ``dirs``
-    (like ``q``): the joints' directions at each touch, which make their play identifiable
-    (None: unknown, the play is not identified)."""
-    kin, plan, r = kinematics_of(s.model), s.plan, s.tip_radius_mm
-    art = ident.Artefacts(
-        plan.radii,
-        plan.centers if plan.datum else None,
-        tuple((b.a, b.b, b.length_mm) for b in plan.bars),
-    )
-    t_id = _touches(planned, q, dirs, "id", "reference")
-    t_ho = _touches(planned, q, dirs, "heldout")
-    res = ident.identify(
-        kin, t_id, art, probe_radius_mm=r, noise_mm=TOUCH_NOISE_MM,
-        fit_probe_radius=bool(plan.bars), prior_mm=PRIOR_MM,
-    )  # fmt: skip
-    nominal = CM.CalibrationParams.nominal()
-    cn = _fit_centres(K.fk(kin, t_id.q)[:, :3, 3], t_id.artefact, plan.radii, r, art.count)
-    before = _residuals(kin, nominal, t_ho, cn, plan.radii, r)
-    after = _residuals(kin, res.params, t_ho, res.centres_mm, plan.radii, res.probe_radius_mm)
-    id_before = _residuals(kin, nominal, t_id, cn, plan.radii, r)
-    d = res.params.to_dict()
-    ref = plan.reference
-    # the re-reference poses' residuals with the identified model: a later --rezero repeats
-    # these touches and aims at the same residuals (:func:`aracmm.calibration.identify.rezero`)
-    refs = [i for i, p in enumerate(planned.poses) if p.kind == "reference"]
-    t_ref = _touches(planned, q, dirs, "reference")
-    p_ref = CM.ball(kin, res.params, t_ref.q, t_ref.dirs)
-    res_ref = np.linalg.norm(p_ref - res.centres_mm[ref], axis=1)
-    # with the radius the re-reference will use: the config's after --write (probe_diameter_mm)
-    res_ref -= plan.radii[ref] + (res.probe_radius_mm if plan.bars else r)
-    cal = Calibration(
-        date=time.strftime("%Y-%m-%dT%H:%M:%S"),
-        reference_center_mm=tuple(float(x) for x in res.centres_mm[ref]),  # type: ignore[arg-type]
-        reference_diameter_mm=plan.artefacts[ref].diameter_mm,
-        reference_poses=tuple(
-            (*(float(x) for x in planned.poses[i].rotation.reshape(9)), planned.poses[i].branch)
-            for i in refs
-        ),
-        reference_residuals_mm=tuple(float(x) for x in res_ref),
-        # the model's ball centres are consistent with this radius, not the config's
-        probe_diameter_mm=2.0 * res.probe_radius_mm if plan.bars else None,
-        heldout_rms_mm=after.rms_mm,
-        heldout_max_mm=after.max_mm,
-        condition_number=res.condition,
-    ).with_params(d)
-    return CalibrationRun(
-        res, before, after, id_before, arm_time_s, planned.count("id"), planned.count("heldout"),
-        cal, planned,
-    )  # fmt: skip
-
-
-@dataclass(frozen=True)
-class CalibrationCheck:
-    """``--check``: the held-out poses measured again with the model as it is; each sphere's
-    centre fitted to them (its radius known), and the touches' residuals about it."""
-
-    residuals: HeldOut
-    centres_mm: F64
-    arm_time_s: float
-    poses: int
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "poses": self.poses,
-            "arm_time_s": round(self.arm_time_s, 1),
-            "residuals": self.residuals.to_dict(),
-            "centres_mm": self.centres_mm.tolist(),
-        }
-
-    def summary(self) -> str:
-        return (
-            f"{self.poses} held-out poses ({self.arm_time_s / 60:.1f} min): touch residuals"
-            f" {self.residuals.rms_mm:.4f} mm RMS, max {self.residuals.max_mm:.4f} mm"
-        )
-
-
-def check_calibration(
-    s: CalibrateSettings,
-    planned: CalibrationPlanned,
-    q: F64,
-    arm_time_s: float,
-    dirs: F64 | None = None,
-) -> CalibrationCheck:
-    """How well the model as it is (its calibration, if any) explains touches it did not see."""
-    from aracmm.machine import calibration_params
-
-    kin, plan, r = kinematics_of(s.model), s.plan, s.tip_radius_mm
-    t = _touches(planned, q, dirs, "heldout")
-    params = calibration_params(s.model) or CM.CalibrationParams.nominal()
-    balls = CM.ball(kin, params, t.q, t.dirs)
-    centres = _fit_centres(balls, t.artefact, plan.radii, r, len(plan.artefacts))
-    res = _residuals(kin, params, t, centres, plan.radii, r)
-    return CalibrationCheck(res, centres, arm_time_s, planned.count("heldout"))
+    journal: CalibrationJournal | None = None,
+    progress: ProgressFn | None = None,
+) -> tuple[F64, F64, float]:
+    """:func:`measure_touches` as ``(joints (P, 5, 6) rad, their directions (P, 5, 6), arm
+    time s)``."""
+    m = measure_touches(machine, s, planned, journal, progress)
+    return m.q, m.dirs, m.arm_time_s
 
 
 def run_calibration(
@@ -733,8 +539,8 @@ def run_calibration(
 ) -> CalibrationRun:
     """Plan (unless given), measure (journaled), identify and validate."""
     planned = planned if planned is not None else plan_calibration(s)
-    q, dirs, arm_time = measure_poses(machine, s, planned, journal, progress)
-    return identify_calibration(s, planned, q, arm_time, dirs)
+    m = measure_touches(machine, s, planned, journal, progress)
+    return identify_calibration(s, planned, m.q, m.arm_time_s, m.dirs, m.bracket_mm)
 
 
 def estimate_arm_time_s(s: CalibrateSettings, planned: CalibrationPlanned) -> float:
@@ -777,10 +583,13 @@ __all__ = [
     "CalibrationPlanError",
     "CalibrationPlanned",
     "CalibrationRun",
+    "HeldOut",
+    "Measured",
     "check_calibration",
     "estimate_arm_time_s",
     "identify_calibration",
     "measure_poses",
+    "measure_touches",
     "plan_calibration",
     "plan_digest",
     "run_calibration",

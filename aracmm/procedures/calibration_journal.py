@@ -80,9 +80,17 @@ class CalibrationJournal:
                 dirs = np.full(1, np.nan)
             if dirs.shape != q.shape or not np.all(np.isin(dirs, (-1.0, 0.0, 1.0))):
                 raise AracmmError(f"{self.path}:{n}: damaged record (directions)")
+            try:  # journals before the touches' brackets were kept have none: not known
+                raw = rec.get("bracket_mm", [None] * TOUCHES_PER_POSE)
+                brk = np.array([np.nan if b is None else float(b) for b in raw])
+            except (TypeError, ValueError):
+                brk = np.full(1, np.nan)
+            if brk.shape != (TOUCHES_PER_POSE,) or np.any(brk[np.isfinite(brk)] < 0):
+                raise AracmmError(f"{self.path}:{n}: damaged record (brackets)")
             self.records[i] = {
                 "q": q,
                 "dirs": dirs,
+                "bracket_mm": brk,
                 "elapsed_s": float(rec.get("elapsed_s", 0.0)),
             }
 
@@ -92,14 +100,25 @@ class CalibrationJournal:
             f.flush()
             os.fsync(f.fileno())
 
-    def add(self, pose: int, q: F64, elapsed_s: float, dirs: F64 | None = None) -> None:
+    def add(
+        self,
+        pose: int,
+        q: F64,
+        elapsed_s: float,
+        dirs: F64 | None = None,
+        bracket_mm: F64 | None = None,
+    ) -> None:
+        """Pose ``pose``'s touches: joints ``q`` (rad), the joints' directions, each
+        contact's bracket (mm, NaN not known: written as null)."""
         d = np.zeros_like(q) if dirs is None else np.asarray(dirs, dtype=float)
+        b = np.full(q.shape[0], np.nan) if bracket_mm is None else np.asarray(bracket_mm, float)
         self._append(
             {
                 "pose": pose,
                 "q_deg": np.degrees(q).tolist(),
                 "dirs": d.astype(int).tolist(),
+                "bracket_mm": [round(float(x), 6) if np.isfinite(x) else None for x in b],
                 "elapsed_s": round(elapsed_s, 3),
             }
         )
-        self.records[pose] = {"q": q, "dirs": d, "elapsed_s": elapsed_s}
+        self.records[pose] = {"q": q, "dirs": d, "bracket_mm": b, "elapsed_s": elapsed_s}
