@@ -34,6 +34,7 @@ from aracmm import kinematics as K
 from aracmm.calibration import identify as ident
 from aracmm.calibration import model as CM
 from aracmm.calibration import plan as PL
+from aracmm.calibration.plan import TOUCHES_PER_POSE
 from aracmm.calibration.planfile import load_plan
 from aracmm.config import data_path, load_model, write_calibration
 from aracmm.errors import AracmmError
@@ -93,13 +94,19 @@ def rezero(port: str, config: Path) -> None:
     )  # fmt: skip
 
 
-def calibrate(port: str, model_path: Path, plan_path: Path) -> tuple[C.CalibrationRun, Any]:
+def calibrate(
+    port: str, model_path: Path, plan_path: Path, kept: list[int] | None = None
+) -> tuple[C.CalibrationRun, Any]:
+    """Calibrate on ``port``; the run and the simulator's true arm (``kept``: appended, how
+    many vernier touches kept their ordinary contact)."""
     model = load_model(model_path)
     s = C.CalibrateSettings(model, load_plan(plan_path), model.probe.effective_tip_radius_mm)
     planned = C.plan_calibration(s)
     with machine_session(port, model) as m:
         got = C.measure_touches(m, s, planned)
         true_arm = m.arm.transport.serial_port.board.true_arm  # the truth: benchmark only
+        if kept is not None:
+            kept.append(m.vernier_kept)
     run = C.identify_calibration(s, planned, got.q, got.arm_time_s, got.dirs, got.bracket_mm)
     return run, true_arm
 
@@ -121,6 +128,7 @@ def main() -> None:
     ap.add_argument(
         "--homing-seed", type=int, default=1, help="the geometric case's noise stream (sim://)"
     )
+    ap.add_argument("--seed", type=int, default=1, help="the geometric case's arm (sim://)")
     ap.add_argument(
         "--plan", type=Path, default=PLAN, help="the calibration plan (default: the example's)"
     )
@@ -134,8 +142,9 @@ def main() -> None:
 
     t0 = time.perf_counter()
     world = geometric_world(tmp)
-    port = f"sim://?world={world}&seed=1&homing_seed={args.homing_seed}"
-    run, true_arm = calibrate(port, base, plan)
+    port = f"sim://?world={world}&seed={args.seed}&homing_seed={args.homing_seed}"
+    kept: list[int] = []
+    run, true_arm = calibrate(port, base, plan, kept)
     wall = time.perf_counter() - t0
     volume = PL.calibrated_volume(load_plan(plan).centers)
     for where, vol in (("", volume), ("anywhere_", None)):
@@ -152,8 +161,16 @@ def main() -> None:
         figures[f"{where}heldout_rms_mm"] = round(float(np.sqrt(np.mean(e_cal**2))), 4)
         figures[f"{where}heldout_max_mm"] = round(float(e_cal.max()), 4)
         figures[f"{where}nominal_rms_mm"] = round(float(np.sqrt(np.mean(e_nom**2))), 4)
-    print(f"calibrated volume {volume.to_dict()}; {run.arm_time_s:.0f} s arm, {wall:.1f} s wall")
+    n_touch = TOUCHES_PER_POSE * len(run.planned.poses)
+    print(f"calibrated volume {volume.to_dict()}; {run.arm_time_s:.0f} s arm, {wall:.1f} s wall;"
+          f" {kept[0]} of {n_touch} vernier touches kept their ordinary contact; scatter beyond"
+          f" the brackets {run.floor_mm:.4f} mm")  # fmt: skip
     figures.update(
+        seed=args.seed,
+        vernier_kept=kept[0],
+        touches=n_touch,
+        floor_mm=round(run.floor_mm, 5),
+        outliers=int(run.identification.outliers.size),
         condition_number=float(f"{run.identification.condition:.4g}"),
         arm_time_s=round(run.arm_time_s, 1),
         wall_s=round(wall, 1),

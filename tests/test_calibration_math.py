@@ -623,3 +623,24 @@ def test_touches_whose_sigma_is_the_noise_fit_as_unweighted(layout, selection):
     same = I.identify(KIN, I.Touches(touches.artefact, touches.q, None, sg), arts, **kw)
     assert np.array_equal(same.estimate, plain.estimate)
     assert same.condition == plain.condition
+
+
+@pytest.mark.parametrize("true_floor", [0.002, 0.005, 0.012])
+def test_the_floor_is_what_the_touches_scatter_beyond_their_brackets(true_floor):
+    """Residuals drawn as a contact anywhere in its bracket plus ``true_floor`` of normal
+    noise: the fitted floor comes back within a few per cent (4,000 touches), clamped to its
+    bounds, brackets not known left out."""
+    rng = np.random.default_rng(int(true_floor * 1e4))
+    n = 4000
+    b = np.where(rng.random(n) < 0.25, rng.uniform(0.05, 0.2, n), rng.uniform(0.005, 0.015, n))
+    r = rng.uniform(-0.5, 0.5, n) * b + rng.normal(0.0, true_floor, n)
+    got = I.fit_floor_mm(r, b, 0.001, 0.03)
+    assert abs(got - true_floor) < 0.08 * true_floor, got
+    assert I.fit_floor_mm(r, b, 0.02, 0.03) == 0.02  # clamped below
+    assert I.fit_floor_mm(r, b, 0.0005, 0.001) == 0.001  # and above
+    b_nan = b.copy()
+    b_nan[::2] = np.nan
+    r_nan = r.copy()
+    r_nan[::2] = 10.0  # wild, but their brackets are not known: left out
+    assert abs(I.fit_floor_mm(r_nan, b_nan, 0.001, 0.03) - true_floor) < 0.12 * true_floor
+    assert I.fit_floor_mm(r, np.full(n, np.nan), 0.001, 0.03) == 0.03

@@ -121,31 +121,34 @@ def fit_floor_mm(
     residuals_mm: ArrayLike, bracket_mm: ArrayLike, lo_mm: float, hi_mm: float
 ) -> float:
     """The scatter ``s`` (mm, within ``[lo_mm, hi_mm]``) that touches keep beyond their
-    brackets: the ``s`` at which the residuals normalised by :func:`touch_sigma_mm`
-    (``r / sqrt(b^2 / 12 + s^2)``) have a robust scale (1.4826 median ``|.|``) of one. It is
-    the probe's repeatability where the model describes the arm, more where it does not (an
-    arm that yields under the trigger force, a probe with lobing): the weights of the narrow
-    brackets follow what is really left of them. Brackets not known (NaN) are left out."""
-    r = np.abs(np.asarray(residuals_mm, dtype=float).reshape(-1))
+    brackets: the ``s`` at which the residuals normalised by :func:`touch_sigma_mm`,
+    ``z = r / sqrt(b^2 / 12 + s^2)``, have a mean square of one (each ``z^2`` capped at 25, so
+    that a few wild touches do not set it; a variance, not a median: the contact's uniform
+    part is not normal). It is the probe's repeatability where the model describes the arm,
+    more where it does not (an arm that yields under the trigger force, a probe with lobing):
+    the weights of the narrow brackets follow what is really left of them. The residuals of a
+    fit are a little smaller than the touches' errors (by its degrees of freedom): ``s`` is
+    then a little low. Brackets not known (NaN) are left out; none known: ``hi_mm``."""
+    r = np.asarray(residuals_mm, dtype=float).reshape(-1)
     b = np.asarray(bracket_mm, dtype=float).reshape(-1)
     if r.shape != b.shape or not 0 < lo_mm <= hi_mm:
         raise ValueError("one bracket per residual, and 0 < lo_mm <= hi_mm")
     known = np.isfinite(b)
     if not known.any():
         return float(hi_mm)
-    r, v = r[known], b[known] ** 2 / 12.0
+    r2, v = r[known] ** 2, b[known] ** 2 / 12.0
 
-    def scale(s: float) -> float:  # decreasing in s
-        return 1.4826 * float(np.median(r / np.sqrt(v + s * s)))
+    def mean_square(s: float) -> float:  # decreasing in s
+        return float(np.mean(np.minimum(r2 / (v + s * s), 25.0)))
 
-    if scale(lo_mm) <= 1.0:
+    if mean_square(lo_mm) <= 1.0:
         return float(lo_mm)
-    if scale(hi_mm) >= 1.0:
+    if mean_square(hi_mm) >= 1.0:
         return float(hi_mm)
     a, c = math.log(lo_mm), math.log(hi_mm)
     for _ in range(50):  # bisection in log s: 1e-13 relative
         m = 0.5 * (a + c)
-        a, c = (m, c) if scale(math.exp(m)) > 1.0 else (a, m)
+        a, c = (m, c) if mean_square(math.exp(m)) > 1.0 else (a, m)
     return float(math.exp(0.5 * (a + c)))
 
 
@@ -593,7 +596,9 @@ def identify(
     worst = _worst_artefact(r, touches.artefact, n_k)
     if mad > max_noise_factor * noise_mm:
         raise CalibrationError(
-            f"the touches scatter {mad:.4f} mm about the model, {mad / noise_mm:.1f} times the "
+            f"the touches scatter {mad:.4f} mm about the model"
+            f"{'' if touches.sigma_mm is None else ' (weighted by their own sigma)'},"
+            f" {mad / noise_mm:.1f} times the "
             f"expected {noise_mm:g} mm (worst: sphere {worst}): a sphere moved, the probe "
             "radius is wrong or the arm slipped; check them and measure again"
         )

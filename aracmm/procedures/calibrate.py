@@ -64,6 +64,10 @@ FIND_MARGIN_MM = 8.0
 #: The double touch backs off this far (mm): lateral and tilted touches reverse several joints,
 #: whose backlash (a few hundredths of a degree each) eats into a 0.5 mm back-off.
 BACKOFF_MM = 1.0
+#: The first touch's search speed (mm/s): below the usual 30 mm/s, whose segments can run
+#: faster than asked (41.9 mm/s was seen on the simulated seed-2 arm), past the 40 mm/s at
+#: which the simulated arm cannot stop within the probe's overtravel and loses steps.
+SEARCH_SPEED_MM_S = 20.0
 #: The ball waits this far outside a sphere (along the pole) between the touches of a pose.
 POLE_CLEARANCE_MM = 6.0
 #: Between poses the ball waits this far outside the sphere along the pole (mm): the joint
@@ -95,7 +99,11 @@ class CalibrateSettings:
     model: ArmModel
     plan: CalibrationPlan
     tip_radius_mm: float
-    cycle: ProbeCycle = field(default_factory=lambda: ProbeCycle(backoff=BACKOFF_MM, vernier=True))
+    cycle: ProbeCycle = field(
+        default_factory=lambda: ProbeCycle(
+            fast_speed=SEARCH_SPEED_MM_S, backoff=BACKOFF_MM, vernier=True
+        )
+    )
     #: find every sphere first (long searches, probe down): for an arm millimetres off
     find: bool = False
 
