@@ -299,8 +299,11 @@ def test_identification_refits_without_outliers() -> None:
 
 
 def test_calibration_on_the_simulator_makes_the_arm_closer_to_the_truth(tmp_path: Path) -> None:
-    """Geometric errors only (plus the probe's noise): the calibrated model is much closer to
-    the simulator's true arm than the nominal one, at configurations it never saw."""
+    """Geometric errors only (plus the probe's noise): at 200 configurations it never saw, in
+    the calibrated volume, the calibrated model puts the ball within issue 14's 0.03 mm RMS and
+    0.08 mm max of the simulator's true arm (vernier touches weighted by their brackets), in
+    under 30 minutes of arm time. The ball alone (``body=0``): on this arm a travel between two
+    poses brings the probe's body into an artefact (docs/calibration.md, "Left out")."""
     text = (
         data_path("sim", "calibration.toml")
         .read_text()
@@ -316,8 +319,9 @@ def test_calibration_on_the_simulator_makes_the_arm_closer_to_the_truth(tmp_path
     plan = load_plan(PLAN)
     s = C.CalibrateSettings(MODEL, plan, MODEL.probe.effective_tip_radius_mm)
     planned = C.plan_calibration(s)
-    with machine_session(f"sim://?world={world}&seed=2&homing_seed=1", MODEL) as m:
+    with machine_session(f"sim://?world={world}&seed=2&homing_seed=1&body=0", MODEL) as m:
         run = C.run_calibration(m, s, planned)
+        assert not np.any(m.arm.transport.serial_port.board.true_arm.lost)  # no steps lost
         true_arm = m.arm.transport.serial_port.board.true_arm  # the truth: tests only
     assert run.after.rms_mm < 0.6 * run.before.rms_mm
     # measuring configurations in the calibrated volume (outside it the model extrapolates)
@@ -332,7 +336,10 @@ def test_calibration_on_the_simulator_makes_the_arm_closer_to_the_truth(tmp_path
     e_cal = np.linalg.norm(CM.ball(KIN, run.identification.params, qs) - truth, axis=1)
     e_nom = np.linalg.norm(K.fk(KIN, qs)[:, :3, 3] - truth, axis=1)
     rms_cal, rms_nom = np.sqrt(np.mean(e_cal**2)), np.sqrt(np.mean(e_nom**2))
-    assert rms_cal < 0.35 * rms_nom, (rms_cal, rms_nom)
+    assert rms_cal < 0.1 * rms_nom, (rms_cal, rms_nom)
+    assert rms_cal <= 0.03 and e_cal.max() <= 0.08, (rms_cal, e_cal.max())
+    assert run.identification.outliers.size <= 3  # the wide brackets are not outliers
+    assert run.floor_mm < 0.005  # beyond the brackets, about the probe's 0.002 mm
     assert run.arm_time_s < 30 * 60
 
 
