@@ -5,6 +5,7 @@ calibrated model into the config (with a backup)."""
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -92,6 +93,8 @@ def calibrate_cmd(**o: Any) -> None:
         raise AracmmError("calibrate needs --plan FILE (or --rezero)")
     plan = load_plan(o["plan_path"])
     settings = C.CalibrateSettings(model, plan, r, find=o["find"])
+    if o["find"]:  # the ordinary touch: see docs/calibration.md, "Finding the spheres"
+        settings = replace(settings, cycle=replace(settings.cycle, vernier=False))
     planned = C.plan_calibration(settings)
     if o["check"]:
         planned = C.CalibrationPlanned(
