@@ -28,6 +28,8 @@ from scipy.optimize import least_squares
 
 from aracmm import kinematics as K
 from aracmm.calibration import model as M
+from aracmm.calibration.weights import fit_floor_mm as fit_floor_mm
+from aracmm.calibration.weights import touch_sigma_mm as touch_sigma_mm
 from aracmm.errors import AracmmError
 from aracmm.fitting import FitError, fit_sphere
 
@@ -67,11 +69,15 @@ class Touches:
     """Probe triggers: ``artefact`` ``(M,)`` int (index into the artefacts), ``q`` ``(M, 6)``
     the joint angles at each trigger (rad, from the latched step counts) and ``dirs``
     ``(M, 6)`` the direction each joint was last driven in then (+1, -1, 0 unknown; None: all
-    unknown), which tells the joints' play from their zeros (:mod:`aracmm.calibration.model`)."""
+    unknown), which tells the joints' play from their zeros (:mod:`aracmm.calibration.model`).
+    ``sigma_mm`` ``(M,)`` each touch's own standard deviation along the normal (mm; None: all
+    the same, :func:`identify`'s ``noise_mm``): a touch is weighted by ``noise_mm / sigma``
+    (:func:`touch_sigma_mm` makes it from the step states bracketing each contact)."""
 
     artefact: NDArray[np.int64]
     q: F64
     dirs: F64 | None = None
+    sigma_mm: F64 | None = None
 
     def __post_init__(self) -> None:
         a = np.asarray(self.artefact, dtype=np.int64).reshape(-1)
@@ -85,6 +91,11 @@ class Touches:
         object.__setattr__(self, "artefact", a)
         object.__setattr__(self, "q", q)
         object.__setattr__(self, "dirs", d)
+        if self.sigma_mm is not None:
+            sg = np.asarray(self.sigma_mm, dtype=float).reshape(-1)
+            if sg.shape[0] != q.shape[0] or not np.all(np.isfinite(sg) & (sg > 0)):
+                raise ValueError(f"sigma_mm must be {q.shape[0]} positive finite values (mm)")
+            object.__setattr__(self, "sigma_mm", sg)
 
     def __len__(self) -> int:
         return int(self.artefact.shape[0])
@@ -93,7 +104,19 @@ class Touches:
         """The touches selected by ``keep`` (a mask or indices)."""
         k = np.asarray(keep)
         assert self.dirs is not None
-        return Touches(self.artefact[k], self.q[k], self.dirs[k])
+        sg = None if self.sigma_mm is None else self.sigma_mm[k]
+        return Touches(self.artefact[k], self.q[k], self.dirs[k], sg)
+
+    def alike(self) -> Touches:
+        """These touches without their own standard deviations (every one weighted alike)."""
+        return Touches(self.artefact, self.q, self.dirs)
+
+    def weights(self, noise_mm: float) -> F64:
+        """``(M,)`` each touch's weight in the fit: ``noise_mm / sigma_mm`` (all 1 without
+        ``sigma_mm``)."""
+        if self.sigma_mm is None:
+            return np.ones(len(self))
+        return np.asarray(noise_mm / self.sigma_mm, dtype=float)
 
 
 @dataclass(frozen=True)
@@ -329,6 +352,7 @@ class _Problem:
         p = M.ball(self.kin, params, self.touches.q, self.touches.dirs)
         a = self.touches.artefact
         d = np.linalg.norm(p - centres[a], axis=1) - (self.artefacts.radius_mm[a] + r)
+        d = d * self.touches.weights(self.noise_mm)
         bars = [
             self.bar_weight * (np.linalg.norm(centres[i] - centres[j]) - length)
             for i, j, length in self.artefacts.bars
@@ -351,6 +375,7 @@ class _Problem:
             out[np.arange(m), k + 3 * a + c] = -u[:, c]
         if self.fit_radius:
             out[:m, k + 3 * n_k] = -1.0
+        out[:m] *= self.touches.weights(self.noise_mm)[:, None]
         for b, (i, j, _) in enumerate(self.artefacts.bars):
             w = centres[i] - centres[j]
             w = w / np.linalg.norm(w)
@@ -367,6 +392,12 @@ class _Problem:
         if self.fit_radius:
             s.append(np.ones(1))
         return np.concatenate(s)
+
+
+def _condition(prob: _Problem, x: F64, scales: F64) -> float:
+    """The condition number of ``prob``'s column-scaled Jacobian at ``x``."""
+    sv = np.linalg.svd(prob.jacobian(x) * scales, compute_uv=False)
+    return float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
 
 
 def _start_centres(kin: K.Kinematics, params: M.CalibrationParams, t: Touches, n: int) -> F64:
@@ -480,9 +511,9 @@ def identify(
         )
     x0 = np.concatenate([np.zeros(len(names)), c0.ravel(), x0[k_all + 3 * n_k :]])
     scales = prob.scales()
-    jac_s = prob.jacobian(x0) * scales
-    sv = np.linalg.svd(jac_s, compute_uv=False)
-    cond0 = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+    # the condition of the poses themselves, every touch alike (the weights would multiply it
+    # by up to their own spread, which says nothing about the poses)
+    cond0 = _condition(replace(prob, touches=touches.alike()), x0, scales)
     if cond0 > max_condition:
         raise CalibrationError(
             f"ill-conditioned calibration (condition number {cond0:.3g} > {max_condition:g}):"
@@ -518,7 +549,9 @@ def identify(
     worst = _worst_artefact(r, touches.artefact, n_k)
     if mad > max_noise_factor * noise_mm:
         raise CalibrationError(
-            f"the touches scatter {mad:.4f} mm about the model, {mad / noise_mm:.1f} times the "
+            f"the touches scatter {mad:.4f} mm about the model"
+            f"{'' if touches.sigma_mm is None else ' (weighted by their own sigma)'},"
+            f" {mad / noise_mm:.1f} times the "
             f"expected {noise_mm:g} mm (worst: sphere {worst}): a sphere moved, the probe "
             "radius is wrong or the arm slipped; check them and measure again"
         )
@@ -541,7 +574,7 @@ def identify(
     sigma = float(np.sqrt(np.sum(res_in**2) / dof))
     js = prob_in.jacobian(x) * scales
     _, s_, vt = np.linalg.svd(js, full_matrices=False)
-    cond = float(s_[0] / s_[-1])
+    cond = _condition(replace(prob_in, touches=prob_in.touches.alike()), x, scales)
     cov_s = (vt.T / s_**2) @ vt * sigma**2
     cov = cov_s * np.outer(scales, scales)
     std = np.sqrt(np.diag(cov))
@@ -573,7 +606,7 @@ def identify(
         centre_std_mm=std[k : k + 3 * n_k].reshape(-1, 3),
         probe_radius_mm=radius,
         probe_radius_std_mm=float(std[-1]) if fit_probe_radius else 0.0,
-        residuals_mm=prob.residuals(x)[: len(touches)],
+        residuals_mm=prob.residuals(x)[: len(touches)] / touches.weights(noise_mm),
         outliers=outliers.astype(np.int64),
         condition=cond,
         sigma_mm=sigma,

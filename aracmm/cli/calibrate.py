@@ -5,6 +5,7 @@ calibrated model into the config (with a backup)."""
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -92,6 +93,8 @@ def calibrate_cmd(**o: Any) -> None:
         raise AracmmError("calibrate needs --plan FILE (or --rezero)")
     plan = load_plan(o["plan_path"])
     settings = C.CalibrateSettings(model, plan, r, find=o["find"])
+    if o["find"]:  # the ordinary touch: see docs/calibration.md, "Finding the spheres"
+        settings = replace(settings, cycle=replace(settings.cycle, vernier=False))
     planned = C.plan_calibration(settings)
     if o["check"]:
         planned = C.CalibrationPlanned(
@@ -131,14 +134,14 @@ def calibrate_cmd(**o: Any) -> None:
             err=True,
         )
     with machine_session(o["port"], model) as machine:
-        q, dirs, arm_time = C.measure_poses(
+        got = C.measure_touches(
             machine, settings, planned, journal, _progress(sys.stderr.isatty() and not o["as_json"])
         )
     if o["check"]:
-        check = C.check_calibration(settings, planned, q, arm_time, dirs)
+        check = C.check_calibration(settings, planned, got.q, got.arm_time_s, got.dirs)
         echo_json(check.to_dict()) if o["as_json"] else click.echo(check.summary())
         return
-    run = C.identify_calibration(settings, planned, q, arm_time, dirs)
+    run = C.identify_calibration(settings, planned, got.q, got.arm_time_s, got.dirs, got.bracket_mm)
     backup = write_calibration(config, run.calibration) if o["write"] else None
     if o["as_json"]:
         echo_json({**run.to_dict(), "written": str(config) if backup else None})
