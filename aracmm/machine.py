@@ -349,13 +349,10 @@ class ArmMachine:
         self._contact_dirs = np.zeros(6)
         #: the last contact: latched steps, the untriggered state before them, the way (unit)
         self._touch: tuple[Any, Any, F64] | None = None
-        #: the probe's trigger lag (s) and the speed its diameter was qualified at (mm/s):
-        #: each search's contact is moved back along its way by the lag's extra travel
-        #: (:mod:`aracmm.trigger`); the tip speed at the last contact, and that shift (mm)
-        probe_ = arm.model.probe
-        self._lag = (probe_.trigger_lag_s, probe_.lag_reference_speed_mm_s)
-        self.contact_speed_mm_s = math.nan
-        self._lag_shift = np.zeros(3)
+        #: the trigger lag (s) and its reference speed (mm/s), which move each search's contact
+        #: back (:mod:`aracmm.trigger`); the tip speed at the last contact, and that shift (mm)
+        self._lag = (arm.model.probe.trigger_lag_s, arm.model.probe.lag_reference_speed_mm_s)
+        self.contact_speed_mm_s, self._lag_shift = math.nan, np.zeros(3)
 
     def joints(self) -> F64:
         """The joints (rad) the arm's step counters say (after a probe: the latched stop)."""
@@ -540,14 +537,12 @@ class ArmMachine:
         v = trigger.contact_speed_mm_s(self.kin, plan, contact.steps)
         self.contact_speed_mm_s = speed if math.isnan(v) else v
         lag = trigger.lag_correction_mm(self._lag[0], self.contact_speed_mm_s, self._lag[1])
-        self._lag_shift = lag * self._touch[2] if self._touch is not None else np.zeros(3)
+        self._lag_shift = lag * self._touch[2]  # type: ignore[index]
         return ball - self._lag_shift
 
     def contact_bracket(self) -> tuple[F64, F64, F64]:
-        """The last search's contact as the board latched it: the ball centre (mm, the
-        measurement model, no lag correction) at the untriggered state before the latch, at
-        the latched state, and the search's way (unit). The trigger lies between the first
-        two."""
+        """The ball centres (mm, the measurement model, no lag correction) at the untriggered
+        state before the last latch and at the latch (the trigger lies between), the way."""
         if self._touch is None or self._touch[1] is None:
             raise MachineProbeError("no contact with a state before it")
         latched, before, way = self._touch
@@ -570,13 +565,10 @@ class ArmMachine:
 
     def refine_contact(self, advance_mm: float = vernier.ADVANCE_MM) -> F64:
         """The last contact again, located to ``advance_mm`` instead of a joint step (the
-        vernier touch, :mod:`aracmm.motion.vernier`): back to the untriggered state before
-        the contact, then increments of a fraction of a step along the approach (chosen afresh
-        every few, since they are linear in the joints) until the probe triggers; the contact
-        is half way between the latched state and the untriggered state farthest along the
-        approach. Where no combination of joints makes such an increment, the increments do
-        not reach the surface within vernier.REACH_STEPS, or the probe reads active where it
-        did not before, the contact stays as it was. The ball centre."""
+        vernier touch, :mod:`aracmm.motion.vernier`, docs/motion.md): from the untriggered
+        state before it, increments of a fraction of a step along the approach until the probe
+        triggers; the contact half way between the latch and the last untriggered state. Where
+        that cannot be done, the contact as it was. The ball centre."""
         if self._touch is None or self._touch[1] is None or self._contact_q is None:
             raise MachineProbeError("no contact to refine")
         latched, before, way = self._touch
@@ -660,18 +652,15 @@ class ArmMachine:
         return self._contact_dirs.copy()
 
     def contact_bracket_mm(self) -> float:
-        """How far apart along the approach (mm, nominal model) the two step states are that
-        bracket the last contact: the latched one and the untriggered one before it (after a
-        vernier touch, its increment's); the contact lies between them. NaN when the state
-        before is not known."""
+        """How far apart along the approach (mm) the two step states are that bracket the last
+        contact (:meth:`contact_bracket`; after a vernier touch, its increment's); NaN when
+        the state before is not known."""
         if self._touch is None:
             raise MachineProbeError("no contact yet")
-        latched, before, way = self._touch
-        if before is None:
+        if self._touch[1] is None:
             return math.nan
-        states = np.stack([np.asarray(before), np.asarray(latched)]).astype(np.int64)
-        x = K.fk(self.kin, K.steps_to_angles(self.kin, states))[:, :3, 3]
-        return abs(float(np.asarray(way) @ (x[1] - x[0])))
+        before, latched, way = self.contact_bracket()
+        return abs(float(way @ (latched - before)))
 
     def recover(self) -> None:
         self.arm.clear()
