@@ -254,9 +254,9 @@ def choose_cycle(mode: str, lag_qualified: bool, **kw: object) -> ProbeCycle:
     correction (:mod:`aracmm.trigger`) brings to the slow touch's depth, in about three
     quarters of the double touch's arm time; it needs the lag measured (``aracmm qualify``),
     since without the correction a touch at 30 mm/s lands 0.01-0.02 mm deep. Not the default:
-    on the realistic simulated arm it still lands 0.007 mm above the double touch (the joints'
-    play under the trigger force, which follows the touch's history: a hop before it, or the
-    double touch's back-off; docs/scanning.md)."""
+    on the realistic simulated arms it still lands 0.002-0.007 mm above the double touch (the
+    joints' play under the trigger force, which follows the touch's history: a hop before it,
+    or the double touch's back-off; docs/scanning.md)."""
     if mode not in TOUCH_MODES:
         raise PlanError(f"the touch mode must be one of {', '.join(TOUCH_MODES)}, got {mode!r}")
     if mode == "double":
