@@ -5,10 +5,10 @@ The sphere's pattern is touched with the nominal tip (:func:`~aracmm.procedures.
 touch_sphere`); the effective tip radius is ``R_fit - D_cal / 2``. Then the sphere's centre is
 located (5 touches) with the probe spun about its axis to each of the spins: a ball off the J6
 axis moves the centre with the spin, which :func:`aracmm.metrology.fit_tool_offset` turns into
-the ball's position in the flange frame across the axis. Last, with ``lag``, the trigger lag
-(:mod:`aracmm.procedures.lag`): how much farther a faster touch goes before the probe reports
-it, so that touches at other speeds than the qualification's are corrected to it. Lengths in
-mm, angles in degrees.
+the ball's position in the flange frame across the axis. Between the two, with ``lag``, the
+trigger lag (:mod:`aracmm.procedures.lag`): how much farther a faster touch goes before the
+probe reports it, so that touches at other speeds than the qualification's are corrected to
+it. Lengths in mm, angles in degrees.
 """
 
 from __future__ import annotations
