@@ -12,6 +12,8 @@ command modules. ``tests/test_startup.py`` checks that the table matches the com
 
 from __future__ import annotations
 
+import sys
+
 from aracmm.cli._common import AracmmGroup, main_group
 
 #: Every top-level command: name -> (the module that registers it, its short help as click
@@ -99,4 +101,25 @@ __all__ = ["COMMANDS", "AracmmGroup", "main", "main_group"]
 
 
 def main() -> None:
-    main_group(prog_name="aracmm")
+    """The ``aracmm`` program. Once the command has ended (its message printed, its exit code
+    set), a further Ctrl-C or SIGTERM is ignored: a second interrupt sent while the first was
+    being handled would otherwise land in the interpreter's exit and kill the process by the
+    signal (exit -2) after everything had been saved and said. One that lands before the
+    command's own handler has run is reported as an interruption (exit 2)."""
+    import signal
+
+    def quiet() -> None:
+        for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+            sig = getattr(signal, name, None)
+            if sig is not None:
+                signal.signal(sig, signal.SIG_IGN)
+
+    try:
+        main_group(prog_name="aracmm")
+    except SystemExit:
+        quiet()
+        raise
+    except KeyboardInterrupt:
+        quiet()
+        print("aracmm: interrupted", file=sys.stderr)
+        sys.exit(2)
