@@ -60,9 +60,9 @@ def lag_correction_mm(lag_s: float, speed_mm_s: float, reference_speed_mm_s: flo
 class LagFit:
     """The trigger lag fitted from interval-censored offsets (:func:`fit_lag`).
 
-    ``lag_s``: tau (s); ``offset_mm``: c, the trigger offset extrapolated to speed 0 relative
-    to the reference contacts; ``sigma_mm``: the noise scale assumed; ``lag_sd_s``: the
-    standard uncertainty of tau (from the likelihood's curvature); ``n``: touches used;
+    ``lag_s``: tau (s); ``offset_mm``: the places' offsets at speed 0 (relative to their
+    reference points), averaged; ``sigma_mm``: the noise scale assumed; ``lag_sd_s``: the
+    standard deviation of tau's posterior; ``n``: touches used;
     ``inconsistent``: touches whose interval misses the fitted offset by more than 4 sigma."""
 
     lag_s: float
@@ -71,10 +71,6 @@ class LagFit:
     lag_sd_s: float
     n: int
     inconsistent: int
-
-    def offset_at(self, speed_mm_s: ArrayLike) -> F64:
-        """The fitted trigger offset (mm) at ``speed_mm_s``."""
-        return self.offset_mm + self.lag_s * np.asarray(speed_mm_s, dtype=float)
 
 
 def _log_interval_prob(lo: F64, hi: F64, mu: F64, sigma: float) -> F64:
@@ -89,18 +85,6 @@ def _log_interval_prob(lo: F64, hi: F64, mu: F64, sigma: float) -> F64:
     with np.errstate(divide="ignore", invalid="ignore"):
         out = la + np.log1p(-np.exp(np.minimum(lb - la, 0.0)))
     return np.where(np.isfinite(out), out, -1e6)
-
-
-def neg_log_likelihood(
-    params: ArrayLike, lo: ArrayLike, hi: ArrayLike, speed: ArrayLike, sigma_mm: float
-) -> float:
-    """``-log L`` of ``(c, tau)`` for offsets in ``[lo, hi]`` (mm) at ``speed`` (mm/s) with a
-    Gaussian noise of ``sigma_mm``."""
-    c, tau = (float(x) for x in np.asarray(params, dtype=float))
-    mu = c + tau * np.asarray(speed, dtype=float)
-    return -float(
-        np.sum(_log_interval_prob(np.asarray(lo, float), np.asarray(hi, float), mu, sigma_mm))
-    )
 
 
 def fit_lag(
