@@ -440,18 +440,54 @@ def plan_sphere_waypoints(
     return out
 
 
-def joint_path_clearance(
-    kin: Any, q_from: ArrayLike, q_to: ArrayLike, spheres: ArrayLike, samples: int = 24
+def probe_sphere_clearance(body: Any, tool_poses: ArrayLike, spheres: ArrayLike) -> F64:
+    """``(N,)`` least clearance (mm) of the probe's parts (``body``: an
+    :class:`aracmm.inspection.collision.ProbeBody`: the ball, the stylus and the body as
+    capsules) from any of ``spheres`` ``(m, 4)`` (centre, the sphere's own radius) at each of
+    ``(N, 4, 4)`` tool poses: the gap between the nearest part's surface and the sphere's,
+    exact for capsules (zero or less where they touch or overlap)."""
+    a, b = body.segments_at(tool_poses)  # (N, 3, 3): pose, part, xyz
+    sph = np.atleast_2d(np.asarray(spheres, dtype=float))
+    ab = b - a
+    len2 = np.einsum("npi,npi->np", ab, ab)
+    ac = sph[None, None, :, :3] - a[:, :, None, :]  # (N, 3, m, 3)
+    t = np.einsum("npmi,npi->npm", ac, ab) / np.where(len2 > 0, len2, 1.0)[:, :, None]
+    t = np.clip(np.where(len2[:, :, None] > 0, t, 0.0), 0.0, 1.0)
+    near = a[:, :, None, :] + t[..., None] * ab[:, :, None, :]
+    d = np.linalg.norm(near - sph[None, None, :, :3], axis=-1)
+    d = d - body.radii[None, :, None] - sph[None, None, :, 3]
+    return np.asarray(d.min(axis=(1, 2)), dtype=float)
+
+
+def joint_path_probe_clearance(
+    kin: Any,
+    q_from: ArrayLike,
+    q_to: ArrayLike,
+    spheres: ArrayLike,
+    body: Any,
+    *,
+    spacing_mm: float = 2.0,
+    max_samples: int = 4096,
 ) -> float:
-    """Least distance (mm) of the ball centre from any of ``spheres`` ``(m, 4)`` (centre,
-    radius) along the joint-interpolated move ``q_from -> q_to``, minus the sphere's radius:
-    how much room a joint move leaves the tip ball (compare with the tip radius)."""
+    """Least clearance (mm) of the whole probe (:func:`probe_sphere_clearance`) from any of
+    ``spheres`` along the joint-interpolated move ``q_from -> q_to``, sampled so that no point
+    of the probe's axes moves more than ``spacing_mm`` between two samples (at most
+    ``max_samples``): what a move can miss lies within half that of a sample."""
     from aracmm import kinematics as K
 
     a = np.asarray(q_from, dtype=float)
     b = np.asarray(q_to, dtype=float)
-    s = np.linspace(0.0, 1.0, samples)[:, None]
-    p = K.fk(kin, a + s * (b - a))[:, :3, 3]
-    sph = np.atleast_2d(np.asarray(spheres, dtype=float))
-    d = np.linalg.norm(p[:, None, :] - sph[None, :, :3], axis=2) - sph[None, :, 3]
-    return float(d.min())
+
+    def poses(n: int) -> F64:
+        s = np.linspace(0.0, 1.0, n)[:, None]
+        return np.asarray(K.fk(kin, a + s * (b - a)), dtype=float)
+
+    n = 33
+    p = poses(n)
+    ea, eb = body.segments_at(p)
+    ends = np.concatenate([ea, eb], axis=1)  # (n, 6, 3)
+    step = float(np.linalg.norm(np.diff(ends, axis=0), axis=-1).max()) if n > 1 else 0.0
+    want = int(min(max_samples, max(n, math.ceil((n - 1) * step / spacing_mm) + 1)))
+    if want > n:
+        p = poses(want)
+    return float(probe_sphere_clearance(body, p, spheres).min())

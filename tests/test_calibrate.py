@@ -302,8 +302,9 @@ def test_calibration_on_the_simulator_makes_the_arm_closer_to_the_truth(tmp_path
     """Geometric errors only (plus the probe's noise): at 200 configurations it never saw, in
     the calibrated volume, the calibrated model puts the ball within issue 14's 0.03 mm RMS and
     0.08 mm max of the simulator's true arm (vernier touches weighted by their brackets), in
-    under 30 minutes of arm time. The ball alone (``body=0``): on this arm a travel between two
-    poses brings the probe's body into an artefact (docs/calibration.md, "Left out")."""
+    under 30 minutes of arm time. The whole probe is modelled: on this arm a travel between
+    two poses brought the probe's body into an artefact until the hops were checked for the
+    whole probe."""
     text = (
         data_path("sim", "calibration.toml")
         .read_text()
@@ -319,7 +320,7 @@ def test_calibration_on_the_simulator_makes_the_arm_closer_to_the_truth(tmp_path
     plan = load_plan(PLAN)
     s = C.CalibrateSettings(MODEL, plan, MODEL.probe.effective_tip_radius_mm)
     planned = C.plan_calibration(s)
-    with machine_session(f"sim://?world={world}&seed=2&homing_seed=1&body=0", MODEL) as m:
+    with machine_session(f"sim://?world={world}&seed=2&homing_seed=1", MODEL) as m:
         run = C.run_calibration(m, s, planned)
         assert not np.any(m.arm.transport.serial_port.board.true_arm.lost)  # no steps lost
         true_arm = m.arm.transport.serial_port.board.true_arm  # the truth: tests only
@@ -423,11 +424,8 @@ def test_find_measures_a_sphere_that_is_not_where_the_plan_says(tmp_path: Path) 
     plan.write_text(text.replace("poses = 48", "poses = 27").replace("heldout = 12", "heldout = 4"))
     cfg = tmp_path / "arm.toml"
     shutil.copy(data_path("ar3.toml"), cfg)
-    # body=0: with --find, a travel between tilted poses brings the probe body into the
-    # reference sphere (docs/calibration.md, "Left out": calibrate's travels are not checked
-    # against the artefacts yet); these tests are about finding the spheres
     args = ["calibrate", "--plan", str(plan), "--config", str(cfg), "--json", "--port",
-            "sim://?world=calibration&body=0"]  # fmt: skip
+            "sim://?world=calibration"]  # fmt: skip
     r = CliRunner().invoke(main_group, [*args, "--journal", str(tmp_path / "a.jsonl")])
     assert r.exit_code == 2 and "is not where the plan says" in r.output and "--find" in r.output
     r = CliRunner().invoke(main_group, [*args, "--find", "--journal", str(tmp_path / "b.jsonl")])
@@ -445,7 +443,7 @@ def test_an_as_built_arm_calibrates_with_find(tmp_path: Path) -> None:
     calibrated model explains the held-out touches to a few hundredths of a millimetre."""
     cfg = tmp_path / "arm.toml"
     shutil.copy(data_path("ar3.toml"), cfg)
-    port = "sim://?world=calibration&errors=as-built&seed=2&homing_seed=2&body=0"  # see above
+    port = "sim://?world=calibration&errors=as-built&seed=2&homing_seed=2"
     args = ["calibrate", "--plan", str(PLAN), "--config", str(cfg), "--json", "--port", port,
             "--journal", str(tmp_path / "j.jsonl")]  # fmt: skip
     r = CliRunner().invoke(main_group, args)

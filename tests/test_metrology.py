@@ -116,7 +116,6 @@ from aracmm.metrology import (  # noqa: E402
     CENTRE_5,
     ORIENTATIONS,
     fit_tool_offset,
-    joint_path_clearance,
     orientation_rotation,
     parse_bar_positions,
     point_test_configurations,
@@ -217,28 +216,112 @@ def test_point_test_configurations_are_reachable_and_distinct():
     assert none == [] and len(why) == len(ORIENTATIONS)
 
 
-def test_joint_path_clearance_analytic():
+def _point_probe():
+    """A probe that is its ball centre alone (every part a point)."""
+    from aracmm.inspection.collision import Capsule, ProbeBody
+
+    o = np.zeros(3)
+    return ProbeBody(Capsule("ball", o, o, 0.0), Capsule("stylus", o, o, 0.0),
+                     Capsule("body", o, o, 0.0))  # fmt: skip
+
+
+def test_joint_path_probe_clearance_analytic():
     from aracmm import kinematics as K
     from aracmm.config import load_model
+    from aracmm.metrology import joint_path_probe_clearance
 
-    kin = load_model().kinematics
+    kin, body = load_model().kinematics, _point_probe()
     q = kin.q_rest
     p = K.fk(kin, q[None])[0, :3, 3]
     sph = [[*(p + [30.0, 40.0, 0.0]), 10.0]]  # 50 mm away, radius 10
-    assert joint_path_clearance(kin, q, q, sph) == pytest.approx(40.0, abs=1e-9)
-    # turning J1 only swings the ball centre about the base's z axis: the clearance is the
-    # least distance of the rotated point from the sphere's centre at the sampled angles
+    assert joint_path_probe_clearance(kin, q, q, sph, body) == pytest.approx(40.0, abs=1e-9)
+    # turning J1 only swings the ball centre on a level arc about the base's z axis: a sphere
+    # 25 mm above the arc's middle is nearest it there, 25 mm; samples 2 mm apart come within
+    # 25 + 1^2 / (2 * 25) mm of it
     q2 = q + np.radians([20.0, 0, 0, 0, 0, 0])
-    samples = 24
-    phi = np.radians(20.0) * np.linspace(0.0, 1.0, samples)
-    cos, sin = np.cos(phi), np.sin(phi)
-    rot = np.stack([cos * p[0] - sin * p[1], sin * p[0] + cos * p[1], np.full(samples, p[2])], 1)
-    for centre, radius in ((p + [30.0, 40.0, 0.0], 10.0), (rot[13] + [0.0, 0.0, 25.0], 5.0)):
-        expected = float(np.min(np.linalg.norm(rot - centre, axis=1))) - radius
-        got = joint_path_clearance(kin, q, q2, [[*centre, radius]], samples=samples)
-        assert got == pytest.approx(expected, abs=1e-9)
-    # the second sphere sits 25 mm above the 14th sample: that is where the path comes closest
-    assert got == pytest.approx(20.0, abs=1e-9)
+    mid = K.fk(kin, (0.5 * (q + q2))[None])[0, :3, 3]
+    got = joint_path_probe_clearance(kin, q, q2, [[*(mid + [0.0, 0.0, 25.0]), 5.0]], body)
+    assert 20.0 - 1e-9 <= got <= 20.0 + 0.02
     # of several spheres, the nearest counts
-    both = [[*(p + [30.0, 40.0, 0.0]), 10.0], [*(rot[13] + [0.0, 0.0, 25.0]), 5.0]]
-    assert joint_path_clearance(kin, q, q2, both) == pytest.approx(20.0, abs=1e-9)
+    both = [[*(p + [30.0, 40.0, 0.0]), 10.0], [*(mid + [0.0, 0.0, 25.0]), 5.0]]
+    assert joint_path_probe_clearance(kin, q, q2, both, body) == pytest.approx(got, abs=1e-12)
+
+
+def _brute_probe_clearance(body, poses, spheres, n=4001):
+    """A second implementation: points along each part's axis, densely."""
+    a, b = body.segments_at(poses)
+    u = np.linspace(0.0, 1.0, n)
+    out = []
+    for k in range(len(poses)):
+        best = np.inf
+        for part in range(3):
+            pts = a[k, part] + u[:, None] * (b[k, part] - a[k, part])
+            for c in np.atleast_2d(spheres):
+                d = np.linalg.norm(pts - c[:3], axis=1).min() - body.radii[part] - c[3]
+                best = min(best, d)
+        out.append(best)
+    return np.array(out)
+
+
+def test_probe_sphere_clearance_against_dense_sampling_and_a_known_case():
+    from aracmm.config import load_model
+    from aracmm.inspection.collision import ProbeBody
+    from aracmm.metrology import probe_sphere_clearance
+
+    probe = load_model().probe
+    body = ProbeBody.from_probe(probe)
+    rng = np.random.default_rng(4)
+    poses = np.stack([np.eye(4)] * 12)
+    for k in range(12):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        poses[k, :3, :3] = q * np.sign(np.linalg.det(q))
+        poses[k, :3, 3] = rng.uniform(-30, 30, 3)
+    spheres = np.column_stack([rng.uniform(-60, 60, (5, 3)), rng.uniform(3, 15, 5)])
+    got = probe_sphere_clearance(body, poses, spheres)
+    brute = _brute_probe_clearance(body, poses, spheres)
+    # the exact distance is never above the sampled one, and the sampling is fine enough
+    assert np.all(got <= brute + 1e-9)
+    assert np.allclose(got, brute, atol=0.01)
+    # a sphere on the body's axis, 40 mm behind the ball: inside the body by its radius
+    t = np.eye(4)
+    sph = [[0.0, 0.0, -40.0, 5.0]]
+    assert probe_sphere_clearance(body, t[None], sph)[0] == pytest.approx(
+        -5.0 - probe.body_diameter_mm / 2.0
+    )
+    # beside the ball, 20 mm off the axis at the ball's height: the ball is nearest
+    sph = [[20.0, 0.0, 0.0, 5.0]]
+    assert probe_sphere_clearance(body, t[None], sph)[0] == pytest.approx(
+        15.0 - probe.tip_diameter_mm / 2.0
+    )
+
+
+def test_joint_path_probe_clearance_sees_the_body_the_ball_alone_misses():
+    """A sphere behind the ball on the tool axis (where the probe body is): the ball's own
+    clearance says 33 mm of room, the whole probe's that the body is in it; on a J1 swing it
+    agrees with a dense second sampling within half its 2 mm spacing."""
+    from aracmm import kinematics as K
+    from aracmm.config import load_model
+    from aracmm.inspection.collision import ProbeBody
+    from aracmm.metrology import joint_path_probe_clearance
+
+    model = load_model()
+    kin, body = model.kinematics, ProbeBody.from_probe(model.probe)
+    q = kin.q_rest
+    t = K.fk(kin, q[None])[0]
+    behind = t[:3, 3] - 40.0 * t[:3, 2]
+    sph = [[*behind, 5.0]]
+    ball_only = joint_path_probe_clearance(kin, q, q, sph, _point_probe())
+    assert ball_only - model.probe.tip_diameter_mm / 2.0 == pytest.approx(33.0, abs=1e-9)
+    assert joint_path_probe_clearance(kin, q, q, sph, body) < 0.0
+    # a J1 swing of 60 deg, a small sphere 12 mm ahead of the ball part of the way: the whole
+    # probe's clearance equals the dense second implementation's
+    q2 = q + np.radians([60.0, 0, 0, 0, 0, 0])
+    mid = K.fk(kin, (q + 0.37 * (q2 - q))[None])[0]
+    sph = [[*(mid[:3, 3] + 12.0 * mid[:3, 2]), 2.0]]
+    got = joint_path_probe_clearance(kin, q, q2, sph, body)
+    dense = K.fk(kin, q + np.linspace(0, 1, 20001)[:, None] * (q2 - q))
+    from aracmm.metrology import probe_sphere_clearance
+
+    ref = float(probe_sphere_clearance(body, dense, sph).min())
+    assert ref <= got <= ref + 1.0
+    assert ref == pytest.approx(12.0 - 2.0 - model.probe.tip_diameter_mm / 2.0, abs=0.05)

@@ -220,17 +220,29 @@ def tf_pose(point: F64, rotation: F64) -> F64:
 
 def clear_hops(s: CalibrateSettings, poses: list[PlannedPose]) -> list[PlannedPose]:
     """Check the joint move into every pose (from the rest pose, then from the previous
-    pose) against every artefact: where the ball would pass within ``HOP_CLEARANCE_MM`` of
-    one, go over them instead (up ``LIFT_MM`` at both ends); a pose that cannot be reached
-    either way is left out."""
+    pose) against every artefact: where any part of the probe (the ball, the stylus, the
+    body: ``[probe]``'s geometry) would pass within ``HOP_CLEARANCE_MM`` of one, go over them
+    instead (straight up ``LIFT_MM``, the joint move, straight down: each checked); a pose that
+    cannot be reached either way is left out."""
     from dataclasses import replace
 
-    from aracmm.metrology import joint_path_clearance
+    from aracmm.inspection.collision import ProbeBody
+    from aracmm.metrology import joint_path_probe_clearance, probe_sphere_clearance
 
     kin = kinematics_of(s.model)
-    spheres = np.array(
-        [[*a.center_mm, a.diameter_mm / 2.0 + s.tip_radius_mm] for a in s.plan.artefacts]
-    )
+    body = ProbeBody.from_probe(s.model.probe)
+    spheres = np.array([[*a.center_mm, a.diameter_mm / 2.0] for a in s.plan.artefacts])
+
+    def hop_clear(q0: F64, q1: F64) -> bool:
+        return joint_path_probe_clearance(kin, q0, q1, spheres, body) >= HOP_CLEARANCE_MM
+
+    def rise_clear(q: F64) -> bool:  # straight up LIFT_MM from the joints q, turned as there
+        t = K.fk(kin, q[None])[0]
+        n = math.ceil(LIFT_MM / 2.0) + 1
+        poses = np.broadcast_to(t, (n, 4, 4)).copy()
+        poses[:, 2, 3] += np.linspace(0.0, LIFT_MM, n)
+        return bool(probe_sphere_clearance(body, poses, spheres).min() >= HOP_CLEARANCE_MM)
+
     out: list[PlannedPose] = []
     q_prev: F64 = kin.q_rest
     prev: PlannedPose | None = None
@@ -238,7 +250,7 @@ def clear_hops(s: CalibrateSettings, poses: list[PlannedPose]) -> list[PlannedPo
         q = _safe_joints(s, p)
         if q is None:
             continue
-        if joint_path_clearance(kin, q_prev, q, spheres, 48) >= HOP_CLEARANCE_MM:
+        if hop_clear(q_prev, q):
             out.append(p)
             q_prev, prev = q, p
             continue
@@ -247,7 +259,9 @@ def clear_hops(s: CalibrateSettings, poses: list[PlannedPose]) -> list[PlannedPo
         if (
             up_from is not None
             and up_to is not None
-            and joint_path_clearance(kin, up_from, up_to, spheres, 48) >= HOP_CLEARANCE_MM
+            and (prev is None or rise_clear(q_prev))
+            and rise_clear(q)
+            and hop_clear(up_from, up_to)
         ):
             out.append(replace(p, lift_mm=LIFT_MM))
             q_prev, prev = q, p

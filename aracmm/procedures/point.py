@@ -19,13 +19,14 @@ from numpy.typing import NDArray
 from aracmm import kinematics as K
 from aracmm import transforms as tf
 from aracmm.errors import AracmmError
+from aracmm.inspection.collision import ProbeBody
 from aracmm.machine import Machine, ProbeMissed, check_reachable
 from aracmm.metrology import (
     METHOD_NOTE,
     ArmConfiguration,
     PointTestResult,
     evaluate_point,
-    joint_path_clearance,
+    joint_path_probe_clearance,
     point_test_configurations,
     sphere_pattern,
     sphere_route,
@@ -95,12 +96,13 @@ def check_point(s: PointSettings) -> PointPlan:
     for cfg in configs:
         pose = tf.oriented_poses(top, cfg.rotation)
         q_top.append(K.ik(kin, pose, branch=cfg.branch).joints[0])
+    body = ProbeBody.from_probe(s.model.probe)
     for a, b, cfg in zip(q_top, q_top[1:], configs[1:], strict=False):
-        room = joint_path_clearance(kin, a, b, [[*c, d / 2]])
-        if room < r + TURN_CLEARANCE_MM:
+        room = joint_path_probe_clearance(kin, a, b, [[*c, d / 2]], body)
+        if room < TURN_CLEARANCE_MM:
             raise AracmmError(
-                f"turning to '{cfg.name}' over the sphere would bring the ball within"
-                f" {room - r:.1f} mm of it"
+                f"turning to '{cfg.name}' over the sphere would bring the probe within"
+                f" {room:.1f} mm of it"
             )
     return PointPlan(tuple(configs), tuple(why))
 

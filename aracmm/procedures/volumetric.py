@@ -23,12 +23,13 @@ from numpy.typing import NDArray
 from aracmm import kinematics as K
 from aracmm import transforms as tf
 from aracmm.errors import AracmmError
+from aracmm.inspection.collision import ProbeBody
 from aracmm.machine import DOWN, TRAVEL_SPEED_MM_S, Machine, ProbeMissed, check_reachable
 from aracmm.metrology import (
     METHOD_NOTE,
     VolumetricResult,
     evaluate_ballbar,
-    joint_path_clearance,
+    joint_path_probe_clearance,
     parse_bar_positions,
     sphere_pattern,
     sphere_route,
@@ -124,12 +125,13 @@ def check_volumetric(s: VolumetricSettings) -> None:
     check_reachable(s.model, over, "the travel height over the bar")
     q_over = K.ik(kin, tf.approach_poses(over, DOWN)).joints
     spheres = np.column_stack([balls, np.full(len(balls), d / 2)])
+    body = ProbeBody.from_probe(s.model.probe)
     for i in range(1, len(balls)):
-        room = joint_path_clearance(kin, q_over[i - 1], q_over[i], spheres)
-        if room < r + TURN_CLEARANCE_MM:
+        room = joint_path_probe_clearance(kin, q_over[i - 1], q_over[i], spheres, body)
+        if room < TURN_CLEARANCE_MM:
             raise AracmmError(
-                f"the travel to position {i // 2 + 1} would bring the ball within"
-                f" {room - r:.1f} mm of a ball: space the positions out or lower them"
+                f"the travel to position {i // 2 + 1} would bring the probe within"
+                f" {room:.1f} mm of a ball: space the positions out or lower them"
             )
 
 
