@@ -510,6 +510,46 @@ def test_rezero_against_the_calibrations_own_residuals_cancels_unmodelled_effect
         I.rezero(*args, **kw, target_mm=residuals[:-5])
 
 
+def test_rezero_weighted_by_the_touches_own_sigma_beats_every_touch_alike(layout, selection):
+    """A third of the touches scatter by 0.08 mm (an ordinary touch's step bracket), the rest
+    by 0.002 mm (vernier touches): weighted by their sigmas, the zeros come out within their
+    reported deviations and several times closer than with every touch alike."""
+    centres, _, cands = layout
+    calibrated = true_params(5)
+    on_ref = np.nonzero(cands.artefact == 0)[0]
+    sel = PL.select_poses(KIN, cands.take(on_ref), 6, min_per_artefact=0)
+    shift = np.radians([0.04, -0.03, 0.02, 0.05, -0.05])
+    v = calibrated.vector()
+    for j in range(5):
+        v[M.param_index(f"J{j + 1}.dtheta")] += shift[j]
+    after = M.CalibrationParams.from_vector(v)
+    n = 6 * PL.TOUCHES_PER_POSE
+    errs_w, errs_u = [], []
+    for seed in range(6):
+        rng = np.random.default_rng(100 + seed)
+        sigma = np.where(rng.random(n) < 1 / 3, 0.08, 0.002)
+        targets = sel.poses.ball_poses.reshape(-1, 4, 4).copy()
+        targets[:, :3, 3] += (sigma * rng.normal(size=n))[:, None] * sel.poses.normals.reshape(
+            -1, 3
+        )
+        r = M.refine_ik(KIN, after, targets, sel.poses.joints.reshape(-1, 6))
+        assert r.ok.all()
+        art = np.zeros(n, dtype=np.int64)
+        kw = {"probe_radius_mm": R_PROBE, "joints": (0, 1, 2, 3, 4)}
+        args = (KIN, calibrated)
+        w = I.rezero(*args, I.Touches(art, r.joints, None, sigma), centres[:1], R_SPHERE, **kw)
+        u = I.rezero(*args, I.Touches(art, r.joints), centres[:1], R_SPHERE, **kw)
+        assert np.all(np.abs(w.delta_rad - shift) < np.maximum(5 * w.std_rad, 1e-6))
+        # the residuals it reports are the unweighted ones, touch by touch
+        p = M.ball(KIN, w.params, r.joints)
+        raw = np.linalg.norm(p - centres[0], axis=1) - (R_SPHERE + R_PROBE)
+        assert np.allclose(w.residuals_mm, raw, atol=1e-9)
+        assert w.rms_mm == pytest.approx(float(np.sqrt(np.mean(raw**2))), abs=1e-12)
+        errs_w.append(np.abs(w.delta_rad - shift).max())
+        errs_u.append(np.abs(u.delta_rad - shift).max())
+    assert np.median(errs_u) > 3 * np.median(errs_w)
+
+
 def test_probe_radius_can_be_fitted_with_ball_bars(layout, selection):
     centres, bars, _ = layout
     true = true_params(11)

@@ -629,7 +629,8 @@ def _worst_artefact(r: F64, artefact: NDArray[np.int64], n: int) -> int:
 class RezeroResult:
     """:func:`rezero`'s answer: the updated ``params`` (only ``dtheta`` of ``joints`` changed),
     the change per re-identified joint ``delta_rad`` and its ``std_rad``, the scaled
-    ``condition`` number, and the residuals (mm) before and after."""
+    ``condition`` number, and the residuals (mm) before and after (``residuals_mm`` ``(M,)``
+    each touch's after, less its target)."""
 
     params: M.CalibrationParams
     joints: tuple[int, ...]
@@ -638,6 +639,7 @@ class RezeroResult:
     condition: float
     rms_before_mm: float
     rms_mm: float
+    residuals_mm: F64
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -673,7 +675,10 @@ def rezero(
     that repeats the touches of the calibration passes what those touches measured then: the
     effects the model does not describe (backlash on the side the route leaves it, the arm's
     yield under the probe's force, the probe's lobing) are the same in both and cancel, and
-    only the change of the zeros remains."""
+    only the change of the zeros remains.
+
+    ``touches.sigma_mm`` (if given) weights each touch by ``1 / sigma`` (a vernier touch's
+    narrow bracket against an ordinary one's step); the residuals reported are unweighted."""
     centres = np.asarray(centres_mm, dtype=float).reshape(-1, 3)
     radius = np.broadcast_to(np.asarray(radius_mm, dtype=float), (centres.shape[0],))
     js = tuple(int(j) for j in joints)
@@ -701,15 +706,22 @@ def rezero(
         return M.CalibrationParams.from_vector(v)
 
     q, dirs = touches.q, touches.dirs
+    # weights 1 / sigma, scaled to a mean of one (the solution does not depend on the scale)
+    sg = touches.sigma_mm
+    w = np.ones(len(touches)) if sg is None else (1.0 / sg) / float(np.mean(1.0 / sg))
+
+    def raw(x: F64) -> F64:
+        return np.linalg.norm(M.ball(kin, unpack(x), q, dirs) - c, axis=1) - rr
 
     def fun(x: F64) -> F64:
-        return np.linalg.norm(M.ball(kin, unpack(x), q, dirs) - c, axis=1) - rr
+        return w * raw(x)
 
     def jac(x: F64) -> F64:
         p_ = unpack(x)
         p = M.ball(kin, p_, q, dirs)
         u = (p - c) / np.linalg.norm(p - c, axis=1, keepdims=True)
-        return np.einsum("mi,mik->mk", u, M.ball_jacobian(kin, p_, q, dirs)[:, :, idx])
+        j = np.einsum("mi,mik->mk", u, M.ball_jacobian(kin, p_, q, dirs)[:, :, idx])
+        return w[:, None] * j
 
     x0 = np.zeros(len(js))
     length = kin.characteristic_length_mm
@@ -720,7 +732,7 @@ def rezero(
             f"the touches do not separate the joint zeros (condition number {cond0:.3g}):"
             " touch the reference sphere with more varied probe orientations"
         )
-    rms0 = float(np.sqrt(np.mean(fun(x0) ** 2)))
+    rms0 = float(np.sqrt(np.mean(raw(x0) ** 2)))
     sol = least_squares(fun, x0, jac=jac, xtol=1e-14, ftol=1e-14, gtol=1e-14)
     r = sol.fun
     dof = max(1, r.shape[0] - len(js))
@@ -735,7 +747,8 @@ def rezero(
         std_rad=np.sqrt(np.diag(cov)),
         condition=float(s_[0] / s_[-1]),
         rms_before_mm=rms0,
-        rms_mm=float(np.sqrt(np.mean(r**2))),
+        rms_mm=float(np.sqrt(np.mean(raw(sol.x) ** 2))),
+        residuals_mm=raw(sol.x),
     )
 
 

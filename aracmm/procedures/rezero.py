@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from aracmm.calibration import identify as ident
 from aracmm.calibration import model as CM
@@ -27,10 +28,13 @@ from aracmm.procedures.calibrate import (
     check_route,
     clear_hops,
     kinematics_of,
-    measure_poses,
+    measure_touches,
     planned_pose,
     routes_reachable,
 )
+from aracmm.procedures.calibrate_fit import FLOOR_MM, TOUCH_NOISE_MM
+
+F64 = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -106,20 +110,46 @@ def run_rezero(
     cal = s.model.calibration
     assert cal is not None and cal.reference_center_mm is not None
     assert cal.reference_diameter_mm is not None
-    q, dirs, arm_time = measure_poses(machine, s, planned, None, progress)
-    t = ident.Touches(
-        np.zeros(len(planned.poses) * TOUCHES_PER_POSE, dtype=np.int64),
-        q.reshape(-1, 6),
-        dirs.reshape(-1, 6),
-    )
+    m = measure_touches(machine, s, planned, None, progress)
     params = CM.CalibrationParams.from_dict(cal.params_dict())
-    res = ident.rezero(
-        kinematics_of(s.model), params, t, np.array([cal.reference_center_mm]),
-        np.array([cal.reference_diameter_mm / 2.0]), probe_radius_mm=s.tip_radius_mm,
-        joints=(0, 1, 2, 3, 4), target_mm=cal.reference_residuals_mm,
-    )  # fmt: skip
+    res = rezero_fit(s, params, m.q, m.dirs, m.bracket_mm)
     new = cal.with_params(res.params.to_dict())
-    return RezeroRun(res, new, len(planned.poses), arm_time)
+    return RezeroRun(res, new, len(planned.poses), m.arm_time_s)
 
 
-__all__ = ["RezeroRun", "plan_rezero", "rezero_settings", "run_rezero"]
+def rezero_fit(
+    s: CalibrateSettings,
+    params: CM.CalibrationParams,
+    q: F64,
+    dirs: F64,
+    bracket_mm: F64 | None = None,
+) -> ident.RezeroResult:
+    """J1..J5's zeros from the reference sphere's touches (pure): ``q``, ``dirs`` ``(P, 5, 6)``
+    and ``bracket_mm`` ``(P, 5)`` as :func:`aracmm.procedures.calibrate.measure_touches` gives
+    them. Each touch is weighted by its bracket as in the calibration: a first fit with the
+    probe's repeatability as the floor, then the floor fitted to its residuals (about the
+    calibration's own residuals on these poses) and the fit again. Without brackets (None or
+    all NaN), every touch alike."""
+    cal = s.model.calibration
+    assert cal is not None and cal.reference_center_mm is not None
+    assert cal.reference_diameter_mm is not None
+    art = np.zeros(q.shape[0] * TOUCHES_PER_POSE, dtype=np.int64)
+    qq, dd = q.reshape(-1, 6), dirs.reshape(-1, 6)
+    centre, radius = np.array([cal.reference_center_mm]), cal.reference_diameter_mm / 2.0
+    target, kin = cal.reference_residuals_mm, kinematics_of(s.model)
+
+    def fit(sigma: F64 | None) -> ident.RezeroResult:
+        return ident.rezero(
+            kin, params, ident.Touches(art, qq, dd, sigma), centre, np.array([radius]),
+            probe_radius_mm=s.tip_radius_mm, joints=(0, 1, 2, 3, 4), target_mm=target,
+        )  # fmt: skip
+
+    b = None if bracket_mm is None else np.asarray(bracket_mm, dtype=float).reshape(-1)
+    if b is None or not np.isfinite(b).any():
+        return fit(None)
+    first = fit(ident.touch_sigma_mm(b, FLOOR_MM, TOUCH_NOISE_MM))
+    floor = ident.fit_floor_mm(first.residuals_mm, b, FLOOR_MM, TOUCH_NOISE_MM)
+    return fit(ident.touch_sigma_mm(b, floor, TOUCH_NOISE_MM))
+
+
+__all__ = ["RezeroRun", "plan_rezero", "rezero_fit", "rezero_settings", "run_rezero"]
