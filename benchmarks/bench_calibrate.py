@@ -95,12 +95,19 @@ def rezero(port: str, config: Path) -> None:
 
 
 def calibrate(
-    port: str, model_path: Path, plan_path: Path, kept: list[int] | None = None
+    port: str,
+    model_path: Path,
+    plan_path: Path,
+    kept: list[int] | None = None,
+    find: bool = False,
 ) -> tuple[C.CalibrationRun, Any]:
     """Calibrate on ``port``; the run and the simulator's true arm (``kept``: appended, how
-    many vernier touches kept their ordinary contact)."""
+    many vernier touches kept their ordinary contact; ``find``: find every sphere first, as
+    ``aracmm calibrate --find``, for an arm millimetres off)."""
     model = load_model(model_path)
-    s = C.CalibrateSettings(model, load_plan(plan_path), model.probe.effective_tip_radius_mm)
+    s = C.CalibrateSettings(
+        model, load_plan(plan_path), model.probe.effective_tip_radius_mm, find=find
+    )
     planned = C.plan_calibration(s)
     with machine_session(port, model) as m:
         got = C.measure_touches(m, s, planned)
@@ -111,11 +118,11 @@ def calibrate(
     return run, true_arm
 
 
-def ballbar_max_e(port: str, config: Path) -> float:
+def ballbar_max_e(port: str, config: Path, find: bool = False) -> float:
     out = subprocess.run(
         [sys.executable, "-m", "aracmm", "asme-test", "volumetric", "--positions",
          str(POSITIONS), "--length", "200", "--diameter", "15", "--mpe", "0.5", "--port", port,
-         "--config", str(config), "--json"],
+         "--config", str(config), "--json", *(["--find"] if find else [])],
         capture_output=True, text=True, check=True,
     )  # fmt: skip
     d = json.loads(out.stdout)
@@ -182,24 +189,25 @@ def main() -> None:
             shutil.copy(base, cal_cfg)
             port = f"sim://?world=calibration&errors={preset}&seed=1&homing_seed=1"
             bar = f"sim://?world=ballbar&errors={preset}&seed=1&homing_seed=2"
+            find = preset == "as-built"  # millimetres off: the spheres are found first
             try:
-                before = ballbar_max_e(bar, base)
+                before = ballbar_max_e(bar, base, find)
             except subprocess.CalledProcessError as exc:
                 print(f"{preset}, seed 1: the ball bar with the nominal model failed:"
                       f" {exc.stderr.strip()}")  # fmt: skip
                 before = None
             figures[f"{key}ballbar_max_e_before_mm"] = None if before is None else round(before, 4)
             try:
-                run, _ = calibrate(port, base, plan)
+                run, _ = calibrate(port, base, plan, find=find)
             except AracmmError as exc:  # e.g. the nominal arm misses the artefacts
                 print(f"{preset}, seed 1: calibration failed: {exc}")
                 figures[f"{key}ballbar_max_e_after_mm"] = None
                 continue
             write_calibration(cal_cfg, run.calibration)
-            after = ballbar_max_e(bar, cal_cfg)
+            after = ballbar_max_e(bar, cal_cfg, find)
             # re-referenced after the ball bar's homing (the same homing_seed: the same homing)
             rezero(f"sim://?world=calibration&errors={preset}&seed=1&homing_seed=2", cal_cfg)
-            after_rz = ballbar_max_e(bar, cal_cfg)
+            after_rz = ballbar_max_e(bar, cal_cfg, find)
             print(f"{preset}, seed 1: ball bar max |e| {before} -> {after:.4f} mm calibrated,"
                   f" {after_rz:.4f} mm re-referenced")  # fmt: skip
             figures[f"{key}ballbar_max_e_after_mm"] = round(after_rz, 4)

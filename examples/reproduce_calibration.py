@@ -24,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import tomllib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,9 @@ from reproduce_paper import BAR_POSITIONS, GRID, POINTS, QUICK_GRID, TO_MODEL, W
 
 ROOT = Path(__file__).resolve().parent.parent
 PLAN = ROOT / "examples" / "calibration" / "plan.toml"
+BLOCK_PLAN = ROOT / "examples" / "align" / "block_642.toml"
+#: The corners of configs/sim/block.toml's block, 80 x 50 x 40 mm (part frame, mm).
+BLOCK_CORNERS = [[x, y, z] for x in (0.0, 80.0) for y in (0.0, 50.0) for z in (0.0, 40.0)]
 POINT_300 = POINTS[300]  # configs/sim/points.toml
 MODELS = ("nominal", "calibrated", "rezeroed")
 
@@ -48,13 +52,51 @@ def port(world: str, preset: str, seed: int, homing: int) -> str:
     return f"sim://?world={world}&errors={preset}&seed={seed}&homing_seed={homing}"
 
 
+def block_plan(out: Path) -> Path:
+    """examples/align/block_642.toml with vernier touches (docs/alignment.md)."""
+    p = out / "block_642_vernier.toml"
+    if not p.exists():
+        p.write_text("vernier = true\n" + BLOCK_PLAN.read_text())
+    return p
+
+
+def block_corners_mm(frame: dict[str, Any]) -> float:
+    """How far the fitted part frame puts the block's corners from where they are (mm, the
+    largest of the eight): the world's true placement against ``part_T_base``."""
+    import numpy as np
+
+    from aracmm import transforms as tf
+    from aracmm.compare import datum as D
+
+    world = tomllib.loads((ROOT / "configs" / "sim" / "block.toml").read_text())["object"][0]
+    base_t_part = tf.pose(
+        np.array(world["position_mm"], dtype=float), np.radians(world["rotation_deg"])
+    )[0]
+    fitted = np.array(frame["part_T_base"], dtype=float)
+    return float(D.pose_error(fitted, D.invert(base_t_part), BLOCK_CORNERS).max())
+
+
+def measure_block(cfg: Path, preset: str, seed: int, homing: int, out: Path) -> dict[str, Any]:
+    """The 3-2-1 alignment of the simulator's block (6-4-2 touches, vernier) with ``cfg``."""
+    frame = out / f"block_{cfg.stem}.frame.json"
+    try:
+        d = aracmm("align", block_plan(out), "-o", frame, "--force", "--config", cfg,
+                   "--port", port("block", preset, seed, homing))  # fmt: skip
+        return {"block_corners_mm": block_corners_mm(d)}
+    except RuntimeError as exc:
+        return {"block_error": str(exc)}
+
+
 def measure(cfg: Path, preset: str, seed: int, homing: int, out: Path, grid: list[str],
             n_configs: int) -> dict[str, Any]:  # fmt: skip
-    """Ball bar max |e|, placed wing Chamfer distance, L_Dia at 300 mm with config ``cfg``."""
+    """Ball bar max |e|, placed wing Chamfer distance, L_Dia at 300 mm (and the point test's
+    largest deviation from the mean), the 3-2-1 block's corners, with config ``cfg``."""
     res: dict[str, Any] = {}
+    # an as-built arm is millimetres off its nominal model: find each sphere first
+    find = ["--find"] if preset == "as-built" else []
     try:
         bar = aracmm("asme-test", "volumetric", "--positions", BAR_POSITIONS, "--length", "200",
-                     "--diameter", "15", "--mpe", "0.5", "--config", cfg,
+                     "--diameter", "15", "--mpe", "0.5", "--config", cfg, *find,
                      "--port", port("ballbar", preset, seed, homing))  # fmt: skip
         res["ballbar_max_e_mm"] = bar["max_abs_error"]
     except RuntimeError as exc:
@@ -70,11 +112,13 @@ def measure(cfg: Path, preset: str, seed: int, homing: int, out: Path, grid: lis
     except RuntimeError as exc:
         res["wing_error"] = str(exc)
     try:
-        pt = aracmm("asme-test", "point", *POINT_300, "--configs", str(n_configs),
+        pt = aracmm("asme-test", "point", *POINT_300, "--configs", str(n_configs), *find,
                     "--config", cfg, "--port", port("points", preset, seed, homing))  # fmt: skip
         res["l_dia_300_mm"] = pt["l_dia"]
+        res["point_max_dev_mm"] = pt["max_deviation"]
     except RuntimeError as exc:
         res["point_error"] = str(exc)
+    res.update(measure_block(cfg, preset, seed, homing, out))
     return res
 
 
@@ -122,7 +166,8 @@ def _cell(row: dict[str, Any], model: str, key: str) -> str:
 
 def report(rows: list[dict[str, Any]], preset: str, quick: bool) -> str:
     keys = (("ballbar_max_e_mm", "ball bar max \\|e\\|"), ("wing_cd_mm", "placed wing CD"),
-            ("l_dia_300_mm", "L_Dia at 300 mm"))  # fmt: skip
+            ("l_dia_300_mm", "L_Dia at 300 mm"),
+            ("block_corners_mm", "3-2-1 block corners"))  # fmt: skip
     lines = [
         f"# Calibration on the simulator: the {preset} arms",
         "",
@@ -145,6 +190,24 @@ def report(rows: list[dict[str, Any]], preset: str, quick: bool) -> str:
             v = [r[m][k] for r in rows if k in r.get(m, {})]
             summary.append(f"{max(v):.3f} / {statistics.mean(v):.3f}" if v else "-")
     lines.append("| max / mean | " + " | ".join(summary) + " |")
+    within = []  # issue 18: the 3-2-1 within twice the arm's single-point figure
+    for m in MODELS:
+        got = [r.get(m, {}) for r in rows]
+        pairs = [
+            (g["block_corners_mm"], g["point_max_dev_mm"])
+            for g in got
+            if "block_corners_mm" in g and "point_max_dev_mm" in g
+        ]
+        if pairs:
+            ok = sum(c <= 2.0 * d for c, d in pairs)
+            worst = max(c / (2.0 * d) for c, d in pairs)
+            within.append(f"{m} {ok} of {len(pairs)} (worst {worst:.2f} of it)")
+    if within:
+        lines += [
+            "",
+            "3-2-1 block corners within twice the point test's largest deviation from the mean"
+            " (the same homing): " + "; ".join(within) + ".",
+        ]
     cal = [r["calibration"] for r in rows if "calibration" in r]
     rz = [r["rezero_arm_time_s"] for r in rows if "rezero_arm_time_s" in r]
     if cal:
