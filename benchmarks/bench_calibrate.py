@@ -118,10 +118,31 @@ def calibrate(
     return run, true_arm
 
 
-def ballbar_max_e(port: str, config: Path, find: bool = False) -> float:
+def findable_positions(config: Path, folder: Path) -> Path:
+    """The ball bar's positions whose ``--find`` routes the arm reaches (the finding searches
+    wait farther out: position 1, low and near the base, needs J3 past its limit there), as a
+    new CSV in ``folder``: the as-built arm's ball bar, before and after, is measured on these."""
+    from aracmm.procedures.volumetric import VolumetricSettings, measurable_positions
+
+    model = load_model(config)
+    s = VolumetricSettings.from_file(
+        model, str(POSITIONS), length_mm=200.0, diameter_mm=15.0, mpe_mm=0.5,
+        tip_radius_mm=model.probe.effective_tip_radius_mm, find=True,
+    )  # fmt: skip
+    keep = s.bars[measurable_positions(s)].reshape(-1, 6)
+    out = folder / "positions_findable.csv"
+    rows = "".join(",".join(f"{v:.6f}" for v in b) + "\n" for b in keep)
+    out.write_text("ax,ay,az,bx,by,bz\n" + rows)
+    print(f"as-built: {len(keep)} of {len(s.bars)} ball bar positions reachable with --find")
+    return out
+
+
+def ballbar_max_e(
+    port: str, config: Path, find: bool = False, positions: Path = POSITIONS
+) -> float:
     out = subprocess.run(
         [sys.executable, "-m", "aracmm", "asme-test", "volumetric", "--positions",
-         str(POSITIONS), "--length", "200", "--diameter", "15", "--mpe", "0.5", "--port", port,
+         str(positions), "--length", "200", "--diameter", "15", "--mpe", "0.5", "--port", port,
          "--config", str(config), "--json", *(["--find"] if find else [])],
         capture_output=True, text=True, check=True,
     )  # fmt: skip
@@ -190,8 +211,9 @@ def main() -> None:
             port = f"sim://?world=calibration&errors={preset}&seed=1&homing_seed=1"
             bar = f"sim://?world=ballbar&errors={preset}&seed=1&homing_seed=2"
             find = preset == "as-built"  # millimetres off: the spheres are found first
+            pos = findable_positions(base, tmp) if find else POSITIONS
             try:
-                before = ballbar_max_e(bar, base, find)
+                before = ballbar_max_e(bar, base, find, pos)
             except subprocess.CalledProcessError as exc:
                 print(f"{preset}, seed 1: the ball bar with the nominal model failed:"
                       f" {exc.stderr.strip()}")  # fmt: skip
@@ -204,10 +226,10 @@ def main() -> None:
                 figures[f"{key}ballbar_max_e_after_mm"] = None
                 continue
             write_calibration(cal_cfg, run.calibration)
-            after = ballbar_max_e(bar, cal_cfg, find)
+            after = ballbar_max_e(bar, cal_cfg, find, pos)
             # re-referenced after the ball bar's homing (the same homing_seed: the same homing)
             rezero(f"sim://?world=calibration&errors={preset}&seed=1&homing_seed=2", cal_cfg)
-            after_rz = ballbar_max_e(bar, cal_cfg, find)
+            after_rz = ballbar_max_e(bar, cal_cfg, find, pos)
             print(f"{preset}, seed 1: ball bar max |e| {before} -> {after:.4f} mm calibrated,"
                   f" {after_rz:.4f} mm re-referenced")  # fmt: skip
             figures[f"{key}ballbar_max_e_after_mm"] = round(after_rz, 4)

@@ -52,6 +52,26 @@ def port(world: str, preset: str, seed: int, homing: int) -> str:
     return f"sim://?world={world}&errors={preset}&seed={seed}&homing_seed={homing}"
 
 
+def findable_positions(out: Path) -> Path:
+    """The ball bar's positions (BAR_POSITIONS) that ``--find`` can measure, as a CSV in
+    ``out``: its searches wait farther out, and position 1, low and near the base, then needs
+    J3 past its limit."""
+    from aracmm.config import load_model
+    from aracmm.procedures.volumetric import VolumetricSettings, measurable_positions
+
+    p = out / "positions_findable.csv"
+    if not p.exists():
+        model = load_model(ROOT / "aracmm" / "data" / "ar3.toml")
+        s = VolumetricSettings.from_file(
+            model, str(BAR_POSITIONS), length_mm=200.0, diameter_mm=15.0, mpe_mm=0.5,
+            tip_radius_mm=model.probe.effective_tip_radius_mm, find=True,
+        )  # fmt: skip
+        keep = s.bars[measurable_positions(s)].reshape(-1, 6)
+        rows = "".join(",".join(f"{v:.6f}" for v in b) + "\n" for b in keep)
+        p.write_text("ax,ay,az,bx,by,bz\n" + rows)
+    return p
+
+
 def block_plan(out: Path) -> Path:
     """examples/align/block_642.toml with vernier touches (docs/alignment.md)."""
     p = out / "block_642_vernier.toml"
@@ -92,10 +112,12 @@ def measure(cfg: Path, preset: str, seed: int, homing: int, out: Path, grid: lis
     """Ball bar max |e|, placed wing Chamfer distance, L_Dia at 300 mm (and the point test's
     largest deviation from the mean), the 3-2-1 block's corners, with config ``cfg``."""
     res: dict[str, Any] = {}
-    # an as-built arm is millimetres off its nominal model: find each sphere first
+    # an as-built arm is millimetres off its nominal model: find each sphere first, on the
+    # positions whose finding searches the arm reaches
     find = ["--find"] if preset == "as-built" else []
+    positions = findable_positions(out) if find else BAR_POSITIONS
     try:
-        bar = aracmm("asme-test", "volumetric", "--positions", BAR_POSITIONS, "--length", "200",
+        bar = aracmm("asme-test", "volumetric", "--positions", positions, "--length", "200",
                      "--diameter", "15", "--mpe", "0.5", "--config", cfg, *find,
                      "--port", port("ballbar", preset, seed, homing))  # fmt: skip
         res["ballbar_max_e_mm"] = bar["max_abs_error"]

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 from click.testing import CliRunner
 from quantization import centre_error_bound
 
@@ -132,3 +133,27 @@ def test_find_copes_with_positions_a_few_millimetres_off(tmp_path):
             assert np.all(np.abs(np.array(row[key]) - true) <= beta + 1e-3)
             room += float(np.linalg.norm(beta))
         assert abs(row["error"]) <= room + 1e-3
+
+
+def test_measurable_positions_names_what_a_find_route_cannot_reach():
+    """The example's positions all pass as they are; with --find the finding searches wait
+    farther out and position 1 (low, near the base) needs J3 past its limit: that one alone
+    is left out, and the whole file is still refused by the test itself."""
+    from aracmm.config import load_model
+    from aracmm.errors import AracmmError
+    from aracmm.procedures.volumetric import (
+        VolumetricSettings,
+        check_volumetric,
+        measurable_positions,
+    )
+
+    model = load_model()
+    path = str(Path(__file__).resolve().parent.parent / "examples" / "ballbar" / "positions.csv")
+    kw = {"length_mm": 200.0, "diameter_mm": 15.0, "mpe_mm": 0.5, "tip_radius_mm": 2.0}
+    plain = VolumetricSettings.from_file(model, path, **kw)
+    assert measurable_positions(plain).all() and len(plain.bars) == 20
+    find = VolumetricSettings.from_file(model, path, **kw, find=True)
+    ok = measurable_positions(find)
+    assert not ok[0] and ok[1:].all()
+    with pytest.raises(AracmmError, match="position 1 ball a cannot be probed"):
+        check_volumetric(find)

@@ -135,6 +135,23 @@ def check_volumetric(s: VolumetricSettings) -> None:
             )
 
 
+def measurable_positions(s: VolumetricSettings) -> NDArray[np.bool_]:
+    """Per position of ``s.bars``: whether :func:`check_volumetric` passes it on its own (its
+    balls' patterns, with ``s.find`` the finding searches too, reachable). For choosing the
+    positions an arm can take before a run; the test itself refuses a file with any position
+    it cannot measure."""
+    from dataclasses import replace
+
+    ok = np.zeros(len(s.bars), dtype=bool)
+    for k, bar in enumerate(s.bars):
+        try:
+            check_volumetric(replace(s, bars=bar[None]))
+        except AracmmError:
+            continue
+        ok[k] = True
+    return ok
+
+
 class BarLog:
     """The positions measured so far, and (with a path) the CSV file they are written to, one
     fsynced line per position as soon as it is measured; never overwrites a file."""
