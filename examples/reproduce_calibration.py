@@ -9,7 +9,11 @@ same homing for the re-reference and the measurements that follow it, as on one 
 real board). Everything runs through the command line, as a user would.
 
 Run:  python examples/reproduce_calibration.py [--preset realistic|as-built] [--seeds N]
-      [--first-seed S] [--jobs J] [--quick] [--out DIR] [--docs]
+      [--first-seed S] [--jobs J] [--quick] [--out DIR] [--docs] [--vernier]
+      [--reuse] [--models nominal,calibrated,rezeroed] [--measure bar,wing,point,block]
+``--vernier``: the ball bar's and the point test's measuring touches are vernier touches (the
+block's always are). ``--reuse``: the arms calibrated and re-referenced in ``--out`` before
+are measured again, nothing calibrated anew.
 The table is written to OUT/calibration_results.md (and OUT/calibration_results.json); only with
 ``--docs`` also to docs/calibration_results.md (the published figures).
 """
@@ -26,6 +30,7 @@ import tempfile
 import time
 import tomllib
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +43,7 @@ BLOCK_PLAN = ROOT / "examples" / "align" / "block_642.toml"
 BLOCK_CORNERS = [[x, y, z] for x in (0.0, 80.0) for y in (0.0, 50.0) for z in (0.0, 40.0)]
 POINT_300 = POINTS[300]  # configs/sim/points.toml
 MODELS = ("nominal", "calibrated", "rezeroed")
+MEASUREMENTS = ("bar", "wing", "point", "block")
 
 
 def aracmm(*args: Any) -> dict[str, Any]:
@@ -107,53 +113,83 @@ def measure_block(cfg: Path, preset: str, seed: int, homing: int, out: Path) -> 
         return {"block_error": str(exc)}
 
 
-def measure(cfg: Path, preset: str, seed: int, homing: int, out: Path, grid: list[str],
-            n_configs: int) -> dict[str, Any]:  # fmt: skip
+@dataclass(frozen=True)
+class Run:
+    """What to run: the preset, the wing's grid, the point test's configurations, whether the
+    ball bar's and the point test's touches are vernier touches, whether calibrations (and
+    re-references) already in the folder are reused, with which models and what is measured."""
+
+    preset: str
+    grid: list[str]
+    n_configs: int
+    vernier: bool = False
+    reuse: bool = False
+    models: tuple[str, ...] = MODELS
+    measure: tuple[str, ...] = MEASUREMENTS
+
+
+def measure(cfg: Path, seed: int, homing: int, out: Path, run: Run) -> dict[str, Any]:
     """Ball bar max |e|, placed wing Chamfer distance, L_Dia at 300 mm (and the point test's
-    largest deviation from the mean), the 3-2-1 block's corners, with config ``cfg``."""
+    largest deviation from the mean), the 3-2-1 block's corners, with config ``cfg`` (those of
+    ``run.measure``)."""
     res: dict[str, Any] = {}
+    preset = run.preset
     # an as-built arm is millimetres off its nominal model: find each sphere first, on the
     # positions whose finding searches the arm reaches
-    find = ["--find"] if preset == "as-built" else []
-    positions = findable_positions(out) if find else BAR_POSITIONS
-    try:
-        bar = aracmm("asme-test", "volumetric", "--positions", positions, "--length", "200",
-                     "--diameter", "15", "--mpe", "0.5", "--config", cfg, *find,
-                     "--port", port("ballbar", preset, seed, homing))  # fmt: skip
-        res["ballbar_max_e_mm"] = bar["max_abs_error"]
-    except RuntimeError as exc:
-        res["ballbar_error"] = str(exc)
-    stem = out / f"wing_{cfg.stem}"
-    for old in out.glob(f"{stem.name}.*"):
-        old.unlink()
-    try:
-        aracmm("scan", *grid, "-o", f"{stem}.stl", "--config", cfg,
-               "--port", port("wing", preset, seed, homing))  # fmt: skip
-        cd = aracmm("chamfer", f"{stem}.stl", WING, TO_MODEL, "--mode", "exact")
-        res["wing_cd_mm"] = cd["chamfer"]
-    except RuntimeError as exc:
-        res["wing_error"] = str(exc)
-    try:
-        pt = aracmm("asme-test", "point", *POINT_300, "--configs", str(n_configs), *find,
-                    "--config", cfg, "--port", port("points", preset, seed, homing))  # fmt: skip
-        res["l_dia_300_mm"] = pt["l_dia"]
-        res["point_max_dev_mm"] = pt["max_deviation"]
-    except RuntimeError as exc:
-        res["point_error"] = str(exc)
-    res.update(measure_block(cfg, preset, seed, homing, out))
+    touch = (["--find"] if preset == "as-built" else []) + (["--vernier"] if run.vernier else [])
+    if "bar" in run.measure:
+        positions = findable_positions(out) if preset == "as-built" else BAR_POSITIONS
+        try:
+            bar = aracmm("asme-test", "volumetric", "--positions", positions, "--length", "200",
+                         "--diameter", "15", "--mpe", "0.5", "--config", cfg, *touch,
+                         "--port", port("ballbar", preset, seed, homing))  # fmt: skip
+            res["ballbar_max_e_mm"] = bar["max_abs_error"]
+        except RuntimeError as exc:
+            res["ballbar_error"] = str(exc)
+    if "wing" in run.measure:
+        stem = out / f"wing_{cfg.stem}"
+        for old in out.glob(f"{stem.name}.*"):
+            old.unlink()
+        try:
+            aracmm("scan", *run.grid, "-o", f"{stem}.stl", "--config", cfg,
+                   "--port", port("wing", preset, seed, homing))  # fmt: skip
+            cd = aracmm("chamfer", f"{stem}.stl", WING, TO_MODEL, "--mode", "exact")
+            res["wing_cd_mm"] = cd["chamfer"]
+        except RuntimeError as exc:
+            res["wing_error"] = str(exc)
+    if "point" in run.measure:
+        try:
+            pt = aracmm("asme-test", "point", *POINT_300, "--configs", str(run.n_configs),
+                        *touch, "--config", cfg,
+                        "--port", port("points", preset, seed, homing))  # fmt: skip
+            res["l_dia_300_mm"] = pt["l_dia"]
+            res["point_max_dev_mm"] = pt["max_deviation"]
+        except RuntimeError as exc:
+            res["point_error"] = str(exc)
+    if "block" in run.measure:
+        res.update(measure_block(cfg, preset, seed, homing, out))
     return res
 
 
-def one_seed(seed: int, preset: str, out: Path, grid: list[str], n_configs: int) -> dict[str, Any]:
+def one_seed(seed: int, out: Path, run: Run) -> dict[str, Any]:
+    preset = run.preset
     folder = out / f"{preset}_seed{seed}"
     folder.mkdir(parents=True, exist_ok=True)
     nominal = folder / "nominal.toml"
     shutil.copy(ROOT / "aracmm" / "data" / "ar3.toml", nominal)
     calibrated = folder / "calibrated.toml"
+    rezeroed = folder / "rezeroed.toml"
+    row: dict[str, Any] = {"seed": seed}
+    homing = 1000 + seed
+    if run.reuse and rezeroed.exists() and "[calibration]" in calibrated.read_text():
+        row["reused"] = True  # as calibrated and re-referenced before, with the same seeds
+        for m, cfg in zip(MODELS, (nominal, calibrated, rezeroed), strict=True):
+            if m in run.models:
+                row[m] = measure(cfg, seed, homing, folder, run)
+        return row
     shutil.copy(nominal, calibrated)
     journal = folder / "calibration.journal.jsonl"
     journal.unlink(missing_ok=True)
-    row: dict[str, Any] = {"seed": seed}
     t0 = time.perf_counter()
     extra = ["--find"] if preset == "as-built" else []
     try:
@@ -167,17 +203,18 @@ def one_seed(seed: int, preset: str, out: Path, grid: list[str], n_configs: int)
         }
     except RuntimeError as exc:
         row["calibration_error"] = str(exc)
-    homing = 1000 + seed
-    row["nominal"] = measure(nominal, preset, seed, homing, folder, grid, n_configs)
+    if "nominal" in run.models:
+        row["nominal"] = measure(nominal, seed, homing, folder, run)
     if "calibration_error" in row:
         return row
-    row["calibrated"] = measure(calibrated, preset, seed, homing, folder, grid, n_configs)
-    rezeroed = folder / "rezeroed.toml"
+    if "calibrated" in run.models:
+        row["calibrated"] = measure(calibrated, seed, homing, folder, run)
     shutil.copy(calibrated, rezeroed)
     rz = aracmm("home", "--rezero", "--config", rezeroed,
                 "--port", port("calibration", preset, seed, homing))  # fmt: skip
     row["rezero_arm_time_s"] = rz["rezero"]["arm_time_s"]
-    row["rezeroed"] = measure(rezeroed, preset, seed, homing, folder, grid, n_configs)
+    if "rezeroed" in run.models:
+        row["rezeroed"] = measure(rezeroed, seed, homing, folder, run)
     return row
 
 
@@ -186,7 +223,7 @@ def _cell(row: dict[str, Any], model: str, key: str) -> str:
     return "failed" if v is None else f"{v:.3f}"
 
 
-def report(rows: list[dict[str, Any]], preset: str, quick: bool) -> str:
+def report(rows: list[dict[str, Any]], preset: str, quick: bool, vernier: bool = False) -> str:
     keys = (("ballbar_max_e_mm", "ball bar max \\|e\\|"), ("wing_cd_mm", "placed wing CD"),
             ("l_dia_300_mm", "L_Dia at 300 mm"),
             ("block_corners_mm", "3-2-1 block corners"))  # fmt: skip
@@ -194,7 +231,8 @@ def report(rows: list[dict[str, Any]], preset: str, quick: bool) -> str:
         f"# Calibration on the simulator: the {preset} arms",
         "",
         "Generated by `python examples/reproduce_calibration.py --preset"
-        f" {preset}{' --quick' if quick else ''}` (docs/calibration.md explains the method). Each"
+        f" {preset}{' --quick' if quick else ''}{' --vernier' if vernier else ''}`"
+        " (docs/calibration.md explains the method). Each"
         " arm is calibrated once (`aracmm calibrate`, examples/calibration/plan.toml), then"
         " measured after a homing of its own with the nominal model, the calibrated model"
         " (no re-reference) and the calibrated model re-referenced after that homing"
@@ -257,14 +295,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="a smaller wing grid, 3 configurations")
     ap.add_argument("--out", type=Path, default=None, help="folder for the files (default: temp)")
     ap.add_argument("--docs", action="store_true", help="also write docs/calibration_results.md")
+    ap.add_argument("--vernier", action="store_true",
+                    help="vernier touches for the ball bar and the point test")  # fmt: skip
+    ap.add_argument("--reuse", action="store_true",
+                    help="use the calibrations and re-references already in --out")  # fmt: skip
+    ap.add_argument("--models", default=",".join(MODELS), help="which models to measure with")
+    ap.add_argument("--measure", default=",".join(MEASUREMENTS), help="which measurements")
     a = ap.parse_args(argv)
+    models = tuple(m.strip() for m in a.models.split(","))
+    what = tuple(m.strip() for m in a.measure.split(","))
+    if not set(models) <= set(MODELS) or not set(what) <= set(MEASUREMENTS):
+        ap.error(f"--models: of {', '.join(MODELS)}; --measure: of {', '.join(MEASUREMENTS)}")
     out = a.out or Path(tempfile.mkdtemp(prefix="aracmm_calibration_"))
     out.mkdir(parents=True, exist_ok=True)
     grid, n_configs = (QUICK_GRID, 3) if a.quick else (GRID, 8)
+    run = Run(a.preset, grid, n_configs, a.vernier, a.reuse, models, what)
     seeds = list(range(a.first_seed, a.first_seed + a.seeds))
     with ThreadPoolExecutor(max_workers=max(1, a.jobs)) as pool:
-        rows = list(pool.map(lambda s: one_seed(s, a.preset, out, grid, n_configs), seeds))
-    text = report(rows, a.preset, a.quick)
+        rows = list(pool.map(lambda s: one_seed(s, out, run), seeds))
+    text = report(rows, a.preset, a.quick, a.vernier)
     suffix = "" if a.preset == "realistic" else "_asbuilt"
     (out / f"calibration_results{suffix}.json").write_text(json.dumps(rows, indent=1))
     (out / f"calibration_results{suffix}.md").write_text(text)

@@ -351,3 +351,23 @@ def test_a_refused_move_is_made_in_halves(monkeypatch):
     monkeypatch.setattr(motion, "plan_line", other)
     with pytest.raises(motion.MoveRefusedError, match="joint limits"):
         m.move(np.array([300.0, 0.0, 120.0]), 30.0)
+
+
+def test_vernier_touches_shrink_the_spread_below_the_step_bound():
+    """With --vernier each touch is located finer than a joint step: on the ideal arm every
+    touch then lies within 0.02 mm of the true sphere (the vernier's advance, 0.01 mm, and the
+    10 mm icosphere's faceting), well inside what the ordinary touches' step bound allows, and
+    L_Dia comes out well below the ordinary touches' in the same configurations."""
+    args = ["asme-test", "point", "--center", "300", "0", "160", "--diameter", "10",
+            "--configs", "4", "--port", "sim://?world=points"]  # fmt: skip
+    plain, fine = run(*args), run(*args, "--vernier")
+    assert plain["vernier"] is False and fine["vernier"] is True
+    assert [r["configuration"] for r in fine["configurations"]] == [
+        r["configuration"] for r in plain["configurations"]
+    ]
+    c = np.array([300.0, 0.0, 160.0])
+    radial = [np.linalg.norm(t - c) - 7.0 for r in fine["configurations"] for t in r["touches"]]
+    assert max(np.abs(radial)) <= 0.02 + FACETING, radial
+    coarse = [np.linalg.norm(t - c) - 7.0 for r in plain["configurations"] for t in r["touches"]]
+    assert max(np.abs(coarse)) > max(np.abs(radial))
+    assert fine["l_dia"] < 0.7 * plain["l_dia"], (fine["l_dia"], plain["l_dia"])

@@ -24,6 +24,12 @@ from aracmm.procedures import volumetric as V
 
 
 def _find_option(f: Any) -> Any:
+    f = click.option(
+        "--vernier",
+        is_flag=True,
+        help="Locate each measuring touch finer than a joint step (about 0.01 mm along the"
+        " approach, docs/motion.md); slower. Where a pose allows none, the touch is as usual.",
+    )(f)
     return click.option(
         "--find",
         is_flag=True,
@@ -95,7 +101,7 @@ def asme_sphere_cmd(**o: Any) -> None:
     model = load_model(o["config_path"])
     settings = SP.SphereSettings(
         model, o["center"], o["diameter"], model.probe.effective_tip_radius_mm, o["pattern"],
-        o["azimuth"], o["touch_speed"], o["find"],
+        o["azimuth"], o["touch_speed"], o["find"], o["vernier"],
     )  # fmt: skip
     SP.check_sphere(settings)
     with machine_session(o["port"], model) as machine:
@@ -198,7 +204,7 @@ def qualify_cmd(**o: Any) -> None:
         )
     sphere = SP.SphereSettings(
         model, o["center"], o["diameter"], model.probe.tip_radius_mm, o["pattern"], 0.0,
-        o["touch_speed"], o["find"],
+        o["touch_speed"], o["find"], o["vernier"],
     )  # fmt: skip
     settings = Q.QualifySettings(sphere, spins, path, write=not o["no_write"], lag=lag)
     Q.check_qualify(settings)
@@ -248,7 +254,7 @@ def asme_point_cmd(**o: Any) -> None:
     model = load_model(o["config_path"])
     settings = PT.PointSettings(
         model, o["center"], o["diameter"], model.probe.effective_tip_radius_mm, o["n_configs"],
-        o["touch_speed"], o["find"],
+        o["touch_speed"], o["find"], o["vernier"],
     )  # fmt: skip
     plan = PT.check_point(settings)
     if len(plan.configurations) < o["n_configs"]:
@@ -338,7 +344,7 @@ def asme_volumetric_cmd(**o: Any) -> None:
     settings = V.VolumetricSettings.from_file(
         model, o["positions_path"], length_mm=o["length"], diameter_mm=o["diameter"],
         mpe_mm=o["mpe"], tip_radius_mm=model.probe.effective_tip_radius_mm,
-        touch_speed_mm_s=o["touch_speed"], find=o["find"],
+        touch_speed_mm_s=o["touch_speed"], find=o["find"], vernier=o["vernier"],
     )  # fmt: skip
     V.check_volumetric(settings)
     pause = o["pause"] if o["pause"] is not None else not o["port"].startswith("sim://")

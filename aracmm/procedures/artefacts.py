@@ -86,13 +86,17 @@ def run_sphere_pattern(
     travel_speed: float = TRAVEL_SPEED_MM_S,
     double: bool = True,
     clearance: float = 5.0,
+    vernier: bool = False,
 ) -> F64:
     """Touch every point of a pattern (double touch along the normal, or a single one at
     ``fast_speed``); the ball centres ``(n, 3)``. ``machine``: the probe pointing down;
-    ``clearance``: of the travel around the sphere (:func:`plan_sphere_waypoints`). Probe
-    errors propagate."""
+    ``clearance``: of the travel around the sphere (:func:`plan_sphere_waypoints`);
+    ``vernier``: each measuring touch located finer than a joint step
+    (:func:`aracmm.procedures.cycle.refine`). Probe errors propagate."""
     if double:
-        cycle = ProbeCycle(fast_speed=fast_speed, touch_speed=touch_speed, backoff=backoff)
+        cycle = ProbeCycle(
+            fast_speed=fast_speed, touch_speed=touch_speed, backoff=backoff, vernier=vernier
+        )
     else:
         cycle = ProbeCycle(double_touch=False, touch_speed=fast_speed, backoff=backoff)
     centres = []
@@ -136,13 +140,17 @@ def locate_sphere(
     pattern: str = "5",
     touch_speed: float = TOUCH_SPEED_MM_S,
     find: bool = False,
+    vernier: bool = False,
 ) -> tuple[F64, F64]:
     """Touch ``pattern`` on a sphere with the machine's current orientation and fit it:
     ``(fitted centre, ball centres (n, 3))``; ``find``: around the centre
-    :func:`find_sphere` finds first. The arm is left high over the sphere."""
+    :func:`find_sphere` finds first; ``vernier``: vernier measuring touches. The arm is left
+    high over the sphere."""
     if find:
         center = find_sphere(machine, center, diameter, tip_radius)
     pts = sphere_pattern(center, diameter, tip_radius, pattern)
-    balls = run_sphere_pattern(machine, pts, center, diameter, tip_radius, touch_speed=touch_speed)
+    balls = run_sphere_pattern(
+        machine, pts, center, diameter, tip_radius, touch_speed=touch_speed, vernier=vernier
+    )
     rise_to(machine, float(travel_top(center, diameter, tip_radius)[2]))
     return fit_sphere(balls).center, balls

@@ -51,7 +51,8 @@ POINTS_PER_CENTRE = 5
 @dataclass(frozen=True)
 class PointSettings:
     """The sphere (nominal centre and calibrated diameter, mm), the tip radius (mm), how many
-    configurations (2 or more), the touch speed (mm/s), and whether to find the sphere first."""
+    configurations (2 or more), the touch speed (mm/s), whether to find the sphere first, and
+    whether the measuring touches are vernier touches."""
 
     model: Any
     center_mm: tuple[float, float, float]
@@ -60,6 +61,7 @@ class PointSettings:
     n_configs: int = 8
     touch_speed_mm_s: float = TOUCH_SPEED_MM_S
     find: bool = False
+    vernier: bool = False
 
 
 @dataclass(frozen=True)
@@ -132,6 +134,7 @@ class PointResult:
             },
             "distance_from_base_mm": self.distance_from_base_mm,
             "tip_radius_mm": s.tip_radius_mm,
+            "vernier": s.vernier,
             "points_per_centre": POINTS_PER_CENTRE,
             "n_configurations": res.n,
             "mean": res.mean,
@@ -169,7 +172,9 @@ def run_point(
             if s.find and not k:
                 found = find_sphere(machine, c, d, r)
                 top = travel_top(found, d, r)
-            centre, balls = locate_sphere(machine, found, d, r, touch_speed=s.touch_speed_mm_s)
+            centre, balls = locate_sphere(
+                machine, found, d, r, touch_speed=s.touch_speed_mm_s, vernier=s.vernier
+            )
         except ProbeMissed as exc:
             raise sphere_missed(exc) from None
         centres.append(centre)

@@ -212,7 +212,9 @@ def _spin_centres(machine: Machine, s: QualifySettings, c: F64) -> tuple[F64, F6
     for rot in s.rotations():
         travel_over(machine, top, rotation=rot)
         flange.append(K.fk(kin, machine.joints()[None])[0, :3, :3] @ to_flange)
-        found.append(locate_sphere(machine, c, d, r, touch_speed=sp.touch_speed_mm_s)[0])
+        found.append(
+            locate_sphere(machine, c, d, r, touch_speed=sp.touch_speed_mm_s, vernier=sp.vernier)[0]
+        )
     return np.array(found), np.array(flange)
 
 

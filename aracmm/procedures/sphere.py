@@ -45,8 +45,9 @@ __all__ = [
 class SphereSettings:
     """A pattern on a sphere: the nominal centre and calibrated diameter (mm), the tip radius
     the touches are planned with (mm), the pattern ("9" or "25"), the pattern's longitude 0
-    (deg from the base +x), the measuring touch speed (mm/s), and whether to find the sphere
-    first (:func:`~aracmm.procedures.artefacts.find_sphere`)."""
+    (deg from the base +x), the measuring touch speed (mm/s), whether to find the sphere
+    first (:func:`~aracmm.procedures.artefacts.find_sphere`), and whether the measuring touches
+    are vernier touches."""
 
     model: Any
     center_mm: tuple[float, float, float]
@@ -56,6 +57,7 @@ class SphereSettings:
     azimuth_deg: float = 0.0
     touch_speed_mm_s: float = TOUCH_SPEED_MM_S
     find: bool = False
+    vernier: bool = False
 
     def points(self, center: Any = None) -> list[ProbePoint]:
         """The pattern's touches around ``center`` (default the nominal centre)."""
@@ -96,7 +98,9 @@ def touch_sphere(machine: Machine, s: SphereSettings) -> tuple[list[ProbePoint],
         if s.find:
             c = find_sphere(machine, c, d, r)
             pts = s.points(c)
-        centres = run_sphere_pattern(machine, pts, c, d, r, touch_speed=s.touch_speed_mm_s)
+        centres = run_sphere_pattern(
+            machine, pts, c, d, r, touch_speed=s.touch_speed_mm_s, vernier=s.vernier
+        )
     except ProbeMissed as exc:
         raise sphere_missed(exc) from None
     return pts, centres, c
@@ -126,6 +130,7 @@ class SphereResult:
             "method": METHOD_NOTE,
             "artefact": {"nominal_center": s.center_mm, "calibrated_diameter": s.diameter_mm},
             "tip_radius_mm": s.tip_radius_mm,
+            "vernier": s.vernier,
             "pattern": s.pattern,
             "n_points": res.n_points,
             "center": res.center,

@@ -58,7 +58,8 @@ def read_positions(path: str) -> F64:
 class VolumetricSettings:
     """The bar: its positions (``(m, 2, 3)`` nominal ball centres, mm, from ``source``), the
     calibrated length and ball diameter (mm), the MPE (mm), the tip radius (mm), the touch
-    speed (mm/s), and whether to find each ball first."""
+    speed (mm/s), whether to find each ball first, and whether the measuring touches are
+    vernier touches."""
 
     model: Any
     bars: F64
@@ -69,6 +70,7 @@ class VolumetricSettings:
     tip_radius_mm: float
     touch_speed_mm_s: float = TOUCH_SPEED_MM_S
     find: bool = False
+    vernier: bool = False
 
     @classmethod
     def from_file(
@@ -82,11 +84,12 @@ class VolumetricSettings:
         tip_radius_mm: float,
         touch_speed_mm_s: float = TOUCH_SPEED_MM_S,
         find: bool = False,
+        vernier: bool = False,
     ) -> VolumetricSettings:
         """The settings with the positions read from ``path`` (the sizes checked first)."""
         _check_sizes(diameter_mm, length_mm, mpe_mm, touch_speed_mm_s)
         return cls(model, read_positions(path), path, length_mm, diameter_mm, mpe_mm,
-                   tip_radius_mm, touch_speed_mm_s, find)  # fmt: skip
+                   tip_radius_mm, touch_speed_mm_s, find, vernier)  # fmt: skip
 
     @property
     def safe_z(self) -> float:
@@ -222,6 +225,7 @@ class BarResult:
             "method": METHOD_NOTE,
             "artefact": {"calibrated_length": s.length_mm, "ball_diameter": s.diameter_mm},
             "tip_radius_mm": s.tip_radius_mm,
+            "vernier": s.vernier,
             "points_per_ball": POINTS_PER_CENTRE,
             "n_positions": len(s.bars),
             "max_abs_error": res.max_abs,
@@ -267,7 +271,13 @@ def run_volumetric(
                 machine.move(np.array([c[0], c[1], safe_z]), TRAVEL_SPEED_MM_S)
             try:
                 centre, balls_touched = locate_sphere(
-                    machine, c, d, r, touch_speed=s.touch_speed_mm_s, find=s.find
+                    machine,
+                    c,
+                    d,
+                    r,
+                    touch_speed=s.touch_speed_mm_s,
+                    find=s.find,
+                    vernier=s.vernier,
                 )
             except ProbeMissed as exc:
                 raise sphere_missed(exc, "the positions file") from None
