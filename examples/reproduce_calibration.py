@@ -93,8 +93,9 @@ def block_corners_mm(frame: dict[str, Any]) -> float:
 
     from aracmm import transforms as tf
     from aracmm.compare import datum as D
+    from aracmm.config import data_path
 
-    world = tomllib.loads((ROOT / "configs" / "sim" / "block.toml").read_text())["object"][0]
+    world = tomllib.loads(data_path("sim", "block.toml").read_text())["object"][0]
     base_t_part = tf.pose(
         np.array(world["position_mm"], dtype=float), np.radians(world["rotation_deg"])
     )[0]
@@ -172,6 +173,14 @@ def measure(cfg: Path, seed: int, homing: int, out: Path, run: Run) -> dict[str,
 
 
 def one_seed(seed: int, out: Path, run: Run) -> dict[str, Any]:
+    """One arm: calibrated (or reused), measured; its row also kept as the seed folder's
+    ``row.json``, whatever happens to the other arms."""
+    row = _one_seed(seed, out, run)
+    (out / f"{run.preset}_seed{seed}" / "row.json").write_text(json.dumps(row, indent=1))
+    return row
+
+
+def _one_seed(seed: int, out: Path, run: Run) -> dict[str, Any]:
     preset = run.preset
     folder = out / f"{preset}_seed{seed}"
     folder.mkdir(parents=True, exist_ok=True)
