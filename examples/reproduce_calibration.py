@@ -227,9 +227,17 @@ def _one_seed(seed: int, out: Path, run: Run) -> dict[str, Any]:
     return row
 
 
+#: Each figure's key and the key of the error that stands in its place when it failed.
+ERRORS = {"ballbar_max_e_mm": "ballbar_error", "wing_cd_mm": "wing_error",
+          "l_dia_300_mm": "point_error", "block_corners_mm": "block_error"}  # fmt: skip
+
+
 def _cell(row: dict[str, Any], model: str, key: str) -> str:
-    v = row.get(model, {}).get(key)
-    return "failed" if v is None else f"{v:.3f}"
+    got = row.get(model, {})
+    v = got.get(key)
+    if v is not None:
+        return f"{v:.3f}"
+    return "failed" if ERRORS[key] in got or "calibration_error" in row else "-"
 
 
 def report(rows: list[dict[str, Any]], preset: str, quick: bool, vernier: bool = False) -> str:

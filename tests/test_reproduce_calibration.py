@@ -46,3 +46,6 @@ def test_report_counts_the_arms_within_twice_their_single_point_figure():
     text = R.report(rows, "realistic", quick=True)
     assert "rezeroed 1 of 2 (worst 1.50 of it)" in text
     assert "| 3 |" in text and "failed" in text
+    # a figure not measured is a dash, not a failure
+    row3 = next(ln for ln in text.splitlines() if ln.startswith("| 3 |"))
+    assert row3.count("failed") == 1 and row3.count("-") == 11
