@@ -255,6 +255,11 @@ def test_find_locates_a_sphere_that_is_not_where_it_was_said():
     port = ["--port", "sim://?world=points"]
     r = CliRunner().invoke(main_group, ["asme-test", "point", *told, *port])
     assert r.exit_code == 2 and "add --find" in r.stderr and "Traceback" not in r.stderr
+    # 9 mm off, past the find's 5 mm for a 10 mm sphere: --find says it searched, not "add"
+    far = ["--center", "309", "0", "160", "--diameter", "10", "--configs", "3", "--find"]
+    r = CliRunner().invoke(main_group, ["asme-test", "point", *far, *port])
+    assert r.exit_code == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "even searching 5 mm past" in r.stderr and "add --find" not in r.stderr, r.stderr
     d = run("asme-test", "point", *told, "--find", *port)
     for row in d["configurations"]:
         beta = centre_error_bound(KIN, np.array(row["rotation"]), row["touches"], true,

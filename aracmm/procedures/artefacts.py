@@ -65,8 +65,17 @@ def travel_over(
     machine.travel(target, speed)
 
 
-def sphere_missed(exc: Exception, where: str = "--center") -> AracmmError:
-    """A search that found nothing: most likely the sphere is not where it was said to be."""
+def sphere_missed(
+    exc: Exception, where: str = "--center", find: bool = False, diameter: float = 0.0
+) -> AracmmError:
+    """A search that found nothing: most likely the sphere is not where it was said to be
+    (``find``: not even within :func:`~aracmm.metrology.find_range` of it)."""
+    if find:
+        return AracmmError(
+            f"{exc}: the sphere is not where {where} says, even searching"
+            f" {find_range(diameter):g} mm past its nominal surface (--find); give its centre"
+            " more closely"
+        )
     return AracmmError(
         f"{exc}: the sphere is not where {where} says (the searches reach 3 mm past its"
         " nominal surface); give its centre more closely, or add --find"

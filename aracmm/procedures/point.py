@@ -176,7 +176,7 @@ def run_point(
                 machine, found, d, r, touch_speed=s.touch_speed_mm_s, vernier=s.vernier
             )
         except ProbeMissed as exc:
-            raise sphere_missed(exc) from None
+            raise sphere_missed(exc, find=s.find, diameter=d) from None
         centres.append(centre)
         rows.append({"configuration": cfg.name, "branch": K.BRANCH_NAMES[cfg.branch],
                      "joints_deg": q, "rotation": cfg.rotation, "centre": centre,

@@ -102,7 +102,7 @@ def touch_sphere(machine: Machine, s: SphereSettings) -> tuple[list[ProbePoint],
             machine, pts, c, d, r, touch_speed=s.touch_speed_mm_s, vernier=s.vernier
         )
     except ProbeMissed as exc:
-        raise sphere_missed(exc) from None
+        raise sphere_missed(exc, find=s.find, diameter=s.diameter_mm) from None
     return pts, centres, c
 
 

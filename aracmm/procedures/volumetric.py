@@ -280,7 +280,7 @@ def run_volumetric(
                     vernier=s.vernier,
                 )
             except ProbeMissed as exc:
-                raise sphere_missed(exc, "the positions file") from None
+                raise sphere_missed(exc, "the positions file", s.find, d) from None
             pair.append(centre)
             touched.append(balls_touched)
         measured.append(np.array(pair))
