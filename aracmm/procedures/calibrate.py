@@ -539,19 +539,6 @@ def measure_touches(
     return Measured(out, dirs, brackets, spent if last is None else last)
 
 
-def measure_poses(
-    machine: Machine,
-    s: CalibrateSettings,
-    planned: CalibrationPlanned,
-    journal: CalibrationJournal | None = None,
-    progress: ProgressFn | None = None,
-) -> tuple[F64, F64, float]:
-    """:func:`measure_touches` as ``(joints (P, 5, 6) rad, their directions (P, 5, 6), arm
-    time s)``."""
-    m = measure_touches(machine, s, planned, journal, progress)
-    return m.q, m.dirs, m.arm_time_s
-
-
 def run_calibration(
     machine: Machine,
     s: CalibrateSettings,
@@ -610,7 +597,6 @@ __all__ = [
     "check_calibration",
     "estimate_arm_time_s",
     "identify_calibration",
-    "measure_poses",
     "measure_touches",
     "plan_calibration",
     "plan_digest",
