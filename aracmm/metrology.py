@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -36,6 +36,9 @@ from numpy.typing import ArrayLike, NDArray
 from aracmm import transforms as tf
 from aracmm.errors import AracmmError
 from aracmm.fitting import fit_sphere, min_enclosing_sphere
+
+if TYPE_CHECKING:
+    from aracmm.inspection.collision import ProbeBody
 
 F64 = NDArray[np.float64]
 
@@ -245,6 +248,13 @@ def parse_bar_positions(text: str, source: str = "<positions>") -> F64:
     return np.array(rows, dtype=float).reshape(-1, 2, 3)
 
 
+def format_bar_positions(bars: ArrayLike) -> str:
+    """``(m, 2, 3)`` ball-bar positions as the CSV :func:`parse_bar_positions` reads (a header,
+    then ``ax,ay,az,bx,by,bz`` per row, mm to 6 decimals)."""
+    rows = np.asarray(bars, dtype=float).reshape(-1, 6)
+    return "ax,ay,az,bx,by,bz\n" + "".join(",".join(f"{v:.6f}" for v in r) + "\n" for r in rows)
+
+
 # ------------------------------------------------------------ tool offset, configurations, routes
 
 
@@ -440,40 +450,23 @@ def plan_sphere_waypoints(
     return out
 
 
-def probe_sphere_clearance(body: Any, tool_poses: ArrayLike, spheres: ArrayLike) -> F64:
-    """``(N,)`` least clearance (mm) of the probe's parts (``body``: an
-    :class:`aracmm.inspection.collision.ProbeBody`: the ball, the stylus and the body as
-    capsules) from any of ``spheres`` ``(m, 4)`` (centre, the sphere's own radius) at each of
-    ``(N, 4, 4)`` tool poses: the gap between the nearest part's surface and the sphere's,
-    exact for capsules (zero or less where they touch or overlap)."""
-    a, b = body.segments_at(tool_poses)  # (N, 3, 3): pose, part, xyz
-    sph = np.atleast_2d(np.asarray(spheres, dtype=float))
-    ab = b - a
-    len2 = np.einsum("npi,npi->np", ab, ab)
-    ac = sph[None, None, :, :3] - a[:, :, None, :]  # (N, 3, m, 3)
-    t = np.einsum("npmi,npi->npm", ac, ab) / np.where(len2 > 0, len2, 1.0)[:, :, None]
-    t = np.clip(np.where(len2[:, :, None] > 0, t, 0.0), 0.0, 1.0)
-    near = a[:, :, None, :] + t[..., None] * ab[:, :, None, :]
-    d = np.linalg.norm(near - sph[None, None, :, :3], axis=-1)
-    d = d - body.radii[None, :, None] - sph[None, None, :, 3]
-    return np.asarray(d.min(axis=(1, 2)), dtype=float)
-
-
 def joint_path_probe_clearance(
     kin: Any,
     q_from: ArrayLike,
     q_to: ArrayLike,
     spheres: ArrayLike,
-    body: Any,
+    body: ProbeBody,
     *,
     spacing_mm: float = 2.0,
     max_samples: int = 4096,
 ) -> float:
-    """Least clearance (mm) of the whole probe (:func:`probe_sphere_clearance`) from any of
+    """Least clearance (mm) of the whole probe
+    (:func:`aracmm.inspection.collision.probe_sphere_clearance`) from any of
     ``spheres`` along the joint-interpolated move ``q_from -> q_to``, sampled so that no point
     of the probe's axes moves more than ``spacing_mm`` between two samples (at most
     ``max_samples``): what a move can miss lies within half that of a sample."""
     from aracmm import kinematics as K
+    from aracmm.inspection.collision import probe_sphere_clearance
 
     a = np.asarray(q_from, dtype=float)
     b = np.asarray(q_to, dtype=float)

@@ -122,6 +122,7 @@ def findable_positions(config: Path, folder: Path) -> Path:
     """The ball bar's positions whose ``--find`` routes the arm reaches (the finding searches
     wait farther out: position 1, low and near the base, needs J3 past its limit there), as a
     new CSV in ``folder``: the as-built arm's ball bar, before and after, is measured on these."""
+    from aracmm.metrology import format_bar_positions
     from aracmm.procedures.volumetric import VolumetricSettings, measurable_positions
 
     model = load_model(config)
@@ -129,10 +130,9 @@ def findable_positions(config: Path, folder: Path) -> Path:
         model, str(POSITIONS), length_mm=200.0, diameter_mm=15.0, mpe_mm=0.5,
         tip_radius_mm=model.probe.effective_tip_radius_mm, find=True,
     )  # fmt: skip
-    keep = s.bars[measurable_positions(s)].reshape(-1, 6)
+    keep = s.bars[measurable_positions(s)]
     out = folder / "positions_findable.csv"
-    rows = "".join(",".join(f"{v:.6f}" for v in b) + "\n" for b in keep)
-    out.write_text("ax,ay,az,bx,by,bz\n" + rows)
+    out.write_text(format_bar_positions(keep))
     print(f"as-built: {len(keep)} of {len(s.bars)} ball bar positions reachable with --find")
     return out
 

@@ -63,6 +63,7 @@ def findable_positions(out: Path) -> Path:
     ``out``: its searches wait farther out, and position 1, low and near the base, then needs
     J3 past its limit."""
     from aracmm.config import load_model
+    from aracmm.metrology import format_bar_positions
     from aracmm.procedures.volumetric import VolumetricSettings, measurable_positions
 
     p = out / "positions_findable.csv"
@@ -72,9 +73,7 @@ def findable_positions(out: Path) -> Path:
             model, str(BAR_POSITIONS), length_mm=200.0, diameter_mm=15.0, mpe_mm=0.5,
             tip_radius_mm=model.probe.effective_tip_radius_mm, find=True,
         )  # fmt: skip
-        keep = s.bars[measurable_positions(s)].reshape(-1, 6)
-        rows = "".join(",".join(f"{v:.6f}" for v in b) + "\n" for b in keep)
-        p.write_text("ax,ay,az,bx,by,bz\n" + rows)
+        p.write_text(format_bar_positions(s.bars[measurable_positions(s)]))
     return p
 
 

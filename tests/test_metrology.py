@@ -116,6 +116,7 @@ from aracmm.metrology import (  # noqa: E402
     CENTRE_5,
     ORIENTATIONS,
     fit_tool_offset,
+    format_bar_positions,
     orientation_rotation,
     parse_bar_positions,
     point_test_configurations,
@@ -265,8 +266,7 @@ def _brute_probe_clearance(body, poses, spheres, n=4001):
 
 def test_probe_sphere_clearance_against_dense_sampling_and_a_known_case():
     from aracmm.config import load_model
-    from aracmm.inspection.collision import ProbeBody
-    from aracmm.metrology import probe_sphere_clearance
+    from aracmm.inspection.collision import ProbeBody, probe_sphere_clearance
 
     probe = load_model().probe
     body = ProbeBody.from_probe(probe)
@@ -320,8 +320,18 @@ def test_joint_path_probe_clearance_sees_the_body_the_ball_alone_misses():
     sph = [[*(mid[:3, 3] + 12.0 * mid[:3, 2]), 2.0]]
     got = joint_path_probe_clearance(kin, q, q2, sph, body)
     dense = K.fk(kin, q + np.linspace(0, 1, 20001)[:, None] * (q2 - q))
-    from aracmm.metrology import probe_sphere_clearance
+    from aracmm.inspection.collision import probe_sphere_clearance
 
     ref = float(probe_sphere_clearance(body, dense, sph).min())
     assert ref <= got <= ref + 1.0
     assert ref == pytest.approx(12.0 - 2.0 - model.probe.tip_diameter_mm / 2.0, abs=0.05)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.lists(st.floats(-1e4, 1e4, allow_nan=False), min_size=6, max_size=6),
+                min_size=1, max_size=30))  # fmt: skip
+def test_format_bar_positions_round_trips_through_the_parser(rows):
+    bars = np.array(rows, dtype=float).reshape(-1, 2, 3)
+    back = parse_bar_positions(format_bar_positions(bars))
+    assert back.shape == bars.shape
+    assert np.allclose(back, bars, atol=5e-7, rtol=0)

@@ -108,11 +108,11 @@ def main() -> None:
     command's own handler has run is reported as an interruption (exit 2)."""
     import signal
 
+    from aracmm.signals import TERMINATING
+
     def quiet() -> None:
-        for name in ("SIGINT", "SIGTERM", "SIGHUP"):
-            sig = getattr(signal, name, None)
-            if sig is not None:
-                signal.signal(sig, signal.SIG_IGN)
+        for sig in TERMINATING:
+            signal.signal(sig, signal.SIG_IGN)
 
     try:
         main_group(prog_name="aracmm")

@@ -76,6 +76,7 @@ __all__ = [
     "clearance",
     "first_collision",
     "first_collision_sweep",
+    "probe_sphere_clearance",
     "segment_segment_closest",
     "segment_triangle_distance",
     "sweep_clearance",
@@ -362,6 +363,21 @@ def _point_gap(shape: F64, x: F64) -> F64:
         q, _ = closest_points_on_triangles(x, shape[:, i], shape[:, j], shape[:, k])
         out = np.minimum(out, np.linalg.norm(x - q, axis=1))
     return out
+
+
+def probe_sphere_clearance(body: ProbeBody, tool_poses: ArrayLike, spheres: ArrayLike) -> F64:
+    """``(N,)`` least clearance (mm) of the probe's parts from any of ``spheres`` ``(m, 4)``
+    (centre, the sphere's own radius) at each of ``(N, 4, 4)`` tool poses: the gap between the
+    nearest part's surface and the sphere's, exact for capsules (zero or less where they touch
+    or overlap)."""
+    a, b = body.segments_at(tool_poses)  # (N, 3, 3): pose, part, xyz
+    sph = np.atleast_2d(np.asarray(spheres, dtype=float))
+    n, m = a.shape[0], sph.shape[0]
+    seg = np.broadcast_to(np.stack([a, b], axis=2)[:, :, None], (n, 3, m, 2, 3))
+    x = np.broadcast_to(sph[:, :3], (n, 3, m, 3))
+    d = _point_gap(seg.reshape(-1, 2, 3), x.reshape(-1, 3)).reshape(n, 3, m)
+    d = d - body.radii[None, :, None] - sph[None, None, :, 3]
+    return np.asarray(d.min(axis=(1, 2)), dtype=float)
 
 
 def _narrow(shape: F64, tri: F64) -> tuple[F64, F64, F64]:

@@ -226,8 +226,8 @@ def clear_hops(s: CalibrateSettings, poses: list[PlannedPose]) -> list[PlannedPo
     cannot be reached either way is left out."""
     from dataclasses import replace
 
-    from aracmm.inspection.collision import ProbeBody
-    from aracmm.metrology import joint_path_probe_clearance, probe_sphere_clearance
+    from aracmm.inspection.collision import ProbeBody, probe_sphere_clearance
+    from aracmm.metrology import joint_path_probe_clearance
 
     kin = kinematics_of(s.model)
     body = ProbeBody.from_probe(s.model.probe)

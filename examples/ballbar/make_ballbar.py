@@ -37,7 +37,7 @@ import numpy as np
 from aracmm import kinematics as K
 from aracmm import transforms as tf
 from aracmm.config import load_model
-from aracmm.metrology import plan_sphere_waypoints, sphere_pattern
+from aracmm.metrology import format_bar_positions, plan_sphere_waypoints, sphere_pattern
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
@@ -191,9 +191,7 @@ def check(bars: list[tuple[str, np.ndarray, np.ndarray]]) -> tuple[float, float]
 
 
 def write(bars: list[tuple[str, np.ndarray, np.ndarray]]) -> None:
-    rows = ["ax,ay,az,bx,by,bz"]
-    rows += [",".join(f"{v:.6f}" for v in (*a, *b)) for _, a, b in bars]
-    CSV.write_text("\n".join(rows) + "\n", encoding="utf-8")
+    CSV.write_text(format_bar_positions([(a, b) for _, a, b in bars]), encoding="utf-8")
     lines = [
         "# The ASME B89.4.22 volumetric test (test C) with a 200 mm ball bar: two 15 mm balls",
         "# whose centres are exactly 200.000 mm apart, in 20 positions and orientations across",
